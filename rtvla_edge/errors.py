@@ -94,3 +94,10 @@ class ProviderError(RtvlaError):
 
 class LogFormatError(RtvlaError):
     """A recorder dump is missing files or of a log version this version does not know."""
+
+
+class LogWriteError(RtvlaError):
+    """A recorder dump could not be written (target exists and is not empty, or a write failed).
+
+    Nothing is left behind: the dump is written next to the target and renamed into place.
+    """
