@@ -1,0 +1,10 @@
+"""The embedded runtime: what a vehicle image carries.
+
+Imports numpy, opencv, onnxruntime and the standard library only, never torch, and nothing from
+rtvla_edge but `rtvla_edge.errors`, `rtvla_edge.config` and this package.
+"""
+
+from rtvla_edge.runtime.controller import Control, WaypointController
+from rtvla_edge.runtime.recorder import Recorder, load_log
+
+__all__ = ["Control", "WaypointController", "Recorder", "load_log"]
