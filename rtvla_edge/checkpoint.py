@@ -1,0 +1,469 @@
+"""The checkpoint contract (design.md section 2): write atomically, read as untrusted input.
+
+Our format is a plain dict that `torch.load(..., weights_only=True)` can read:
+
+    {"format": "rtvla-edge/checkpoint", "format_version": 1,
+     "config": to_dict(config), "state_dict": {name: tensor},
+     "metadata": {"rtvla_edge_version", "torch_version", "created", "trained", ...},
+     "tokenizer_json": str}            # optional, Hugging Face `tokenizers` JSON
+
+Also read, with a profile naming the architecture: a Lightning checkpoint
+(`{"state_dict": {"model.<key>": tensor}, ...}`) and a bare state dict (`{name: tensor}`).
+
+Every failure is a `CheckpointError` subclass whose message names the file, what was expected and
+what was found. The checks run in the order a user would fix them: the file exists, it is a torch
+archive, it holds no code, it is a dict of a known shape, its config is valid, its keys and shapes
+match the architecture, its weights are finite.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import pickle
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rtvla_edge.config import ModelConfig, from_dict, to_dict
+from rtvla_edge.errors import (
+    CheckpointError,
+    CheckpointNotFoundError,
+    CheckpointTruncatedError,
+    ConfigError,
+    NonFiniteWeightsError,
+    NotACheckpointError,
+    StateDictMismatchError,
+    UnsafeCheckpointError,
+)
+
+FORMAT = "rtvla-edge/checkpoint"
+FORMAT_VERSION = 1
+LIGHTNING_PREFIX = "model."
+SOURCE_FORMATS = ("rtvla-edge", "lightning", "state_dict")
+
+_ZIP_MAGIC = b"PK\x03\x04"  # torch.save's default (zip) serialisation
+_PICKLE_PROTO = b"\x80"  # legacy torch.save and raw pickles start with the PROTO opcode
+_MAX_LISTED = 10  # keys named in a mismatch message; the count is always given
+
+
+@dataclass
+class LoadedCheckpoint:
+    model: Any  # torch.nn.Module in eval mode, weights loaded
+    config: ModelConfig
+    metadata: dict
+    source_format: str  # one of SOURCE_FORMATS
+    path: Path
+    tokenizer_json: str | None = field(default=None, repr=False)
+
+
+# --- writing -------------------------------------------------------------------------------------
+def save_checkpoint(path, model, config: ModelConfig, *, metadata: dict | None = None,
+                    tokenizer_json: str | None = None) -> Path:
+    """Write `model`'s weights and `config` to `path` atomically (temp file, fsync, rename).
+
+    `metadata` is merged over the defaults (versions, creation time, `trained=False`); it must hold
+    only plain values (str, int, float, bool, None, lists and dicts of them) so that a weights-only
+    load can read it back.
+    """
+    import torch
+
+    path = Path(path)
+    directory = path.parent
+    if not directory.is_dir():
+        raise CheckpointError(f"checkpoint {path}: cannot write it, directory {directory} does not exist")
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path}: expected a file path, found a directory")
+    meta = full_metadata(metadata)
+    if not isinstance(meta["trained"], bool):
+        raise TypeError(f"metadata['trained'] must be a bool, found {meta['trained']!r}")
+    _check_plain(meta, "metadata")
+    if tokenizer_json is not None and not isinstance(tokenizer_json, str):
+        raise TypeError(f"tokenizer_json must be the JSON text, found {type(tokenizer_json).__name__}")
+
+    payload = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": to_dict(config),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "metadata": meta,
+    }
+    if tokenizer_json is not None:
+        payload["tokenizer_json"] = tokenizer_json
+
+    try:
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    except OSError as exc:
+        raise CheckpointError(f"checkpoint {path}: cannot write in {directory} ({exc.strerror})") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp_name, path)
+    except BaseException as exc:
+        Path(tmp_name).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise CheckpointError(f"checkpoint {path}: writing failed ({exc}); nothing was written") from None
+        raise
+    _fsync_dir(directory)
+    return path
+
+
+def init_checkpoint(profile: str, path, *, seed: int = 0, force: bool = False) -> LoadedCheckpoint:
+    """A seeded random-init checkpoint of `profile` at `path` (metadata `trained=False`).
+
+    The weights are `models.init_random`'s: torch's init after `torch.manual_seed(seed)`, with the
+    language decoder drawn wide enough that greedy decoding of an untrained model is not one
+    repeated token (so token parity checks mean something). The same profile and seed give the
+    same weights (on the same torch version). Refuses to replace an existing file unless `force`.
+    """
+    from rtvla_edge.models import init_random
+    from rtvla_edge.profiles import load_profile
+
+    path = Path(path)
+    if path.exists() and not force:
+        raise CheckpointError(f"checkpoint {path}: expected a new file, found an existing one; "
+                              f"pass --force to replace it")
+    prof = load_profile(profile)
+    model = init_random(prof.config, seed=seed)  # torch.manual_seed(seed), then build_model
+    metadata = full_metadata({"trained": False, "seed": seed, "profile": prof.name, "profile_source": prof.source})
+    save_checkpoint(path, model, prof.config, metadata=metadata)
+    return LoadedCheckpoint(model=model, config=prof.config, metadata=metadata, source_format="rtvla-edge",
+                            path=path)
+
+
+def full_metadata(metadata: dict | None = None) -> dict:
+    """`metadata` over the defaults every checkpoint carries: versions, creation time, trained=False."""
+    import torch
+
+    import rtvla_edge
+
+    meta = {
+        "rtvla_edge_version": rtvla_edge.__version__,
+        "torch_version": str(torch.__version__),  # a TorchVersion, which weights_only refuses
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "trained": False,
+    }
+    meta.update(metadata or {})
+    return meta
+
+
+def _fsync_dir(directory: Path) -> None:
+    # Makes the rename itself durable; not possible on every platform (Windows), where it is a no-op.
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _check_plain(value: Any, where: str) -> None:
+    # Exact types: subclasses (numpy.float64, torch's TorchVersion) pickle as globals that a
+    # weights-only load refuses, so the checkpoint would not load back.
+    if value is None or type(value) in (str, int, float, bool):
+        return
+    if type(value) in (list, tuple):
+        for i, item in enumerate(value):
+            _check_plain(item, f"{where}[{i}]")
+        return
+    if type(value) is dict:
+        for key, item in value.items():
+            if type(key) is not str:
+                raise TypeError(f"{where}: keys must be str, found {key!r}")
+            _check_plain(item, f"{where}[{key!r}]")
+        return
+    raise TypeError(f"{where}: expected plain values (str, int, float, bool, None, list, dict), "
+                    f"found {type(value).__name__}")
+
+
+def describe(loaded: LoadedCheckpoint) -> dict:
+    """What `rtvla-edge info` prints: plain data (JSON-ready), the architecture summarised and in full."""
+    from rtvla_edge.stats import count_parameters
+
+    return {
+        "path": str(loaded.path),
+        "source_format": loaded.source_format,
+        "kind": loaded.config.kind,
+        "parameters": count_parameters(loaded.model),
+        "architecture": architecture_summary(loaded.config),
+        "metadata": loaded.metadata,
+        "tokenizer": loaded.tokenizer_json is not None,
+        "config": to_dict(loaded.config),
+    }
+
+
+def architecture_summary(config: ModelConfig) -> dict[str, str]:
+    """One line per branch: the numbers a reader checks first."""
+    h, w = config.preprocess.resize_hw
+
+    def stack(t) -> str:
+        return f"{t.layers} layers, {t.hidden} wide, {t.heads} heads ({t.kv_heads} KV), FFN {t.ffn}"
+
+    if config.kind == "student":
+        v, d, r, dec = config.vision, config.driving, config.resampler, config.decoder
+        return {
+            "vision": f"EVA-02 {v.width} wide, {v.depth} deep, {v.heads} heads, patch {v.patch_size}, "
+                      f"input {h}x{w} ({config.grid_hw[0] * config.grid_hw[1]} tokens)",
+            "driving": f"{stack(d.transformer)}; {d.num_queries} queries, {d.num_path} path + "
+                       f"{d.num_speed} speed waypoints",
+            "resampler": f"{r.num_latents} latents, depth {r.depth}, {r.heads} heads x {r.dim_head}",
+            "decoder": f"{stack(dec.transformer)}; vocab {dec.vocab_size}, "
+                       f"{'tied' if dec.tie_embeddings else 'untied'} head",
+        }
+    v, llm = config.vision, config.llm
+    return {
+        "vision": f"InternViT {v.width} wide, {v.depth} deep, {v.heads} heads, patch {v.patch_size}, "
+                  f"{config.num_tiles} tiles of {v.image_size} (input {h}x{w})",
+        "llm": f"{stack(llm.transformer)}; vocab {llm.vocab_size}, "
+               f"{'tied' if llm.tie_embeddings else 'untied'} head",
+        "driving": f"{config.num_path} path + {config.num_speed} speed waypoints",
+    }
+
+
+# --- reading -------------------------------------------------------------------------------------
+def load_checkpoint(path, profile: str | None = None) -> LoadedCheckpoint:
+    """Read a checkpoint as untrusted input and return the model with its weights loaded.
+
+    `profile` (a built-in name or a .toml path) names the architecture of a Lightning checkpoint or
+    a bare state dict; for our own format, which carries its config, it must agree with that config.
+    """
+    path = Path(path)
+    obj = _torch_load(path)
+    if not isinstance(obj, dict):
+        raise NotACheckpointError(
+            f"checkpoint {path}: expected a dict (an rtvla-edge checkpoint, a Lightning checkpoint or a "
+            f"state dict), found a {type(obj).__name__}"
+        )
+
+    import torch
+
+    tokenizer_json = None
+    if "format" in obj:
+        source = "rtvla-edge"
+        config, state_dict, metadata, tokenizer_json = _read_ours(path, obj, profile)
+    elif isinstance(obj.get("state_dict"), dict):
+        source = "lightning"
+        state_dict = {
+            (k[len(LIGHTNING_PREFIX):] if isinstance(k, str) and k.startswith(LIGHTNING_PREFIX) else k): v
+            for k, v in obj["state_dict"].items()
+        }
+        metadata = {k: obj[k] for k in ("epoch", "global_step", "pytorch-lightning_version")
+                    if isinstance(obj.get(k), (str, int, float))}
+        config = _config_from_profile(path, profile, "a Lightning checkpoint")
+    elif obj and all(isinstance(v, torch.Tensor) for v in obj.values()):
+        source = "state_dict"
+        state_dict, metadata = obj, {}
+        config = _config_from_profile(path, profile, "a bare state dict")
+    else:
+        raise NotACheckpointError(
+            f"checkpoint {path}: expected an rtvla-edge checkpoint (a 'format' key), a Lightning "
+            f"checkpoint (a 'state_dict' dict) or a state dict (tensor values); found a dict with keys "
+            f"{_listed(sorted(map(str, obj)))} and {_describe_values(obj)}"
+        )
+    if profile is not None and source != "rtvla-edge":
+        metadata = {**metadata, "profile": str(profile)}
+
+    _check_state_dict_types(path, state_dict)
+    model = _load_into_model(path, config, state_dict)
+    return LoadedCheckpoint(model=model, config=config, metadata=metadata, source_format=source,
+                            path=path, tokenizer_json=tokenizer_json)
+
+
+def _torch_load(path: Path):
+    """torch.load(weights_only=True), with every way a file can fail turned into a typed error."""
+    import torch
+
+    if not path.exists():
+        raise CheckpointNotFoundError(f"checkpoint {path}: no such file (expected a .pt file written by "
+                                      f"`rtvla-edge init`, training code or torch.save)")
+    if path.is_dir():
+        raise NotACheckpointError(f"checkpoint {path}: expected a file, found a directory")
+    try:
+        with path.open("rb") as f:
+            head = f.read(8)
+        size = path.stat().st_size
+    except OSError as exc:
+        raise CheckpointError(f"checkpoint {path}: cannot read it ({exc.strerror})") from None
+    if size == 0:
+        raise CheckpointTruncatedError(f"checkpoint {path}: expected a torch archive, found an empty file "
+                                       f"(0 bytes)")
+    if _ZIP_MAGIC.startswith(head):  # a file shorter than the 4-byte zip magic, but its prefix
+        raise CheckpointTruncatedError(f"checkpoint {path}: expected a torch archive, found only {size} bytes")
+    if not (head.startswith(_ZIP_MAGIC) or head.startswith(_PICKLE_PROTO)):
+        raise NotACheckpointError(
+            f"checkpoint {path}: expected a torch archive (a zip starting with {_ZIP_MAGIC!r}, or a legacy "
+            f"pickle), found a file starting with {head!r}"
+        )
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        message = str(exc)
+        if "Weights only load failed" in message and ("nsupported" in message or "GLOBAL" in message):
+            raise UnsafeCheckpointError(
+                f"checkpoint {path}: expected only tensors and plain containers, found a pickle that asks "
+                f"for code outside torch's weights-only allow-list ({_unsafe_reason(message)}); it was not "
+                f"run. If you trust the file, re-save just its weights: "
+                f"torch.save(torch.load(f, weights_only=False)['state_dict'], 'clean.pt')"
+            ) from None
+        raise CheckpointTruncatedError(
+            f"checkpoint {path}: expected a torch archive, found an unreadable pickle ({_first_line(message)})"
+        ) from None
+    except (EOFError, OSError, RuntimeError, ValueError) as exc:
+        # Truncation surfaces as any of these, depending on where the cut falls: an EOFError in a
+        # legacy pickle, "failed finding central directory" or an OSError inside the zip reader.
+        kind = "a truncated or corrupt zip archive" if head.startswith(_ZIP_MAGIC) else "a truncated pickle"
+        raise CheckpointTruncatedError(
+            f"checkpoint {path}: expected a complete torch archive, found {kind} of {size} bytes "
+            f"({type(exc).__name__}: {_first_line(str(exc)) or 'end of file'})"
+        ) from None
+
+
+def _unsafe_reason(message: str) -> str:
+    for line in message.splitlines():
+        if "GLOBAL" in line or "nsupported" in line:
+            return line.split(" Please use")[0].strip().removeprefix("WeightsUnpickler error: ")
+    return "see torch.load's weights_only documentation"
+
+
+def _first_line(text: str) -> str:
+    return text.strip().splitlines()[0] if text.strip() else ""
+
+
+def _read_ours(path: Path, obj: dict, profile: str | None):
+    if obj.get("format") != FORMAT:
+        raise NotACheckpointError(f"checkpoint {path}: expected format {FORMAT!r}, found {obj.get('format')!r}")
+    if obj.get("format_version") != FORMAT_VERSION:
+        raise NotACheckpointError(
+            f"checkpoint {path}: expected format_version {FORMAT_VERSION} (the one this rtvla-edge reads), "
+            f"found {obj.get('format_version')!r}"
+        )
+    missing = [k for k in ("config", "state_dict", "metadata") if k not in obj]
+    if missing:
+        raise NotACheckpointError(f"checkpoint {path}: expected keys config, state_dict and metadata, "
+                                  f"missing {missing}")
+    if not isinstance(obj["state_dict"], dict) or not isinstance(obj["metadata"], dict):
+        raise NotACheckpointError(
+            f"checkpoint {path}: expected state_dict and metadata to be dicts, found "
+            f"{type(obj['state_dict']).__name__} and {type(obj['metadata']).__name__}"
+        )
+    try:
+        config = from_dict(obj["config"])
+    except ConfigError as exc:
+        raise ConfigError(f"checkpoint {path}: its model config is invalid: {exc}") from None
+    if profile is not None:
+        from rtvla_edge.profiles import load_profile
+
+        prof = load_profile(profile)
+        if prof.config != config:
+            raise ConfigError(
+                f"checkpoint {path} carries its own model config, and profile {profile!r} describes a "
+                f"different architecture; drop --profile (it is only needed for Lightning checkpoints "
+                f"and bare state dicts)"
+            )
+    tokenizer_json = obj.get("tokenizer_json")
+    if tokenizer_json is not None and not isinstance(tokenizer_json, str):
+        raise NotACheckpointError(f"checkpoint {path}: expected tokenizer_json to be a str, found "
+                                  f"{type(tokenizer_json).__name__}")
+    return config, obj["state_dict"], dict(obj["metadata"]), tokenizer_json
+
+
+def _config_from_profile(path: Path, profile: str | None, what: str) -> ModelConfig:
+    if profile is None:
+        raise CheckpointError(
+            f"checkpoint {path} is {what}, which does not say which architecture it holds: pass --profile "
+            f"(a built-in name or a .toml path) to name it"
+        )
+    from rtvla_edge.profiles import load_profile
+
+    return load_profile(profile).config  # an unknown profile raises UnknownProfileError
+
+
+def _check_state_dict_types(path: Path, state_dict: dict) -> None:
+    import torch
+
+    bad = [k for k, v in state_dict.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)]
+    if bad:
+        raise NotACheckpointError(
+            f"checkpoint {path}: expected a state dict of str -> tensor, found {len(bad)} other entries: "
+            f"{_listed([repr(k) for k in bad])}"
+        )
+
+
+def _load_into_model(path: Path, config: ModelConfig, state_dict: dict):
+    """Check keys, shapes and finiteness against the architecture, then load (strict).
+
+    The checks run against a meta-device build (no memory, no random init), so a wrong file fails
+    fast even for the 939M teacher; only a checkpoint that passes them pays for a real build. (The
+    real build cannot be skipped by assigning the weights into the meta model: both models have
+    non-persistent buffers, RoPE tables and pixel statistics, that only their __init__ computes.)
+    """
+    import torch
+
+    from rtvla_edge.models import build_model
+
+    with torch.device("meta"):
+        expected = build_model(config).state_dict()  # names, shapes and dtypes; no storage
+    unknown = sorted(set(state_dict) - set(expected))
+    missing = sorted(set(expected) - set(state_dict))
+    if unknown or missing:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing key(s): {_listed(missing)}")
+        if unknown:
+            parts.append(f"{len(unknown)} unknown key(s): {_listed(unknown)}")
+        raise StateDictMismatchError(
+            f"checkpoint {path}: state dict does not match the {config.kind} architecture "
+            f"({len(expected)} keys expected, {len(state_dict)} found); " + "; ".join(parts)
+        )
+    wrong = [f"{k} (expected {tuple(expected[k].shape)}, found {tuple(v.shape)})"
+             for k, v in state_dict.items() if v.shape != expected[k].shape]
+    if wrong:
+        raise StateDictMismatchError(
+            f"checkpoint {path}: {len(wrong)} tensor(s) have the wrong shape for the {config.kind} "
+            f"architecture: {_listed(wrong)}"
+        )
+    wrong_kind = [f"{k} (expected {expected[k].dtype}, found {v.dtype})" for k, v in state_dict.items()
+                  if v.is_floating_point() != expected[k].is_floating_point()]
+    if wrong_kind:
+        raise StateDictMismatchError(f"checkpoint {path}: {len(wrong_kind)} tensor(s) have the wrong dtype: "
+                                     f"{_listed(wrong_kind)}")
+    non_finite = []
+    for k, v in state_dict.items():
+        if v.is_floating_point():
+            bad = int((~torch.isfinite(v)).sum())
+            if bad:
+                non_finite.append(f"{k} ({bad} of {v.numel()} elements)")
+    if non_finite:
+        raise NonFiniteWeightsError(
+            f"checkpoint {path}: expected finite weights, found NaN/Inf in {len(non_finite)} tensor(s): "
+            f"{_listed(non_finite)}"
+        )
+    # Floating tensors of another precision (a bf16 training checkpoint) become the model's dtype
+    # (fp32, a lossless widening for bf16/fp16); that is the one conversion made.
+    model = build_model(config)
+    model.load_state_dict(state_dict, strict=True)
+    return model.eval()
+
+
+def _listed(items: list[str]) -> str:
+    shown = ", ".join(items[:_MAX_LISTED])
+    return shown + (f", ... ({len(items) - _MAX_LISTED} more)" if len(items) > _MAX_LISTED else "")
+
+
+def _describe_values(obj: dict) -> str:
+    import torch
+
+    if not obj:
+        return "no entries"
+    tensors = sum(isinstance(v, torch.Tensor) for v in obj.values())
+    others = sorted({type(v).__name__ for v in obj.values() if not isinstance(v, torch.Tensor)})
+    if not tensors:
+        return f"no tensors (values of type {', '.join(others)})"
+    return f"{tensors} tensor(s) mixed with values of type {', '.join(others)}"
