@@ -148,6 +148,71 @@ def info_cmd(checkpoint: str, profile: str | None, as_json: bool) -> None:
     emit(info, as_json, "\n".join(lines))
 
 
+@main.command("export")
+@click.argument("checkpoint", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", default="bundle", show_default=True, type=click.Path(file_okay=False),
+              help="Bundle directory to write.")
+@profile_option(help="Architecture of a Lightning checkpoint or bare state dict (built-in name or .toml).")
+@click.option("--opset", default=18, show_default=True, type=click.IntRange(17, 23), help="ONNX opset.")
+@click.option("--images", type=click.Path(file_okay=False), help="Folder of camera frames for parity (default: synthetic scenes).")
+@click.option("--tokenizer", type=click.Path(dir_okay=False), help="A Hugging Face tokenizer.json to ship in the bundle.")
+@click.option("--samples", default=4, show_default=True, type=click.IntRange(1, 256), help="Parity samples.")
+@click.option("--force", is_flag=True, help="Replace an existing, non-empty output directory.")
+@json_option
+def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, as_json) -> None:
+    """Export a checkpoint to a verified deployment bundle (ONNX graphs + manifest).
+
+    The bundle appears only if every graph exported, passed onnx.checker and passed parity
+    against the checkpoint; otherwise nothing is written and the exit code says why
+    (1 error, 3 parity failure).
+
+    \b
+    rtvla-edge export ckpt.pt -o bundle
+    rtvla-edge export ckpt.pt -o bundle --tokenizer tokenizer.json --images frames/ --force
+    """
+    from rtvla_edge.bundle import export_bundle
+    from rtvla_edge.parity import format_report
+
+    result = export_bundle(checkpoint, output, profile=profile, opset=opset, images=images, tokenizer=tokenizer,
+                           samples=samples, force=force, progress=progress)
+    files = result.manifest["files"]
+    sizes = {name: (result.bundle / name).stat().st_size for name in files}
+    data = {"bundle": str(result.bundle), "seconds": round(result.seconds, 2), "bytes": sizes,
+            "parity": result.report.to_json()}
+    text = "\n".join([f"wrote {result.bundle} in {result.seconds:.1f} s"]
+                     + [f"  {name:<24} {size / 1e6:9.2f} MB" for name, size in sizes.items()]
+                     + [format_report(result.report)])
+    emit(data, as_json, text)
+
+
+@main.command("validate")
+@click.argument("bundle", type=click.Path(file_okay=False))
+@click.option("--ckpt", "checkpoint", required=True, type=click.Path(dir_okay=False), help="The checkpoint to compare against.")
+@profile_option(help="Architecture of a Lightning checkpoint or bare state dict (built-in name or .toml).")
+@click.option("--samples", default=4, show_default=True, type=click.IntRange(1, 256), help="Parity samples.")
+@click.option("--images", type=click.Path(file_okay=False), help="Folder of camera frames (default: synthetic scenes).")
+@json_option
+def validate_cmd(bundle, checkpoint, profile, samples, images, as_json) -> None:
+    """Prove a bundle computes what its checkpoint computes (tensors and greedy tokens).
+
+    Exit 0 when parity holds, 3 when it ran and failed, 1 on an error (e.g. a tampered bundle).
+    The JSON report is also saved under BUNDLE/reports/.
+
+    \b
+    rtvla-edge validate bundle --ckpt ckpt.pt
+    rtvla-edge validate bundle --ckpt ckpt.pt --samples 16 --images frames/ --json
+    """
+    from rtvla_edge.bundle import validate_bundle
+    from rtvla_edge.parity import format_report
+
+    result = validate_bundle(bundle, checkpoint, profile=profile, samples=samples, images=images, progress=progress)
+    data = {**result.report.to_json(), "report_file": str(result.saved),
+            "checkpoint_matches_export": result.checkpoint_matches}
+    emit(data, as_json, format_report(result.report) + f"\nreport saved to {result.saved}")
+    if not result.report.passed:
+        raise ParityError("validate: parity failed: " + "; ".join(result.report.failures()), result.report)
+
+
 def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
 

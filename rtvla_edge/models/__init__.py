@@ -21,11 +21,12 @@ def build_model(config: ModelConfig):
 def init_random(config: ModelConfig, seed: int):
     """A seeded random model whose language decoder does not collapse into one repeated token.
 
-    At the usual 0.02 init a tied-embedding decoder maps every token back onto itself, so greedy
-    decoding of an untrained checkpoint repeats one id forever and a token-parity check between
-    torch and ONNX would prove nothing. An untrained checkpoint exists to exercise the toolchain,
-    so its decoder weights are drawn wide enough (unit-variance embeddings, 3/sqrt(fan_in) matrices)
-    for greedy decoding to visit many tokens.
+    At the usual 0.02 init every decoder layer is a near-identity, so the last hidden state is the
+    input token's own embedding and greedy decoding repeats one id forever: a token-parity check
+    between torch and ONNX would then prove nothing. An untrained checkpoint exists to exercise the
+    toolchain, so the decoder's matrices are drawn at 2/sqrt(fan_in), which makes each layer move
+    the residual stream; embeddings stay at 0.02, which keeps logits small (|logit| < 3), so fp32
+    rounding stays far inside the parity tolerance.
     """
     import torch
 
@@ -34,8 +35,6 @@ def init_random(config: ModelConfig, seed: int):
     decoder = model.decoder if isinstance(config, StudentConfig) else model.llm
     with torch.no_grad():
         for name, param in decoder.named_parameters():
-            if name == "embed_tokens.weight":
-                param.normal_(0.0, 1.0)
-            elif param.ndim == 2:
-                param.normal_(0.0, 3.0 / param.shape[1] ** 0.5)
+            if param.ndim == 2 and name != "embed_tokens.weight" and not name.startswith("lm_head"):
+                param.normal_(0.0, 2.0 / param.shape[1] ** 0.5)
     return model

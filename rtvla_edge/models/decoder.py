@@ -88,7 +88,8 @@ def greedy_generate(decoder: Decoder, prefix_embeds: torch.Tensor | None, prompt
     ids = prompt_ids
     past: KV | None = None
     tokens, logits_seen = [], []
-    done = torch.zeros(batch, dtype=torch.bool)
+    done = torch.zeros(batch, dtype=torch.bool, device=prompt_ids.device)
+    stop_tensor = torch.tensor(stop_ids, dtype=torch.int64, device=prompt_ids.device)
     for step in range(max_new_tokens):
         if not use_cache:
             logits, _ = decoder(ids, prefix_embeds)
@@ -101,7 +102,7 @@ def greedy_generate(decoder: Decoder, prefix_embeds: torch.Tensor | None, prompt
         if stop_ids:
             # A finished sample keeps emitting its stop id so the batch stays rectangular.
             next_token = torch.where(done, torch.full_like(next_token, stop_ids[0]), next_token)
-            done = done | torch.isin(next_token, torch.tensor(stop_ids))
+            done = done | torch.isin(next_token, stop_tensor)
         tokens.append(next_token[:, None])
         if return_logits:
             logits_seen.append(logits)

@@ -1,0 +1,244 @@
+"""Export: checkpoint -> a verified deployment bundle directory (design.md section 3).
+
+The bundle is assembled in a hidden sibling directory and renamed into place only after every
+graph exported, passed `onnx.checker`, and passed parity against the checkpoint: a failed export
+leaves nothing behind at the output path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+from rtvla_edge import __version__
+from rtvla_edge.checkpoint import LoadedCheckpoint, load_checkpoint
+from rtvla_edge.config import StudentConfig, to_dict
+from rtvla_edge.errors import ExportError, OutputDirError, ParityError
+from rtvla_edge.parity import ParityReport
+from rtvla_edge.profiles import Tolerance, load_profile
+from rtvla_edge.runtime.manifest import BUNDLE_FORMAT, MANIFEST_NAME, SCHEMA_VERSION, sha256_file
+from rtvla_edge.runtime.preprocess import describe as describe_preprocess
+from rtvla_edge.scenes import read_image_folder
+
+DEFAULT_OPSET = 18
+PARITY_NAME = "parity.json"
+TOKENIZER_NAME = "tokenizer.json"
+
+
+@dataclass
+class ExportResult:
+    bundle: Path
+    manifest: dict
+    report: ParityReport
+    seconds: float
+
+
+def tolerance_for(loaded: LoadedCheckpoint, profile: str | None, precision: str) -> tuple[Tolerance, str]:
+    """Parity tolerances from the profile the checkpoint was made from (or --profile).
+
+    A checkpoint that names no built-in profile (training code, a custom TOML) is held to the
+    built-in profile of its kind; the report names the profile that set the bar either way.
+    """
+    name = profile
+    if name is None and loaded.metadata.get("profile_source") == "builtin":
+        name = loaded.metadata.get("profile")
+    if name is None:  # a custom TOML may not exist on this machine; the kind's default sets the bar
+        name = "rtvla-small" if isinstance(loaded.config, StudentConfig) else "simlingo"
+    source = load_profile(name)
+    return source.tolerance(precision), source.name
+
+
+def check_output_dir(out: Path, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise OutputDirError(f"output {out}: expected a directory path, found a file")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise OutputDirError(f"output {out}: exists and is not empty (pass --force to replace it)")
+    parent = out.parent if out.parent != Path("") else Path(".")
+    if not parent.is_dir():
+        raise OutputDirError(f"output {out}: parent directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputDirError(f"output {out}: cannot write in {parent} (permission denied)")
+
+
+def versions() -> dict[str, str]:
+    import onnx
+    import onnxruntime
+    import onnxscript
+    import torch
+
+    return {"rtvla_edge": __version__, "torch": str(torch.__version__), "onnx": onnx.__version__,
+            "onnxruntime": onnxruntime.__version__, "onnxscript": onnxscript.__version__}
+
+
+def build_manifest(loaded: LoadedCheckpoint, specs, opset: int, precision: str, tokenizer: str | None) -> dict:
+    config = loaded.config
+    return {
+        "format": BUNDLE_FORMAT,
+        "schema_version": SCHEMA_VERSION,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "model": {
+            "kind": config.kind,
+            "profile": loaded.metadata.get("profile"),
+            "trained": loaded.metadata.get("trained"),
+            "checkpoint": {"file": Path(loaded.path).name, "sha256": sha256_file(Path(loaded.path)),
+                           "format": loaded.source_format},
+            "config": to_dict(config),
+        },
+        "precision": precision,
+        "opset": opset,
+        "versions": versions(),
+        "preprocess": describe_preprocess(to_dict(config.preprocess)),
+        "camera": to_dict(config.camera),
+        "coordinate_frame": "ego: x forward, y right, metres; origin at the ego vehicle",
+        "graphs": {spec.name: spec.to_json() for spec in specs},
+        "language": {
+            "prompt_ids": list(config.language.prompt_ids),
+            "stop_ids": list(config.language.stop_ids),
+            "max_new_tokens": config.language.max_new_tokens,
+        },
+        "tokenizer": TOKENIZER_NAME if tokenizer else None,
+        "files": {},
+        "parity": None,
+    }
+
+
+def write_manifest(directory: Path, manifest: dict) -> None:
+    """Hash every file in the bundle but the manifest itself, then write the manifest atomically."""
+    manifest["files"] = {
+        str(p.relative_to(directory)): sha256_file(p)
+        for p in sorted(directory.rglob("*")) if p.is_file() and p.name != MANIFEST_NAME
+    }
+    tmp = directory / (MANIFEST_NAME + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(tmp, directory / MANIFEST_NAME)
+
+
+def metadata_props(loaded: LoadedCheckpoint, opset: int, precision: str) -> dict[str, str]:
+    """The key facts every graph carries in ONNX metadata_props, so Netron shows them."""
+    config = loaded.config
+    return {
+        "rtvla_edge.version": __version__,
+        "rtvla_edge.profile": str(loaded.metadata.get("profile")),
+        "rtvla_edge.kind": config.kind,
+        "rtvla_edge.precision": precision,
+        "rtvla_edge.opset": str(opset),
+        "rtvla_edge.coordinate_frame": "ego: x forward, y right, metres",
+        "rtvla_edge.preprocess": json.dumps(to_dict(config.preprocess)),
+        "rtvla_edge.stop_ids": json.dumps(list(config.language.stop_ids)),
+    }
+
+
+def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | None = None, opset: int = DEFAULT_OPSET,
+                  images: str | Path | None = None, tokenizer: str | Path | None = None, samples: int = 4,
+                  force: bool = False, progress=lambda message: None) -> ExportResult:
+    start = time.perf_counter()
+    out = Path(out)
+    check_output_dir(out, force)
+    if images is not None:
+        read_image_folder(images)  # fail before minutes of export, not after
+    if tokenizer is not None:
+        _check_tokenizer(Path(tokenizer))
+    progress(f"load {checkpoint}")
+    loaded = load_checkpoint(checkpoint, profile)
+    precision = "fp32"
+    tolerance, tolerance_source = tolerance_for(loaded, profile, precision)
+    staging = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
+    staging.mkdir()
+    try:
+        specs = _export_graphs(loaded, staging, opset, precision, progress)
+        if tokenizer is not None:
+            shutil.copyfile(tokenizer, staging / TOKENIZER_NAME)
+        manifest = build_manifest(loaded, specs, opset, precision, str(tokenizer) if tokenizer else None)
+        write_manifest(staging, manifest)
+        progress(f"validate: parity against {Path(checkpoint).name} on {samples} samples")
+        report = run_parity(loaded, staging, tolerance, samples, images)
+        report.tolerance_source = tolerance_source
+        (staging / PARITY_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
+        if not report.passed:
+            raise ParityError("export: parity failed, no bundle written: " + "; ".join(report.failures()), report)
+        manifest["parity"] = report.summary()
+        write_manifest(staging, manifest)
+        progress(f"save {out}")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(staging, out)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+    return ExportResult(out, manifest, report, time.perf_counter() - start)
+
+
+def _export_graphs(loaded: LoadedCheckpoint, directory: Path, opset: int, precision: str, progress):
+    props = metadata_props(loaded, opset, precision)
+    if isinstance(loaded.config, StudentConfig):
+        from rtvla_edge.exporters.student import export_student
+
+        return export_student(loaded.model, directory, opset, props, progress)
+    from rtvla_edge.exporters.teacher import export_teacher
+
+    return export_teacher(loaded.model, directory, opset, props, progress)
+
+
+def run_parity(loaded: LoadedCheckpoint, bundle_dir: Path, tolerance: Tolerance, samples: int, images) -> ParityReport:
+    from rtvla_edge.runtime.manifest import open_bundle
+
+    bundle = open_bundle(bundle_dir)
+    if isinstance(loaded.config, StudentConfig):
+        from rtvla_edge.parity_runs import student_parity
+
+        return student_parity(loaded.model, bundle, tolerance, samples, images)
+    from rtvla_edge.parity_runs import teacher_parity
+
+    return teacher_parity(loaded.model, bundle, tolerance, samples, images)
+
+
+def _check_tokenizer(path: Path) -> None:
+    try:
+        from tokenizers import Tokenizer
+
+        Tokenizer.from_file(str(path))
+    except ModuleNotFoundError:
+        raise ExportError("--tokenizer needs the `tokenizers` package (pip install tokenizers)") from None
+    except Exception as exc:  # tokenizers raises a bare Exception for unreadable files
+        raise ExportError(f"--tokenizer {path}: expected a Hugging Face tokenizer.json, could not load it ({exc})") from None
+
+
+@dataclass
+class ValidateResult:
+    report: ParityReport
+    saved: Path
+    checkpoint_matches: bool  # the checkpoint is the one the bundle was exported from
+
+
+def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: str | None = None, samples: int = 4,
+                    images: str | Path | None = None, progress=lambda message: None) -> ValidateResult:
+    """Re-run parity of an existing bundle against a checkpoint; the report is saved under reports/."""
+    from rtvla_edge.runtime.manifest import open_bundle
+
+    bundle_dir = Path(bundle_dir)
+    progress(f"verify {bundle_dir}")
+    bundle = open_bundle(bundle_dir)  # hashes first: a tampered file is named before any inference
+    if images is not None:
+        read_image_folder(images)
+    progress(f"load {checkpoint}")
+    loaded = load_checkpoint(checkpoint, profile)
+    matches = sha256_file(Path(checkpoint)) == bundle.manifest["model"]["checkpoint"]["sha256"]
+    if not matches:
+        progress(f"warning: {checkpoint} is not the checkpoint this bundle was exported from")
+    tolerance, source = tolerance_for(loaded, profile, bundle.manifest["precision"])
+    progress(f"parity on {samples} samples")
+    report = run_parity(loaded, bundle_dir, tolerance, samples, images)
+    report.tolerance_source = source
+    reports = bundle_dir / "reports"
+    reports.mkdir(exist_ok=True)
+    saved = reports / f"validate-{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:4]}.json"
+    data = {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches}
+    tmp = saved.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, saved)
+    return ValidateResult(report, saved, matches)

@@ -1,0 +1,72 @@
+"""The parity runs: the same seeded feeds through the torch model and through the bundle.
+
+onnxruntime is driven by the embedded runtime's own pieces (preprocessing, sessions, the language
+runner), so parity covers the code a car runs, not a test double of it. Commentary is compared
+with stop tokens disabled, so every sample contributes exactly `tokens` greedy steps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from rtvla_edge.config import to_dict
+from rtvla_edge.parity import ParityReport, compare, compare_tokens
+from rtvla_edge.profiles import Tolerance
+from rtvla_edge.runtime.language import LanguageRunner
+from rtvla_edge.runtime.manifest import Bundle
+from rtvla_edge.runtime.preprocess import Preprocessor
+from rtvla_edge.runtime.session import SessionConfig, open_session
+from rtvla_edge.scenes import scene_feeds
+
+PARITY_TOKENS = 32
+
+
+def driving_feed(config, samples: int, images) -> dict[str, np.ndarray]:
+    """Raw frames -> the runtime's preprocessing -> one batch of driving inputs."""
+    preprocess = Preprocessor(to_dict(config.preprocess))
+    feeds = list(scene_feeds(samples, (config.camera.height, config.camera.width), images))
+    return {
+        "image": np.concatenate([preprocess(f["frame"]).copy() for f in feeds]),
+        "speed": np.stack([f["speed"] for f in feeds]),
+        "target_points": np.stack([f["target_points"] for f in feeds]),
+    }
+
+
+def student_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=None,
+                   tokens: int = PARITY_TOKENS, session_config: SessionConfig = SessionConfig()) -> ParityReport:
+    feed = driving_feed(model.cfg, samples, images)
+    with torch.no_grad():
+        expected = model(**{k: torch.from_numpy(v) for k, v in feed.items()})
+    driving, _ = open_session(bundle.path("driving"), session_config)
+    names = [o.name for o in driving.get_outputs()]
+    found = dict(zip(names, driving.run(names, feed)))
+    outputs = [compare(name, expected[name].numpy(), found[name], tol, metres=name != "visual_tokens") for name in names]
+
+    language = LanguageRunner(bundle, session_config)
+    visual_tokens = expected["visual_tokens"]
+    with torch.no_grad():
+        latents = model.resampler(visual_tokens).numpy()
+    outputs.append(compare("latents", latents, language.latents(visual_tokens.numpy()), tol))
+
+    reference = model.explain(visual_tokens, tokens, return_logits=True, stop_ids=())
+    # End to end, as a car runs it: the bundle's own visual tokens feed its language branch.
+    commentary = language.generate(found["visual_tokens"], tokens, stop_ids=(), return_logits=True)
+    checks = {"greedy tokens (onnxruntime vs torch)": compare_tokens(reference.tokens.numpy(), commentary.tokens)}
+    agree = _agreeing_steps(reference.tokens.numpy(), commentary.tokens)
+    outputs.append(compare("logits", reference.step_logits[:, :agree].numpy(), commentary.step_logits[:, :agree], tol))
+
+    # KV-cached decoding against full recomputation, both in onnxruntime: step t's logits must be
+    # those of a fresh prefill of [latents; prompt; tokens < t].
+    ort_latents = language.latents(found["visual_tokens"])
+    recomputed = np.stack([language.logits_without_cache(ort_latents, commentary.tokens[:, :t])
+                           for t in range(commentary.tokens.shape[1])], axis=1)
+    outputs.append(compare("logits (KV cache vs recompute)", recomputed, commentary.step_logits, tol))
+    checks["greedy tokens (KV cache vs recompute)"] = compare_tokens(recomputed.argmax(-1), commentary.tokens)
+    return ParityReport("fp32", tol, samples, outputs, checks, inputs="synthetic" if images is None else "image-folder")
+
+
+def _agreeing_steps(a: np.ndarray, b: np.ndarray) -> int:
+    """Steps before the first token mismatch: logits after it belong to different sequences."""
+    mismatch = np.nonzero((a != b).any(axis=0))[0]
+    return int(mismatch[0]) + 1 if mismatch.size else a.shape[1]

@@ -1,0 +1,122 @@
+"""onnxruntime sessions with an explicit provider policy and latency-oriented options.
+
+onnxruntime quietly runs on the CPU when a requested CUDA or TensorRT provider fails to load (a
+missing libcudnn is a warning in its log, not an error). Here the providers actually in use are
+compared with those asked for after the session opens: a miss is a `ProviderError`, or, only when
+the caller allowed it, a downgrade that is logged and recorded in `SessionStatus`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+
+import onnxruntime as ort
+
+from rtvla_edge.errors import ProviderError
+
+log = logging.getLogger("rtvla_edge.runtime")
+
+PROVIDERS = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+}
+
+
+@dataclass(frozen=True)
+class SessionStatus:
+    requested: tuple[str, ...]  # onnxruntime provider names, in priority order
+    in_use: tuple[str, ...]
+    downgraded: bool = False
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """How to open every session of a runner.
+
+    threads: intra-op threads; None = the machine's physical cores (hyper-threads add jitter, not speed
+    on GEMM-bound graphs). Execution is sequential with one inter-op thread: our graphs are chains, and
+    a second pool only competes for the same cores. Spinning stays on so a worker does not sleep and
+    pay a wake-up on every frame (costs idle CPU; set spin=False for a shared machine). The memory arena
+    stays on: with fixed input shapes every frame reuses the same blocks, no per-frame malloc.
+    """
+
+    providers: tuple[str, ...] = ("cpu",)
+    allow_downgrade: bool = False
+    threads: int | None = None
+    spin: bool = True
+    provider_options: dict = field(default_factory=dict)  # {"cuda": {...}, "tensorrt": {...}}
+    enable_profiling: bool = False
+    profile_prefix: str = ""
+
+
+def resolve_providers(requested: tuple[str, ...] | list[str] | str) -> tuple[str, ...]:
+    """Aliases (`cpu`, `cuda`, `tensorrt`) or onnxruntime names -> onnxruntime names."""
+    if isinstance(requested, str):
+        requested = (requested,)
+    names = []
+    for item in requested:
+        name = PROVIDERS.get(item, item)
+        if name not in PROVIDERS.values():
+            raise ProviderError(
+                f"unknown provider {item!r}: expected one of {sorted(PROVIDERS)} "
+                f"(this onnxruntime has {ort.get_available_providers()})"
+            )
+        names.append(name)
+    if not names:
+        raise ProviderError("no provider requested: expected at least one of cpu, cuda, tensorrt")
+    return tuple(names)
+
+
+def physical_cores() -> int:
+    try:
+        import psutil
+
+        return psutil.cpu_count(logical=False) or os.cpu_count() or 1
+    except ModuleNotFoundError:
+        return os.cpu_count() or 1
+
+
+def session_options(config: SessionConfig) -> ort.SessionOptions:
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = config.threads or physical_cores()
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.enable_cpu_mem_arena = True
+    options.enable_mem_pattern = True
+    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if config.spin else "0")
+    options.log_severity_level = 3  # errors only: provider failures are reported by us, not by its log
+    if config.enable_profiling:
+        options.enable_profiling = True
+        options.profile_file_prefix = config.profile_prefix or "ort_profile"
+    return options
+
+
+def open_session(path, config: SessionConfig) -> tuple[ort.InferenceSession, SessionStatus]:
+    requested = resolve_providers(config.providers)
+    available = ort.get_available_providers()
+    missing = [p for p in requested if p not in available]
+    if missing and not config.allow_downgrade:
+        raise ProviderError(
+            f"provider(s) {missing} requested but not in this onnxruntime {ort.__version__}; "
+            f"it has {available}"
+        )
+    usable = [p for p in requested if p in available] or ["CPUExecutionProvider"]
+    aliases = {v: k for k, v in PROVIDERS.items()}
+    providers = [(p, config.provider_options.get(aliases[p], {})) for p in usable]
+    if "CPUExecutionProvider" not in usable:
+        providers.append(("CPUExecutionProvider", {}))  # for nodes the accelerator has no kernel for
+    session = ort.InferenceSession(str(path), session_options(config), providers=providers)
+    in_use = tuple(session.get_providers())
+    failed = [p for p in requested if p not in in_use]
+    if failed:
+        reason = f"requested {list(requested)}, but the session runs on {list(in_use)} ({failed} did not load)"
+        if not config.allow_downgrade:
+            raise ProviderError(f"{path}: {reason}")
+        log.warning("provider downgrade for %s: %s", path, reason)
+        return session, SessionStatus(requested, in_use, downgraded=True, reason=reason)
+    return session, SessionStatus(requested, in_use)
