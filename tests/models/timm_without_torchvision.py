@@ -50,10 +50,15 @@ def import_timm_eva():
             raise
     except ImportError:
         pass
-    if not any(isinstance(f, _TorchvisionStubFinder) for f in sys.meta_path):
-        sys.meta_path.insert(0, _TorchvisionStubFinder())
-    for name in [m for m in sys.modules if m == "timm" or m.startswith("timm.")]:
-        del sys.modules[name]  # a half-imported timm from the first attempt
-    from timm.models.eva import Eva
-
+    finder = _TorchvisionStubFinder()
+    sys.meta_path.insert(0, finder)
+    try:
+        for name in [m for m in sys.modules if m == "timm" or m.startswith("timm.")]:
+            del sys.modules[name]  # a half-imported timm from the first attempt
+        from timm.models.eva import Eva
+    finally:
+        # Leave no stand-in behind: torch.onnx probes for torchvision and must see it absent.
+        sys.meta_path.remove(finder)
+        for name in [m for m in sys.modules if m == "torchvision" or m.startswith("torchvision.")]:
+            del sys.modules[name]
     return Eva
