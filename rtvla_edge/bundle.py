@@ -148,7 +148,10 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
     precision = "fp32"
     tolerance, tolerance_source = tolerance_for(loaded, profile, precision)
     staging = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
-    staging.mkdir()
+    try:
+        staging.mkdir()
+    except OSError as exc:  # root passes os.access everywhere; the filesystem has the last word
+        raise OutputDirError(f"output {out}: cannot write in {out.parent} ({exc.strerror})") from None
     try:
         specs = _export_graphs(loaded, staging, opset, precision, progress)
         if tokenizer is not None:
