@@ -148,3 +148,12 @@ class TransformerStack(nn.Module):
             x, key, value = layer(x, cos, sin, mask, past_key, past_value)
             presents.append((key, value))
         return self.norm(x), presents
+
+
+def init_small_normal(module: nn.Module) -> None:
+    """GPT-2 style init for `model.apply`: N(0, 0.02) weights, zero biases. Small enough that deep
+    random stacks (the 24 + 24 layer teacher) keep activations and a 151,655-way softmax finite."""
+    if isinstance(module, (nn.Linear, nn.Conv2d, nn.Embedding)):
+        nn.init.normal_(module.weight, std=0.02)
+        if getattr(module, "bias", None) is not None:
+            nn.init.zeros_(module.bias)

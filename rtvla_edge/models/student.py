@@ -17,7 +17,7 @@ from rtvla_edge.config import ResamplerConfig, StudentConfig
 from rtvla_edge.errors import InputError
 from rtvla_edge.models.decoder import Decoder, Generation, greedy_generate
 from rtvla_edge.models.eva02 import Eva02
-from rtvla_edge.models.layers import TransformerStack, attend
+from rtvla_edge.models.layers import TransformerStack, attend, init_small_normal
 
 
 class MLP(nn.Module):
@@ -134,7 +134,7 @@ class RTVLAStudent(nn.Module):
         self.decoder = Decoder(cfg.decoder)
         self.register_buffer("pixel_mean", torch.tensor(cfg.preprocess.mean).view(1, 3, 1, 1) * 255, persistent=False)
         self.register_buffer("pixel_std", torch.tensor(cfg.preprocess.std).view(1, 3, 1, 1) * 255, persistent=False)
-        self.apply(_init_weights)
+        self.apply(init_small_normal)
 
     def normalize(self, image: torch.Tensor) -> torch.Tensor:
         """uint8 (B, H, W, 3) RGB at the model resolution -> float (B, 3, H, W), ImageNet-normalised.
@@ -176,11 +176,3 @@ class RTVLAStudent(nn.Module):
             "speed": (torch.rand(batch, 1, generator=gen) * 15).to(device),
             "target_points": (torch.rand(batch, 2, 2, generator=gen) * torch.tensor([30.0, 10.0]) - torch.tensor([0.0, 5.0])).to(device),
         }
-
-
-def _init_weights(module: nn.Module) -> None:
-    # GPT-2 style: small normal weights keep a random 151,655-way softmax from saturating.
-    if isinstance(module, (nn.Linear, nn.Embedding)):
-        nn.init.normal_(module.weight, std=0.02)
-        if isinstance(module, nn.Linear) and module.bias is not None:
-            nn.init.zeros_(module.bias)

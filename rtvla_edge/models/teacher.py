@@ -25,6 +25,7 @@ from rtvla_edge.config import TeacherConfig
 from rtvla_edge.errors import ConfigError, InputError
 from rtvla_edge.models.decoder import Decoder, Generation, greedy_generate
 from rtvla_edge.models.internvit import InternViT
+from rtvla_edge.models.layers import init_small_normal
 
 # Ids obtained once with tokenizers.Tokenizer.from_file("shared/data/qwen2-tokenizer.json").encode(text).ids
 # Qwen2's pre-tokenizer splits digits into single tokens and a space before a digit into its own "Ġ".
@@ -88,15 +89,6 @@ class PointEncoder(nn.Module):
         return self.mlp(points)  # (B, P, 2) -> (B, P, hidden)
 
 
-def _init_weights(module: nn.Module) -> None:
-    # GPT-2 style: small enough that 24 + 24 random layers keep activations and logits finite and spread.
-    if isinstance(module, (nn.Linear, nn.Conv2d)):
-        nn.init.normal_(module.weight, std=0.02)
-        if module.bias is not None:
-            nn.init.zeros_(module.bias)
-    elif isinstance(module, nn.Embedding):
-        nn.init.normal_(module.weight, std=0.02)
-
 
 class SimLingoTeacher(nn.Module):
     def __init__(self, cfg: TeacherConfig):
@@ -122,7 +114,7 @@ class SimLingoTeacher(nn.Module):
             nn.Linear(hidden, 512), nn.ReLU(), nn.Linear(512, 256), nn.ReLU(), nn.Linear(256, 2)
         )
         self.speed_wps_head = nn.Sequential(nn.Linear(hidden, 256), nn.ReLU(), nn.Linear(256, 2))
-        self.apply(_init_weights)
+        self.apply(init_small_normal)
 
     @property
     def num_queries(self) -> int:
