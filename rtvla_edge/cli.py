@@ -213,6 +213,114 @@ def validate_cmd(bundle, checkpoint, profile, samples, images, as_json) -> None:
         raise ParityError("validate: parity failed: " + "; ".join(result.report.failures()), result.report)
 
 
+providers_option = click.option(
+    "--providers", default="cpu", show_default=True,
+    callback=lambda ctx, param, value: tuple(name.strip() for name in value.split(",") if name.strip()),
+    help="onnxruntime providers in priority order, comma-separated: cpu, cuda, tensorrt.")
+downgrade_option = click.option(
+    "--allow-downgrade", is_flag=True, help="Run on the next provider when a requested one does not load (logged).")
+
+
+@main.command("drive")
+@click.argument("input_path", metavar="INPUT", type=click.Path())
+@click.option("--bundle", required=True, type=click.Path(), help="The bundle directory to drive with.")
+@click.option("-o", "--out", type=click.Path(), help="Annotated video to write (mp4v).")
+@click.option("--jsonl", type=click.Path(), help="Also write the per-frame records to this JSON-lines file.")
+@click.option("--speed", default=5.0, show_default=True, type=float, help="Ego speed given with every frame, m/s.")
+@click.option("--target-points", default="10,0,30,0", show_default=True, metavar="X1,Y1,X2,Y2",
+              help="The two route target points, metres, ego frame (x forward, y right).")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True),
+              help="Frame rate of the annotated video [default: the input video's; 20 for a folder].")
+@providers_option
+@downgrade_option
+@click.option("--force", is_flag=True, help="Replace existing output files.")
+@json_option
+def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, providers, allow_downgrade, force,
+              as_json) -> None:
+    """Drive a bundle over a video or a folder of frames (open loop): plans per frame, annotated video.
+
+    Every frame gets the same ego speed and target points. One line per frame on stdout (JSON with
+    --json); progress and the timing summary on stderr. Outputs appear only if the whole input ran.
+
+    \b
+    rtvla-edge drive run.mp4 --bundle bundle -o annotated.mp4
+    rtvla-edge drive frames/ --bundle bundle --json --speed 8 > plans.jsonl
+    """
+    from rtvla_edge.drive import drive
+
+    try:
+        x1, y1, x2, y2 = (float(v) for v in target_points.split(","))
+    except ValueError:
+        raise click.BadParameter(f"expected X1,Y1,X2,Y2 in metres, found {target_points!r}",
+                                 param_hint="--target-points") from None
+
+    def show(record: dict) -> None:
+        x, y = record["path"][-1]
+        missed = "  DEADLINE MISSED" if record["deadline_missed"] else ""
+        click.echo(json.dumps(record) if as_json else
+                   f"{record['source']}: frame {record['frame_id']}, {record['latency_ms']:.1f} ms, "
+                   f"path end ({x:.2f}, {y:.2f}) m{missed}")
+
+    summary = drive(input_path, bundle, video=out, jsonl=jsonl, force=force, speed=speed,
+                    target_points=((x1, y1), (x2, y2)), fps=fps, providers=providers,
+                    allow_downgrade=allow_downgrade, on_frame=show, progress=progress)
+    latency = summary.latency_ms
+    progress(f"drive: {summary.frames} frames in {summary.seconds:.1f} s on {', '.join(summary.providers)}; "
+             f"latency p50 {latency['p50_ms']:.1f} / p99 {latency['p99_ms']:.1f} / max {latency['max_ms']:.1f} ms; "
+             f"{summary.deadline_misses} over the {summary.deadline_ms:g} ms deadline"
+             + "".join(f"; wrote {path}" for path in (summary.video, summary.jsonl) if path))
+
+
+def _frames_option(ctx, param, value):
+    from rtvla_edge.explain import parse_frames
+
+    try:
+        return None if value is None else parse_frames(value)
+    except RtvlaError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
+@main.command("explain")
+@click.argument("log_dir", type=click.Path())
+@click.option("--bundle", required=True, type=click.Path(), help="The bundle that drove (or one to compare).")
+@click.option("--frames", callback=_frames_option, metavar="IDS",
+              help="Frame ids to explain, as logged, e.g. 3,5,10-12 [default: every frame].")
+@click.option("--max-tokens", type=click.IntRange(min=1), help="Tokens per commentary [default: the bundle's].")
+@providers_option
+@downgrade_option
+@json_option
+def explain_cmd(log_dir, bundle, frames, max_tokens, providers, allow_downgrade, as_json) -> None:
+    """Explain logged frames offline: commentary from the language branch (paper Sec. 4.5).
+
+    Re-runs the driving graph on each frame of a recorder dump to recover its visual tokens, then
+    decodes greedily. Text needs a bundle with a tokenizer; token ids are always shown.
+    `replay_error_m` is how far the re-computed path is from the logged one (0 for the same
+    frame, bundle and provider).
+
+    \b
+    rtvla-edge explain incident-log/ --bundle bundle
+    rtvla-edge explain incident-log/ --bundle bundle --frames 120-140 --max-tokens 40 --json
+    """
+    from rtvla_edge.explain import explain_log
+
+    results = [r.to_json() for r in explain_log(log_dir, bundle, frames=frames, max_new_tokens=max_tokens,
+                                                 providers=providers, allow_downgrade=allow_downgrade,
+                                                 progress=progress)]
+    lines = []
+    for r in results:
+        (x1, y1), (x2, y2) = r["target_points"]
+        lines.append(f"frame {r['frame_id']}  t={r['timestamp']:.3f} s  {r['speed_mps']:.1f} m/s  "
+                     f"target points ({x1:.1f}, {y1:.1f}) ({x2:.1f}, {y2:.1f}) m")
+        if r["text"] is not None:
+            lines.append(f"  {r['text']!r}")
+        lines.append(f"  tokens ({len(r['tokens'])}): {r['tokens']}")
+        per_token = f", {r['decode_ms_per_token']:.2f} ms/token" if r["decode_ms_per_token"] is not None else ""
+        replay = f", replay error {r['replay_error_m']:.3g} m" if r["replay_error_m"] is not None else ""
+        lines.append(f"  prefill {r['prefill_ms']:.1f} ms{per_token}{replay}")
+    emit({"log": str(log_dir), "bundle": str(bundle), "frames": results}, as_json,
+         "\n".join(lines) or f"{log_dir}: no frame to explain")
+
+
 def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
 

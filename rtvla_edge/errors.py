@@ -101,3 +101,15 @@ class LogWriteError(RtvlaError):
 
     Nothing is left behind: the dump is written next to the target and renamed into place.
     """
+
+
+# --- drive (annotated replays of videos and image folders) ---------------------------------------
+class VideoReadError(RtvlaError):
+    """An input video does not exist, cannot be opened, or holds no decodable frame."""
+
+
+class OutputWriteError(RtvlaError):
+    """An output file (an annotated video, a JSON-lines file) exists or cannot be written.
+
+    Nothing is left behind: outputs are written next to the target and renamed into place.
+    """
