@@ -70,3 +70,55 @@ def _agreeing_steps(a: np.ndarray, b: np.ndarray) -> int:
     """Steps before the first token mismatch: logits after it belong to different sequences."""
     mismatch = np.nonzero((a != b).any(axis=0))[0]
     return int(mismatch[0]) + 1 if mismatch.size else a.shape[1]
+
+
+def teacher_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=None,
+                   tokens: int = PARITY_TOKENS, session_config: SessionConfig = SessionConfig()) -> ParityReport:
+    """The teacher's bundle, run by `TeacherRunner` as the profiling harness runs it, against the checkpoint."""
+    from rtvla_edge.models.decoder import greedy_generate
+    from rtvla_edge.runtime.teacher import TeacherRunner
+
+    feed = driving_feed(model.cfg, samples, images)
+    inputs = {k: torch.from_numpy(v) for k, v in feed.items()}
+    runner = TeacherRunner(bundle, session_config)
+    outputs, checks = [], {}
+
+    # The prefix graph: embeddings to the tolerance, prompt ids exactly.
+    with torch.no_grad():
+        prefix = model.prefix_embeds(inputs["image"], inputs["target_points"])
+        commentary_ids = model.prompt_ids(inputs["speed"], commentary=True)
+        queries = model.query_embeds(samples)
+    found = runner.prefix(**feed)
+    outputs += [compare("prefix_embeds", prefix.numpy(), found["prefix_embeds"], tol),
+                compare("query_embeds", queries.numpy(), found["query_embeds"], tol)]
+    checks["commentary_ids (prefix graph vs torch)"] = compare_tokens(commentary_ids.numpy(), found["commentary_ids"])
+    checks["driving_ids (prefix graph vs torch)"] = compare_tokens(
+        model.prompt_ids(inputs["speed"], commentary=False).numpy(), found["driving_ids"])
+
+    with torch.no_grad():
+        expected = model(**inputs)
+    driving = runner.driving(**feed)
+    outputs += [compare(name, expected[name].numpy(), getattr(driving, name), tol, metres=True)
+                for name in ("path", "speed_waypoints")]
+
+    # Commentary with stop ids disabled: torch vs the KV-cached bundle, and KV-cached vs SimLingo's
+    # full recomputation at every step (as shipped), both in onnxruntime.
+    reference = greedy_generate(model.llm, prefix, commentary_ids, tokens, stop_ids=(), use_cache=True, return_logits=True)
+    cached = runner.explain(**feed, max_new_tokens=tokens, use_cache=True, stop_ids=(), return_logits=True)
+    shipped = runner.explain(**feed, max_new_tokens=tokens, use_cache=False, stop_ids=(), return_logits=True)
+    checks["greedy tokens (onnxruntime vs torch)"] = compare_tokens(reference.tokens.numpy(), cached.tokens)
+    agree = _agreeing_steps(reference.tokens.numpy(), cached.tokens)
+    outputs.append(compare("logits", reference.step_logits[:, :agree].numpy(), cached.step_logits[:, :agree], tol))
+    checks["greedy tokens (KV cache vs recompute)"] = compare_tokens(shipped.tokens, cached.tokens)
+    agree = _agreeing_steps(shipped.tokens, cached.tokens)
+    outputs.append(compare("logits (KV cache vs recompute)", shipped.step_logits[:, :agree], cached.step_logits[:, :agree], tol))
+    outputs += [compare(f"{name} after commentary (KV cache vs recompute)", getattr(shipped, name),
+                        getattr(cached, name), tol, metres=True) for name in ("path", "speed_waypoints")]
+
+    # The waypoint pass after "{commentary} Waypoints:", with the checkpoint's stop ids as explain uses them.
+    generation, waypoints = model.explain(**inputs, max_new_tokens=tokens, use_cache=True)
+    explained = runner.explain(**feed, max_new_tokens=tokens, use_cache=True, stop_ids=model.cfg.language.stop_ids)
+    checks["commentary tokens (onnxruntime vs torch explain)"] = compare_tokens(generation.tokens.numpy(), explained.tokens)
+    outputs += [compare(f"{name} after commentary", waypoints[name].numpy(), getattr(explained, name), tol, metres=True)
+                for name in ("path", "speed_waypoints")]
+    return ParityReport("fp32", tol, samples, outputs, checks, inputs="synthetic" if images is None else "image-folder")

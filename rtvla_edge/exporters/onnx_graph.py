@@ -123,6 +123,8 @@ def export_graph(module: torch.nn.Module, example_args: tuple, arg_names: list[s
         data_name = spec.file + ".data"
         onnx.save_model(model, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
                         location=data_name, size_threshold=1024)
+        # onnx creates the data file owner-only (0600); every file of a bundle should read alike.
+        (directory / data_name).chmod(path.stat().st_mode & 0o777)
         spec.external_data = [data_name]
     else:
         onnx.save_model(model, str(path))

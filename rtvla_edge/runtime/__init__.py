@@ -5,6 +5,14 @@ rtvla_edge but `rtvla_edge.errors`, `rtvla_edge.config` and this package.
 """
 
 from rtvla_edge.runtime.controller import Control, WaypointController
+from rtvla_edge.runtime.driving import DrivingRunner, Plan, RunnerStats
+from rtvla_edge.runtime.language import Commentary, LanguageRunner
+from rtvla_edge.runtime.manifest import Bundle, open_bundle
 from rtvla_edge.runtime.recorder import Recorder, load_log
+from rtvla_edge.runtime.session import SessionConfig, SessionStatus
 
-__all__ = ["Control", "WaypointController", "Recorder", "load_log"]
+__all__ = [
+    "Control", "WaypointController", "Recorder", "load_log",
+    "DrivingRunner", "Plan", "RunnerStats", "LanguageRunner", "Commentary",
+    "Bundle", "open_bundle", "SessionConfig", "SessionStatus",
+]

@@ -4,17 +4,30 @@
     step t:   inputs_embeds length 0, input_ids = [token t-1], past = present  -> logits, present
 
 The prefix is never recomputed: each step feeds one id against the previous step's KV tensors.
+Those stay onnxruntime values from one step to the next: an IO binding hands each step's `present`
+outputs to the next step as its `past` where onnxruntime allocated them (GPU memory under CUDA or
+TensorRT), so the cache never passes through numpy; only the last position's logits come back to
+the host, for the argmax. The attention mask, the one per-step input that grows with the sequence, is a
+view of a ones buffer sized once per generation; a step allocates only its (B, 1) id and position.
+
+The pieces are separate so that other decoders with the same flat-KV contract (the teacher's) can
+reuse them: `KVDecoder` (one decoder session, `step(ids, embeds, cache) -> (outputs, cache)`),
+`KVCache` (the past, immutable), `greedy` (the token loop).
 """
 
 from __future__ import annotations
 
+import numbers
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from rtvla_edge.errors import InputError
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus, open_session
+
+GPU_PROVIDERS = ("CUDAExecutionProvider", "TensorrtExecutionProvider")
 
 
 @dataclass
@@ -35,88 +48,193 @@ class Commentary:
         return out
 
 
+@dataclass(frozen=True)
+class KVCache:
+    """The past of a batch of sequences: one onnxruntime value per `past_key_values.*` input, in the
+    decoder's input order, and how many positions they hold. Never modified: a step returns a new one."""
+
+    values: tuple
+    length: int
+
+
+class KVDecoder:
+    """A decoder graph with the flat KV contract: input_ids, inputs_embeds, attention_mask,
+    position_ids, past_key_values.{i}.key|value -> logits (last position), present.{i}.key|value and
+    any further outputs (a teacher's hidden_states), which `step` returns by name.
+
+    Safe to use from several threads: all per-call state lives in the call and in the caches.
+    """
+
+    def __init__(self, session, graph: dict):
+        self.session = session
+        self.layers, self.kv_heads = graph["num_layers"], graph["num_kv_heads"]
+        self.head_dim, self.hidden = graph["head_dim"], graph["hidden"]
+        self.output_names = [o.name for o in session.get_outputs()]
+        self.past_names = [f"past_key_values.{i}.{kind}" for i in range(self.layers) for kind in ("key", "value")]
+        self.present_names = [name.replace("past_key_values", "present") for name in self.past_names]
+        self.device = kv_device(session)
+        self._ones = np.ones(0, np.int64)  # attention masks are contiguous views of this, never written
+
+    def empty_cache(self, batch: int) -> KVCache:
+        empty = np.zeros((batch, self.kv_heads, 0, self.head_dim), np.float32)
+        return KVCache(values=(empty,) * len(self.past_names), length=0)
+
+    def no_embeds(self, batch: int) -> np.ndarray:
+        return np.zeros((batch, 0, self.hidden), np.float32)
+
+    def reserve(self, batch: int, total: int) -> None:
+        """Room for attention masks of `total` positions, so that no step allocates one."""
+        self.attention_mask(batch, total)
+
+    def attention_mask(self, batch: int, total: int) -> np.ndarray:
+        ones = self._ones  # one read: another thread may swap in a bigger buffer meanwhile
+        if ones.size < batch * total:
+            ones = self._ones = np.ones(max(batch * total, 2 * ones.size), np.int64)
+        return ones[: batch * total].reshape(batch, total)
+
+    def step(self, input_ids: np.ndarray, inputs_embeds: np.ndarray, cache: KVCache) -> tuple[dict, KVCache]:
+        """[inputs_embeds; input_ids] after `cache` -> (outputs by name, the cache extended by them).
+
+        `outputs["logits"]` is (B, V), the last position's. Returned arrays are views of values
+        onnxruntime allocated for this call alone: later calls do not overwrite them.
+        """
+        batch, new = input_ids.shape[0], inputs_embeds.shape[1] + input_ids.shape[1]
+        total = cache.length + new
+        binding = self.session.io_binding()
+        binding.bind_cpu_input("input_ids", np.ascontiguousarray(input_ids, np.int64))
+        binding.bind_cpu_input("inputs_embeds", np.ascontiguousarray(inputs_embeds, np.float32))
+        binding.bind_cpu_input("attention_mask", self.attention_mask(batch, total))
+        binding.bind_cpu_input("position_ids", positions(batch, cache.length, new))
+        for name, value in zip(self.past_names, cache.values):
+            if isinstance(value, np.ndarray):
+                binding.bind_cpu_input(name, value)
+            else:
+                binding.bind_ortvalue_input(name, value)
+        for name in self.output_names:
+            # present stays where onnxruntime computes it (the GPU under CUDA/TensorRT); the rest
+            # comes back to the host, where the argmax and the heads' callers read it.
+            binding.bind_output(name, *(self.device if name.startswith("present.") else ("cpu", 0)))
+        self.session.run_with_iobinding(binding)
+        values = dict(zip(self.output_names, binding.get_outputs()))
+        next_cache = KVCache(values=tuple(values[name] for name in self.present_names), length=total)
+        outputs = {name: value.numpy() for name, value in values.items() if not name.startswith("present.")}
+        outputs["logits"] = outputs["logits"][:, -1]
+        return outputs, next_cache
+
+
+def positions(batch: int, start: int, count: int) -> np.ndarray:
+    """position_ids (B, count): start, start + 1, ... in every row."""
+    if count == 1:
+        return np.full((batch, 1), start, np.int64)
+    return np.ascontiguousarray(np.broadcast_to(np.arange(start, start + count, dtype=np.int64), (batch, count)))
+
+
+def kv_device(session) -> tuple[str, int]:
+    """Where a session's KV tensors should live: on the GPU when a GPU provider is the one in use."""
+    first = session.get_providers()[0]
+    if first not in GPU_PROVIDERS:
+        return "cpu", 0
+    return "cuda", int(session.get_provider_options().get(first, {}).get("device_id", 0))
+
+
+@dataclass
+class GreedyResult:
+    tokens: np.ndarray  # (B, steps)
+    first_ms: float  # the call that produced the first logits (the prefill), and its argmax
+    token_ms: list[float]  # each later step
+    step_logits: np.ndarray | None
+
+
+def greedy(next_logits, batch: int, steps: int, stop_ids: tuple[int, ...], return_logits: bool) -> GreedyResult:
+    """Up to `steps` greedy ids; `next_logits(None)` is the prefill, `next_logits(ids (B,))` a step.
+
+    Stops early once every sample has emitted a stop id; a finished sample repeats its first one.
+    """
+    tokens = np.zeros((batch, steps), np.int64)
+    done = np.zeros(batch, dtype=bool)
+    seen, token_ms, first_ms, produced = [], [], 0.0, 0
+    for step in range(steps):
+        t0 = time.perf_counter()
+        logits = next_logits(None if step == 0 else tokens[:, step - 1])
+        next_token = logits.argmax(axis=-1)
+        if stop_ids:
+            next_token = np.where(done, stop_ids[0], next_token)
+            done |= np.isin(next_token, stop_ids)
+        tokens[:, step] = next_token
+        if return_logits:
+            seen.append(logits)  # each step's own onnxruntime output: no copy needed
+        produced = step + 1
+        elapsed = (time.perf_counter() - t0) * 1e3
+        if step == 0:
+            first_ms = elapsed
+        else:
+            token_ms.append(elapsed)
+        if stop_ids and done.all():
+            break
+    step_logits = np.stack(seen, axis=1) if return_logits and seen else None
+    return GreedyResult(tokens[:, :produced], first_ms, token_ms, step_logits)
+
+
 class LanguageRunner:
     def __init__(self, bundle: Bundle, session_config: SessionConfig = SessionConfig()):
         self.bundle = bundle
         self.resampler, status_r = open_session(bundle.path("resampler"), session_config)
         self.decoder, status_d = open_session(bundle.path("decoder"), session_config)
         self.status: tuple[SessionStatus, ...] = (status_r, status_d)
-        meta = bundle.manifest["graphs"]["decoder"]
-        self.layers, self.kv_heads = meta["num_layers"], meta["num_kv_heads"]
-        self.head_dim, self.hidden = meta["head_dim"], meta["hidden"]
+        self.kv = KVDecoder(self.decoder, bundle.manifest["graphs"]["decoder"])
+        self.layers, self.kv_heads = self.kv.layers, self.kv.kv_heads
+        self.head_dim, self.hidden = self.kv.head_dim, self.kv.hidden
+        self.output_names = self.kv.output_names
+        self.visual_shape = tuple(bundle.graphs["resampler"].input("visual_tokens").shape[1:])
         self.prompt_ids = np.asarray(bundle.language["prompt_ids"], dtype=np.int64)
         self.stop_ids = tuple(bundle.language["stop_ids"])
         self.max_new_tokens = int(bundle.language["max_new_tokens"])
-        self.output_names = [o.name for o in self.decoder.get_outputs()]
         self._tokenizer = None
 
     def latents(self, visual_tokens: np.ndarray) -> np.ndarray:
-        return self.resampler.run(None, {"visual_tokens": np.ascontiguousarray(visual_tokens, np.float32)})[0]
+        visual_tokens = check_visual_tokens(visual_tokens, self.visual_shape)
+        return self.resampler.run(None, {"visual_tokens": visual_tokens})[0]
 
-    def _empty_past(self, batch: int) -> dict[str, np.ndarray]:
-        empty = np.zeros((batch, self.kv_heads, 0, self.head_dim), np.float32)
-        return {f"past_key_values.{i}.{kind}": empty for i in range(self.layers) for kind in ("key", "value")}
-
-    def _run(self, input_ids, inputs_embeds, past: dict, past_len: int):
-        batch, new = input_ids.shape[0], inputs_embeds.shape[1] + input_ids.shape[1]
-        feed = {
-            "input_ids": input_ids,
-            "inputs_embeds": inputs_embeds,
-            "attention_mask": np.ones((batch, past_len + new), np.int64),
-            "position_ids": np.broadcast_to(np.arange(past_len, past_len + new, dtype=np.int64), (batch, new)),
-            **past,
-        }
-        outputs = self.decoder.run(self.output_names, feed)
-        present = {name.replace("present", "past_key_values"): value
-                   for name, value in zip(self.output_names[1:], outputs[1:])}
-        return outputs[0][:, -1], present  # logits (B, V)
+    def prompt(self, batch: int) -> np.ndarray:
+        return np.ascontiguousarray(np.broadcast_to(self.prompt_ids, (batch, len(self.prompt_ids))))
 
     def logits_without_cache(self, latents: np.ndarray, token_ids: np.ndarray) -> np.ndarray:
         """Next-token logits after [latents; prompt; token_ids], recomputed from scratch (past 0)."""
-        ids = np.concatenate([np.broadcast_to(self.prompt_ids, (latents.shape[0], len(self.prompt_ids))), token_ids], axis=1)
-        logits, _ = self._run(ids, latents, self._empty_past(latents.shape[0]), 0)
-        return logits
+        batch = latents.shape[0]
+        ids = np.concatenate([self.prompt(batch), token_ids], axis=1)
+        outputs, _ = self.kv.step(ids, latents, self.kv.empty_cache(batch))
+        return outputs["logits"]
 
     def generate(self, visual_tokens: np.ndarray, max_new_tokens: int | None = None,
                  stop_ids: tuple[int, ...] | None = None, return_logits: bool = False) -> Commentary:
         """Greedy commentary for V^S (B, N, Dv): prefill once, then one id per step."""
         stop_ids = self.stop_ids if stop_ids is None else tuple(stop_ids)
         steps = self.max_new_tokens if max_new_tokens is None else max_new_tokens
+        if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
+            raise InputError(f"max_new_tokens: expected an int >= 0, found {steps!r}")
         start = time.perf_counter()
         latents = self.latents(visual_tokens)
         batch = latents.shape[0]
-        prompt = np.ascontiguousarray(np.broadcast_to(self.prompt_ids, (batch, len(self.prompt_ids))))
-        no_prefix = np.zeros((batch, 0, self.hidden), np.float32)
-        past, past_len = self._empty_past(batch), 0
-        tokens, seen, token_ms, prefill_ms = [], [], [], 0.0
-        done = np.zeros(batch, dtype=bool)
-        ids, prefix = prompt, latents
-        for step in range(steps):
-            t0 = time.perf_counter()
-            logits, past = self._run(ids, prefix, past, past_len)
-            past_len += prefix.shape[1] + ids.shape[1]
-            next_token = logits.argmax(axis=-1).astype(np.int64)
-            if stop_ids:
-                next_token = np.where(done, stop_ids[0], next_token)
-                done |= np.isin(next_token, stop_ids)
-            tokens.append(next_token)
-            if return_logits:
-                seen.append(logits)
-            elapsed = (time.perf_counter() - (start if step == 0 else t0)) * 1e3
-            if step == 0:
-                prefill_ms = elapsed  # resampler + prefill + the first token
+        prompt, no_embeds = self.prompt(batch), self.kv.no_embeds(batch)
+        self.kv.reserve(batch, latents.shape[1] + prompt.shape[1] + steps)
+        cache = self.kv.empty_cache(batch)
+
+        def next_logits(last_ids):
+            nonlocal cache
+            if last_ids is None:
+                outputs, cache = self.kv.step(prompt, latents, cache)
             else:
-                token_ms.append(elapsed)
-            ids, prefix = next_token[:, None], no_prefix
-            if stop_ids and done.all():
-                break
-        result = Commentary(
-            tokens=np.stack(tokens, axis=1) if tokens else np.zeros((batch, 0), np.int64),
-            stop_ids=stop_ids, prefill_ms=prefill_ms, token_ms=token_ms,
-            step_logits=np.stack(seen, axis=1) if return_logits and seen else None,
+                outputs, cache = self.kv.step(last_ids[:, None], no_embeds, cache)
+            return outputs["logits"]
+
+        setup_ms = (time.perf_counter() - start) * 1e3  # the resampler, mostly
+        result = greedy(next_logits, batch, int(steps), stop_ids, return_logits)
+        commentary = Commentary(
+            tokens=result.tokens, stop_ids=stop_ids, prefill_ms=setup_ms + result.first_ms,
+            token_ms=result.token_ms, step_logits=result.step_logits,
         )
-        result.texts = self.decode_text(result.sequences())
-        return result
+        commentary.texts = self.decode_text(commentary.sequences())
+        return commentary
 
     def decode_text(self, sequences: list[list[int]]) -> list[str]:
         """Text when the bundle ships a tokenizer (and `tokenizers` is installed); otherwise []."""
@@ -128,3 +246,17 @@ class LanguageRunner:
 
             self._tokenizer = Tokenizer.from_file(str(path))
         return [self._tokenizer.decode(seq) for seq in sequences]
+
+
+def check_visual_tokens(value: object, shape: tuple) -> np.ndarray:
+    """V^S as the resampler takes it: (B, N, D) finite float32, C-contiguous."""
+    if not isinstance(value, np.ndarray):
+        raise InputError(
+            f"visual_tokens: expected a numpy array (B, {shape[0]}, {shape[1]}), found {type(value).__name__}")
+    if value.dtype.kind != "f":
+        raise InputError(f"visual_tokens: expected floats, found dtype {value.dtype}")
+    if value.ndim != 3 or value.shape[0] < 1 or tuple(value.shape[1:]) != shape:
+        raise InputError(f"visual_tokens: expected shape (B, {shape[0]}, {shape[1]}) with B >= 1, found {value.shape}")
+    if not np.isfinite(value).all():
+        raise InputError("visual_tokens: expected finite values, found NaN or inf")
+    return np.ascontiguousarray(value, np.float32)

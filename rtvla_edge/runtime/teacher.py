@@ -1,0 +1,149 @@
+"""The teacher's runner: SimLingo's prefix, KV decoder and waypoint heads chained in onnxruntime (torch-free).
+
+    driving:  prefix -> decoder(prefix_embeds, driving_ids) -> decoder(query_embeds) -> waypoint_heads
+    explain:  prefix -> greedy commentary -> decoder(" Waypoints:") -> decoder(query_embeds) -> waypoint_heads
+
+explain(use_cache=False) is SimLingo as shipped: every step, and the waypoint pass, feeds the whole
+sequence again from position 0. use_cache=True prefills once, then feeds one id per step, and the
+waypoint pass feeds only what the cache lacks. Both run the same graphs on the same runtime, so
+their timings differ by the decoding strategy alone.
+"""
+
+from __future__ import annotations
+
+import numbers
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtvla_edge.errors import InputError
+from rtvla_edge.runtime.language import KVCache, KVDecoder, greedy
+from rtvla_edge.runtime.manifest import Bundle
+from rtvla_edge.runtime.session import SessionConfig, SessionStatus, open_session
+
+
+@dataclass
+class Driving:
+    path: np.ndarray  # (B, 20, 2) m, ego frame
+    speed_waypoints: np.ndarray  # (B, 10, 2) m, ego frame
+    prefix_ms: float  # vision encoder, projector, prompt ids
+    decoder_ms: float  # the prompt pass and the query pass
+    heads_ms: float
+
+
+@dataclass
+class Explanation:
+    tokens: np.ndarray  # (B, steps) greedy ids; after a sample stops its stop id repeats
+    path: np.ndarray  # (B, 20, 2) m, from the waypoint pass after "{commentary} Waypoints:"
+    speed_waypoints: np.ndarray  # (B, 10, 2) m
+    stop_ids: tuple[int, ...]
+    prefix_ms: float
+    prefill_ms: float  # the first decoder pass, which chooses the first token
+    token_ms: list[float]  # one per later token
+    waypoints_ms: float  # the " Waypoints:" and query passes and the heads
+    step_logits: np.ndarray | None = None  # (B, steps, V) when asked for
+
+    def sequences(self) -> list[list[int]]:
+        """Per sample, the ids before the first stop token."""
+        out = []
+        for row in self.tokens.tolist():
+            cut = next((i for i, t in enumerate(row) if t in self.stop_ids), len(row))
+            out.append(row[:cut])
+        return out
+
+
+def check_speed(speed: np.ndarray, integer_digits: int) -> None:
+    """Refuse speeds the prefix graph cannot spell: its arithmetic has `integer_digits` digits
+    before the decimal point and would silently drop a hundreds digit or garble a negative."""
+    tenths = np.round(np.asarray(speed, np.float32).astype(np.float64) * 10)  # the graph's rounding
+    limit = 10 ** (integer_digits + 1)
+    if not np.isfinite(tenths).all() or (tenths < 0).any() or (tenths >= limit).any():
+        raise InputError(f"speed: expected finite values in [0, {(limit - 1) / 10:.1f}] m/s after rounding to "
+                         f"0.1, found {np.asarray(speed).reshape(-1).tolist()}")
+
+
+class TeacherRunner:
+    def __init__(self, bundle: Bundle, session_config: SessionConfig = SessionConfig()):
+        self.bundle = bundle
+        self.prefix_session, status_p = open_session(bundle.path("prefix"), session_config)
+        decoder, status_d = open_session(bundle.path("decoder"), session_config)
+        self.heads, status_h = open_session(bundle.path("waypoint_heads"), session_config)
+        self.status: tuple[SessionStatus, ...] = (status_p, status_d, status_h)
+        graphs = bundle.manifest["graphs"]
+        self.kv = KVDecoder(decoder, graphs["decoder"])
+        self.speed_digits = int(graphs["prefix"]["speed_text"]["integer_digits"])
+        self.after_commentary_ids = np.asarray(graphs["waypoint_heads"]["after_commentary_ids"], np.int64)
+        self.prefix_names = [o.name for o in self.prefix_session.get_outputs()]
+        self.stop_ids = tuple(bundle.language["stop_ids"])
+        self.max_new_tokens = int(bundle.language["max_new_tokens"])
+
+    def prefix(self, image: np.ndarray, speed: np.ndarray, target_points: np.ndarray) -> dict[str, np.ndarray]:
+        """prefix_embeds, commentary_ids, driving_ids and query_embeds of a batch of scenes."""
+        check_speed(speed, self.speed_digits)
+        feed = {"image": np.ascontiguousarray(image, np.uint8), "speed": np.ascontiguousarray(speed, np.float32),
+                "target_points": np.ascontiguousarray(target_points, np.float32)}
+        return dict(zip(self.prefix_names, self.prefix_session.run(self.prefix_names, feed)))
+
+    def driving(self, image: np.ndarray, speed: np.ndarray, target_points: np.ndarray) -> Driving:
+        """Vision-only mode: [prefix; speed text; "Predict the waypoints."; queries] -> waypoints."""
+        start = time.perf_counter()
+        prefix = self.prefix(image, speed, target_points)
+        after_prefix = time.perf_counter()
+        batch = prefix["prefix_embeds"].shape[0]
+        hidden = self._query_pass(prefix, prefix["driving_ids"], prefix["prefix_embeds"], self.kv.empty_cache(batch))
+        after_decoder = time.perf_counter()
+        path, speed_waypoints = self.heads.run(None, {"query_hidden_states": hidden})
+        end = time.perf_counter()
+        return Driving(path, speed_waypoints, prefix_ms=(after_prefix - start) * 1e3,
+                       decoder_ms=(after_decoder - after_prefix) * 1e3, heads_ms=(end - after_decoder) * 1e3)
+
+    def explain(self, image: np.ndarray, speed: np.ndarray, target_points: np.ndarray, max_new_tokens: int | None,
+                use_cache: bool, stop_ids: tuple[int, ...] | None = None, return_logits: bool = False) -> Explanation:
+        """Greedy commentary, then the waypoint pass after "{commentary} Waypoints:".
+
+        max_new_tokens None: the bundle's limit; stop_ids None: the bundle's, () to disable stopping.
+        """
+        stop_ids = self.stop_ids if stop_ids is None else tuple(stop_ids)
+        steps = self.max_new_tokens if max_new_tokens is None else max_new_tokens
+        if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
+            raise InputError(f"max_new_tokens: expected an int >= 0, found {steps!r}")
+        start = time.perf_counter()
+        prefix = self.prefix(image, speed, target_points)
+        prefix_ms = (time.perf_counter() - start) * 1e3
+        batch = prefix["prefix_embeds"].shape[0]
+        # The next pass feeds `embeds` and `ids` after `cache`.
+        cache, embeds, ids = self.kv.empty_cache(batch), prefix["prefix_embeds"], prefix["commentary_ids"]
+        self.kv.reserve(batch, embeds.shape[1] + ids.shape[1] + steps + len(self.after_commentary_ids)
+                        + prefix["query_embeds"].shape[1])
+
+        def next_logits(last_ids):
+            nonlocal cache, embeds, ids
+            if last_ids is not None:  # the token just chosen joins what the next pass feeds
+                ids = np.concatenate([ids, last_ids[:, None]], axis=1)
+            outputs, extended = self.kv.step(ids, embeds, cache)
+            if use_cache:  # later passes feed only what this one has not
+                cache, embeds, ids = extended, self.kv.no_embeds(batch), ids[:, :0]
+            # else SimLingo as shipped: the cache stays empty, each pass feeds the whole sequence
+            return outputs["logits"]
+
+        result = greedy(next_logits, batch, int(steps), stop_ids, return_logits)
+        t0 = time.perf_counter()
+        after = np.broadcast_to(self.after_commentary_ids, (batch, len(self.after_commentary_ids)))
+        # The last token chosen has not been fed yet (nothing, when no token was asked for).
+        waypoint_ids = np.concatenate([ids, result.tokens[:, -1:], after], axis=1)
+        hidden = self._query_pass(prefix, waypoint_ids, embeds, cache)
+        path, speed_waypoints = self.heads.run(None, {"query_hidden_states": hidden})
+        return Explanation(
+            tokens=result.tokens, path=path, speed_waypoints=speed_waypoints, stop_ids=stop_ids,
+            prefix_ms=prefix_ms, prefill_ms=result.first_ms, token_ms=result.token_ms,
+            waypoints_ms=(time.perf_counter() - t0) * 1e3, step_logits=result.step_logits,
+        )
+
+    def _query_pass(self, prefix: dict, ids: np.ndarray, embeds: np.ndarray, cache: KVCache) -> np.ndarray:
+        """Feed the text the cache lacks, then the queries (which follow text, so a second call):
+        the queries' final hidden states (B, 30, hidden)."""
+        batch = ids.shape[0]
+        _, cache = self.kv.step(ids, embeds, cache)
+        outputs, _ = self.kv.step(np.zeros((batch, 0), np.int64), prefix["query_embeds"], cache)
+        return outputs["hidden_states"]

@@ -1,0 +1,199 @@
+"""Export of the tiny SimLingo-shaped teacher: parity, graph contracts, length-0 ids, external data."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from rtvla_edge.bundle import export_bundle
+from rtvla_edge.checkpoint import init_checkpoint
+from rtvla_edge.errors import InputError
+from rtvla_edge.models.teacher import speed_text_ids
+from rtvla_edge.runtime.manifest import open_bundle, sha256_file
+from rtvla_edge.runtime.teacher import TeacherRunner
+
+GRAPHS = ("prefix.onnx", "decoder.onnx", "waypoint_heads.onnx")
+
+
+@pytest.fixture(scope="module")
+def teacher_ckpt(tmp_path_factory):
+    path = tmp_path_factory.mktemp("teacher") / "simlingo-tiny.pt"
+    return path, init_checkpoint("simlingo-tiny", path, seed=0).model
+
+
+@pytest.fixture(scope="module")
+def teacher_export(tmp_path_factory, teacher_ckpt):
+    return export_bundle(teacher_ckpt[0], tmp_path_factory.mktemp("bundles") / "teacher", samples=2)
+
+
+@pytest.fixture(scope="module")
+def runner(teacher_export):
+    return TeacherRunner(open_bundle(teacher_export.bundle))
+
+
+@pytest.fixture(scope="module")
+def scene(teacher_ckpt):
+    return {k: v.numpy() for k, v in teacher_ckpt[1].example_inputs(batch=2, seed=5).items()}
+
+
+def test_tiny_teacher_passes_parity(teacher_export):
+    report = teacher_export.report
+    assert report.passed, report.failures()
+    names = {o.name for o in report.outputs}
+    assert {"prefix_embeds", "query_embeds", "path", "speed_waypoints", "logits", "logits (KV cache vs recompute)",
+            "path after commentary", "speed_waypoints after commentary"} <= names
+    for o in report.outputs:
+        assert o.max_abs <= 1e-4, o
+    assert report.checks["commentary_ids (prefix graph vs torch)"].equal
+    assert report.checks["driving_ids (prefix graph vs torch)"].equal
+    for name in ("greedy tokens (onnxruntime vs torch)", "greedy tokens (KV cache vs recompute)"):
+        assert report.checks[name].equal and report.checks[name].compared >= 16
+
+
+def test_manifest_lists_every_graph_with_its_io(teacher_export):
+    bundle = teacher_export.bundle
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    graphs = manifest["graphs"]
+    assert set(graphs) == {"prefix", "decoder", "waypoint_heads"}
+    io = {name: ([t["name"] for t in g["inputs"]], [t["name"] for t in g["outputs"]]) for name, g in graphs.items()}
+    assert io["prefix"] == (["image", "speed", "target_points"],
+                            ["prefix_embeds", "commentary_ids", "driving_ids", "query_embeds"])
+    assert io["decoder"][0][:4] == ["input_ids", "inputs_embeds", "attention_mask", "position_ids"]
+    assert io["decoder"][1] == ["logits", "present.0.key", "present.0.value", "present.1.key", "present.1.value",
+                                "hidden_states"]
+    assert io["waypoint_heads"] == (["query_hidden_states"], ["path", "speed_waypoints"])
+    prefix = {t["name"]: t for t in graphs["prefix"]["inputs"] + graphs["prefix"]["outputs"]}
+    assert prefix["image"]["shape"] == ["batch", 56, 112, 3] and prefix["speed"]["unit"] == "m/s"
+    assert prefix["prefix_embeds"]["shape"] == ["batch", 10, 32]  # 2 tiles x 4 tokens + 2 target points
+    assert prefix["commentary_ids"]["shape"] == ["batch", "commentary_length"]
+    assert graphs["prefix"]["speed_text"]["integer_digits"] == 2
+    assert graphs["waypoint_heads"]["after_commentary_ids"] == [12149, 7706, 25]
+    for name in GRAPHS + ("parity.json",):
+        assert manifest["files"][name] == sha256_file(bundle / name)
+    assert all(not g["external_data"] for g in graphs.values())  # far below the threshold
+    assert manifest["parity"]["passed"] is True
+
+
+@pytest.mark.parametrize("name", GRAPHS)
+def test_graphs_pass_the_full_onnx_checker(teacher_export, name):
+    onnx.checker.check_model(str(teacher_export.bundle / name), full_check=True)
+
+
+def test_decoder_weights_are_stored_once(teacher_export, teacher_ckpt):
+    model = onnx.load(str(teacher_export.bundle / "decoder.onnx"))
+    stored = sum(int(np.prod(t.dims)) for t in model.graph.initializer)
+    assert stored <= sum(p.numel() for p in teacher_ckpt[1].llm.parameters())
+    vocab_sized = [t.name for t in model.graph.initializer if 151655 in t.dims]
+    assert len(vocab_sized) == 2, vocab_sized  # the embedding and the untied LM head, once each
+    prefix = onnx.load(str(teacher_export.bundle / "prefix.onnx"))
+    assert not [t.name for t in prefix.graph.initializer if 151655 in t.dims]  # no LLM weights in the prefix
+
+
+def _decoder_feed(kv, batch: int, ids: int, prefix: int, past: int, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    feed = {
+        "input_ids": rng.integers(0, 151655, (batch, ids), dtype=np.int64),
+        "inputs_embeds": rng.normal(size=(batch, prefix, kv.hidden)).astype(np.float32),
+        "attention_mask": np.ones((batch, past + prefix + ids), np.int64),
+        "position_ids": np.broadcast_to(np.arange(past, past + prefix + ids), (batch, prefix + ids)).copy(),
+    }
+    for i in range(kv.layers):
+        for kind in ("key", "value"):
+            feed[f"past_key_values.{i}.{kind}"] = rng.normal(size=(batch, kv.kv_heads, past, kv.head_dim)).astype(np.float32)
+    return feed
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+@pytest.mark.parametrize("past", [0, 1, 17])
+@pytest.mark.parametrize("ids, prefix", [(15, 8), (1, 0), (0, 30)])  # prefill, decode step, the query pass
+def test_decoder_runs_at_any_batch_past_and_length(runner, batch, past, ids, prefix):
+    kv = runner.kv
+    outputs = dict(zip(kv.output_names, kv.session.run(None, _decoder_feed(kv, batch, ids, prefix, past))))
+    assert outputs["logits"].shape == (batch, 1, 151655)
+    assert outputs["present.1.value"].shape == (batch, kv.kv_heads, past + prefix + ids, kv.head_dim)
+    assert outputs["hidden_states"].shape == (batch, prefix + ids, kv.hidden)
+    assert np.isfinite(outputs["hidden_states"]).all()
+
+
+def test_input_ids_of_length_zero_match_torch(runner, teacher_ckpt):
+    """The query pass: embeddings only, no ids, after a cache; as torch computes it."""
+    llm = teacher_ckpt[1].llm
+    feed = _decoder_feed(runner.kv, batch=2, ids=0, prefix=30, past=5, seed=1)
+    outputs = dict(zip(runner.kv.output_names, runner.kv.session.run(None, feed)))
+    past = [(torch.from_numpy(feed[f"past_key_values.{i}.key"]), torch.from_numpy(feed[f"past_key_values.{i}.value"]))
+            for i in range(runner.kv.layers)]
+    with torch.no_grad():
+        hidden, _ = llm.hidden_states(torch.from_numpy(feed["inputs_embeds"]), past_key_values=past)
+    np.testing.assert_allclose(outputs["hidden_states"], hidden.numpy(), atol=1e-5, rtol=1e-4)
+
+
+def test_as_shipped_and_kv_cached_commentary_are_identical(runner, scene):
+    shipped = runner.explain(**scene, max_new_tokens=12, use_cache=False, stop_ids=())
+    cached = runner.explain(**scene, max_new_tokens=12, use_cache=True, stop_ids=())
+    assert cached.tokens.shape == (2, 12)
+    np.testing.assert_array_equal(shipped.tokens, cached.tokens)
+    np.testing.assert_allclose(shipped.path, cached.path, atol=1e-5)
+    np.testing.assert_allclose(shipped.speed_waypoints, cached.speed_waypoints, atol=1e-5)
+    for result in (shipped, cached):
+        assert result.prefix_ms > 0 and result.prefill_ms > 0 and result.waypoints_ms > 0
+        assert len(result.token_ms) == 11
+    driving = runner.driving(**scene)
+    assert driving.path.shape == (2, 20, 2) and driving.speed_waypoints.shape == (2, 10, 2)
+    assert not np.allclose(driving.path, cached.path)  # the waypoint pass sees the commentary
+
+
+def test_explain_without_tokens_runs_the_waypoint_pass_alone(runner, scene, teacher_ckpt):
+    inputs = {k: torch.from_numpy(v) for k, v in scene.items()}
+    _, expected = teacher_ckpt[1].explain(**inputs, max_new_tokens=0, use_cache=True)
+    for use_cache in (True, False):
+        result = runner.explain(**scene, max_new_tokens=0, use_cache=use_cache)
+        assert result.tokens.shape == (2, 0)
+        np.testing.assert_allclose(result.path, expected["path"].numpy(), atol=1e-5)
+
+
+def test_teacher_runtime_never_imports_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, rtvla_edge.runtime.teacher; assert 'torch' not in sys.modules, 'torch was imported'"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("speeds", [[[5.3]], [[12.34]], [[0.0], [99.94]], [[9.96], [3.05]]])
+def test_prefix_graph_spells_speed_as_the_model_does(runner, scene, teacher_ckpt, speeds):
+    """One integer digit unless a sample of the batch needs two, as `speed_text_ids` pads."""
+    speed = np.asarray(speeds, np.float32)
+    batch = len(speed)
+    out = runner.prefix(scene["image"][:batch], speed, scene["target_points"][:batch])
+    for name, commentary in (("commentary_ids", True), ("driving_ids", False)):
+        expected = teacher_ckpt[1].prompt_ids(torch.from_numpy(speed), commentary=commentary).numpy()
+        np.testing.assert_array_equal(out[name], expected)
+    assert out["driving_ids"].shape[1] == speed_text_ids(torch.from_numpy(speed)).shape[1] + 12
+
+
+@pytest.mark.parametrize("speed", [99.96, 150.0, -0.2, float("nan")])
+def test_runner_refuses_speeds_the_graph_cannot_spell(runner, scene, speed):
+    with pytest.raises(InputError, match=r"speed: expected finite values in \[0, 99\.9\] m/s"):
+        runner.driving(scene["image"][:1], np.array([[speed]], np.float32), scene["target_points"][:1])
+
+
+def test_external_data_path_is_hashed_and_passes_parity(tmp_path, teacher_ckpt, monkeypatch):
+    import rtvla_edge.exporters.onnx_graph as onnx_graph
+
+    monkeypatch.setattr(onnx_graph, "EXTERNAL_DATA_THRESHOLD", 5_000_000)  # the 39 MB decoder only
+    result = export_bundle(teacher_ckpt[0], tmp_path / "bundle", samples=1)
+    assert result.report.passed, result.report.failures()
+    bundle = result.bundle
+    graphs = result.manifest["graphs"]
+    assert graphs["decoder"]["external_data"] == ["decoder.onnx.data"]
+    assert not graphs["prefix"]["external_data"] and not graphs["waypoint_heads"]["external_data"]
+    data = bundle / "decoder.onnx.data"
+    assert data.stat().st_size > 38e6 and (bundle / "decoder.onnx").stat().st_size < 1e6
+    assert result.manifest["files"]["decoder.onnx.data"] == sha256_file(data)
+    assert data.stat().st_mode == (bundle / "decoder.onnx").stat().st_mode  # not onnx's owner-only 0600
+    onnx.checker.check_model(str(bundle / "decoder.onnx"), full_check=True)
+    open_bundle(bundle)  # the hashes and the graph's own external-data locations verify
