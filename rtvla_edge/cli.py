@@ -321,6 +321,172 @@ def explain_cmd(log_dir, bundle, frames, max_tokens, providers, allow_downgrade,
          "\n".join(lines) or f"{log_dir}: no frame to explain")
 
 
+@main.command("profile")
+@click.argument("bundle", type=click.Path(file_okay=False))
+@click.option("--teacher", type=click.Path(file_okay=False),
+              help="A teacher bundle (exported from a simlingo or simlingo-tiny checkpoint), measured in the same run.")
+@click.option("--teacher-profile", metavar="NAME",
+              help="Instead of --teacher: init and export this teacher profile (seed 0) into the cache, then use it.")
+@click.option("--ckpt", "checkpoint", type=click.Path(dir_okay=False),
+              help="The student's checkpoint, for the PyTorch eager baseline of its driving branch.")
+@click.option("--provider", default="cpu", show_default=True, metavar="TARGET",
+              help="Target profile: cpu, cuda, tensorrt (rtvla_edge/profiles/targets), or a target .toml.")
+@click.option("--warmup", default=3, show_default=True, type=click.IntRange(0), help="Untimed runs before each mode.")
+@click.option("--iters", default=20, show_default=True, type=click.IntRange(1), help="Timed runs per mode.")
+@click.option("--tokens", default=32, show_default=True, type=click.IntRange(1),
+              help="Commentary tokens per vision+language run (stop ids disabled: exactly this many).")
+@click.option("--threads", type=click.IntRange(1), help="Intra-op threads [default: the target's, else physical cores].")
+@click.option("--teacher-budget", default=120.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Seconds per teacher mode; a mode that would overrun measures fewer runs and says so.")
+@click.option("--markdown", type=click.Path(dir_okay=False), help="Also write the report as Markdown tables.")
+@click.option("--plot", type=click.Path(dir_okay=False), help="Also write latency distributions per mode (PNG).")
+@click.option("--trace", "trace_dir", type=click.Path(file_okay=False),
+              help="Also write onnxruntime profiler traces per graph here, with a top-ops table.")
+@json_option
+def profile_cmd(bundle, teacher, teacher_profile, checkpoint, provider, warmup, iters, tokens, threads,
+                teacher_budget, markdown, plot, trace_dir, as_json) -> None:
+    """Measure latency per mode against the teacher on the same runtime (the paper's Table 1).
+
+    Student vision-only and vision+language, the teacher as shipped, KV-cached and vision-only,
+    a PyTorch eager baseline, prefill and per-token decode times, and the fraction of this
+    machine's measured GEMM and memory-bandwidth limits each graph reaches.
+
+    \b
+    rtvla-edge profile bundle --teacher teacher_bundle --ckpt ckpt.pt
+    rtvla-edge profile bundle --teacher-profile simlingo --tokens 16 --iters 10 --plot latency.png
+    rtvla-edge profile bundle --provider cuda --json > profile.json
+    """
+    from pathlib import Path
+
+    from rtvla_edge.profiling.harness import ProfileOptions, run_profile
+    from rtvla_edge.profiling.plot import plot_latencies
+    from rtvla_edge.profiling.progress import ProgressBar
+    from rtvla_edge.profiling.report import render_markdown, render_text
+
+    if teacher and teacher_profile:
+        raise click.UsageError("give --teacher or --teacher-profile, not both")
+    if teacher_profile:
+        from rtvla_edge.profiling.cache import cached_artefacts
+
+        teacher = cached_artefacts(teacher_profile, progress=progress).bundle
+    options = ProfileOptions(bundle=bundle, teacher=teacher, checkpoint=checkpoint, provider=provider, warmup=warmup,
+                             iters=iters, tokens=tokens, threads=threads, teacher_budget_s=teacher_budget,
+                             trace_dir=trace_dir)
+    report = run_profile(options, progress=progress, bar=ProgressBar())
+    if markdown:
+        Path(markdown).write_text(render_markdown(report))
+        progress(f"wrote {markdown}")
+    if plot:
+        progress(f"wrote {plot_latencies(report, plot)}")
+    emit(report, as_json, render_text(report))
+
+
+@main.command("demo")
+@click.option("--budget", default=300.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Seconds the whole demo may take; profiling gets what init, export and validate leave.")
+@json_option
+def demo_cmd(budget, as_json) -> None:
+    """Init, export, validate and profile the default student against the true-size SimLingo teacher.
+
+    Seeded random weights (untrained): rtvla-small and simlingo at their real sizes, cached under
+    $RTVLA_EDGE_CACHE/demo (default ~/.cache/rtvla-edge/demo), so a second run starts at profiling.
+    Prints the Table-1-shaped comparison and what it chose to fit the budget.
+
+    \b
+    rtvla-edge demo
+    rtvla-edge demo --json > demo.json
+    """
+    from rtvla_edge.demo import run_demo
+    from rtvla_edge.profiling.progress import ProgressBar
+    from rtvla_edge.profiling.report import render_text
+
+    report = run_demo(budget_s=budget, progress=progress, bar=ProgressBar())
+    demo = report["demo"]
+    lines = [f"demo: {'cold' if demo['cold'] else 'warm'} run, {demo['wall_s']:.0f} s of a {demo['budget_s']:.0f} s budget; "
+             f"cache {demo['cache']}"]
+    lines += [f"  {step:<28} {seconds:7.1f} s" for step, seconds in demo["steps_s"].items()]
+    lines += [f"  chose: {choice}" for choice in demo["choices"]]
+    emit(report, as_json, "\n".join(lines) + "\n\n" + render_text(report))
+
+
+@main.command("distill")
+@click.option("--teacher", required=True, type=click.Path(dir_okay=False), help="The frozen teacher's checkpoint.")
+@click.option("--student-profile", default="rtvla-small", show_default=True, metavar="NAME_OR_TOML",
+              help="The student architecture (a new run starts from its seeded random init).")
+@click.option("--data", "data_dir", required=True, type=click.Path(file_okay=False),
+              help="A data folder written by `rtvla-edge distill-data`.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+              help="Student checkpoint to write; its training state goes to OUTPUT.state.")
+@click.option("--stage", type=click.Choice(["1", "2", "onpolicy", "all"]), default="all", show_default=True,
+              help="1: driving distillation, 2: language distillation, onpolicy: on-policy language fine-tuning.")
+@click.option("--steps", default=1000, show_default=True, type=click.IntRange(1), help="Steps per stage.")
+@click.option("--lr", default=1e-4, show_default=True, type=click.FloatRange(min=0, min_open=True))
+@click.option("--batch", default=8, show_default=True, type=click.IntRange(1))
+@click.option("--checkpoint-every", default=100, show_default=True, type=click.IntRange(1), help="Steps between checkpoints.")
+@click.option("--rollout-tokens", type=click.IntRange(1), help="On-policy rollout length (default: the student's max_new_tokens).")
+@click.option("--weight", "weights", multiple=True, metavar="NAME=VALUE",
+              help="A loss weight or the KL temperature: gt, vision, query, waypoint, language_gt, kl, temperature.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Student and projection init, batch order.")
+@click.option("--resume", is_flag=True, help="Continue the run saved at OUTPUT (and OUTPUT.state).")
+@json_option
+def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, batch, checkpoint_every, rollout_tokens,
+                weights, seed, resume, as_json) -> None:
+    """Distil a student from a frozen teacher (driving, then language, then on-policy).
+
+    Progress goes to stderr; the checkpoint is rewritten atomically every --checkpoint-every
+    steps and at the end of each stage, and exports as it is.
+
+    \b
+    rtvla-edge distill-data --synthetic 64 -o data --student-profile rtvla-tiny --teacher-profile simlingo-tiny
+    rtvla-edge init --profile simlingo-tiny -o teacher.pt
+    rtvla-edge distill --teacher teacher.pt --student-profile rtvla-tiny --data data -o student.pt --steps 50
+    rtvla-edge distill --teacher teacher.pt --student-profile rtvla-tiny --data data -o student.pt --steps 80 --resume
+    """
+    from rtvla_edge.distill.losses import parse_weights
+    from rtvla_edge.distill.schedule import TrainOptions
+    from rtvla_edge.distill.trainer import distill_files
+
+    options = TrainOptions(steps=steps, lr=lr, batch=batch, checkpoint_every=checkpoint_every, seed=seed,
+                           rollout_tokens=rollout_tokens, weights=parse_weights(weights))
+    result = distill_files(teacher, student_profile, data_dir, output, stage, options, resume=resume, progress=progress)
+    last = {}
+    for record in result.history:
+        last[record.stage] = {"step": record.step, "loss": record.loss, **record.terms}
+    data = {"checkpoint": str(result.checkpoint), "state": str(result.state), "steps_run": len(result.history),
+            "seconds": round(sum(r.seconds for r in result.history), 2), "last": last}
+    lines = [f"wrote {result.checkpoint} after {len(result.history)} step(s) in {data['seconds']} s"]
+    lines += [f"  stage {name}: step {v['step']}, loss {v['loss']:.4g}" for name, v in last.items()]
+    emit(data, as_json, "\n".join(lines))
+
+
+@main.command("distill-data")
+@click.option("--synthetic", "samples", required=True, type=click.IntRange(1), help="Number of synthetic samples to write.")
+@click.option("-o", "--output", required=True, type=click.Path(file_okay=False), help="New data folder.")
+@click.option("--student-profile", default="rtvla-small", show_default=True, metavar="NAME_OR_TOML")
+@click.option("--teacher-profile", default="simlingo", show_default=True, metavar="NAME_OR_TOML")
+@click.option("--seed", default=0, show_default=True, type=int)
+@json_option
+def distill_data_cmd(samples, output, student_profile, teacher_profile, seed, as_json) -> None:
+    """Write a synthetic distillation data folder (frames, ego state, waypoints, commentary).
+
+    Images are stored at the student's and the teacher's input sizes, so the folder fits that pair.
+
+    \b
+    rtvla-edge distill-data --synthetic 64 -o data --student-profile rtvla-tiny --teacher-profile simlingo-tiny
+    """
+    from rtvla_edge.distill.data import SyntheticData, write_folder
+    from rtvla_edge.distill.trainer import check_pair
+    from rtvla_edge.profiles import load_profile
+
+    student, teacher = load_profile(student_profile), load_profile(teacher_profile)
+    check_pair(student.config, teacher.config, student_profile, teacher_profile)
+    data = SyntheticData(samples, student.config, teacher.config, seed=seed)
+    path = write_folder(output, data, source=f"synthetic seed {seed} for {student.name} / {teacher.name}")
+    result = {"data": str(path), "samples": samples, "student_hw": list(student.config.preprocess.resize_hw),
+              "teacher_hw": list(teacher.config.preprocess.resize_hw)}
+    emit(result, as_json, f"wrote {path}: {samples} synthetic samples for {student.name} / {teacher.name}")
+
+
 def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
 
