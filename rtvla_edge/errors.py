@@ -83,6 +83,11 @@ class ParityError(RtvlaError):
         self.report = report
 
 
+# --- distillation ------------------------------------------------------------------------------
+class DistillDataError(RtvlaError):
+    """A distillation data folder is missing, malformed, or made for other model resolutions."""
+
+
 # --- runtime -----------------------------------------------------------------------------------
 class InputError(RtvlaError, ValueError):
     """A runtime input has the wrong rank, shape, dtype, or a non-finite or absurd value."""
