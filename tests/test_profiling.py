@@ -205,3 +205,28 @@ def test_gpu_targets(provider, tiny_bundle):
     result = CliRunner().invoke(main, ["profile", str(tiny_bundle), "--provider", provider, "--iters", "3", "--json"])
     assert result.exit_code == 0, result.output
     assert needed in json.loads(result.stdout)["stamp"]["providers_in_use"]
+
+
+def test_patch_rope_pass_keeps_the_driving_graph_s_outputs(tiny_bundle, tmp_path):
+    """The graph pass offered to the exporter (it shortens the driving graph by 12 nodes per q and k)."""
+    import onnx
+
+    from rtvla_edge.exporters.passes import fuse_patch_rope
+    from rtvla_edge.profiles import load_profile
+
+    model = onnx.load(str(tiny_bundle / "driving.onnx"))
+    before = len(model.graph.node)
+    rewrites = fuse_patch_rope(model)
+    assert rewrites == 2 * load_profile("rtvla-tiny").config.vision.depth  # q and k of every block
+    assert len(model.graph.node) < before - 10 * rewrites
+    fused = tmp_path / "driving.onnx"
+    onnx.save(model, str(fused))
+    onnx.checker.check_model(str(fused), full_check=True)
+    rng = np.random.default_rng(0)
+    feed = {"image": rng.integers(0, 256, (2, 56, 112, 3), dtype=np.uint8),
+            "speed": rng.uniform(0, 15, (2, 1)).astype(np.float32),
+            "target_points": rng.uniform(-10, 30, (2, 2, 2)).astype(np.float32)}
+    original, rewritten = (ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
+                           for p in (tiny_bundle / "driving.onnx", fused))
+    for expected, found in zip(original.run(None, feed), rewritten.run(None, feed)):
+        np.testing.assert_allclose(found, expected, atol=1e-5, rtol=1e-4)
