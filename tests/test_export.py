@@ -261,3 +261,14 @@ def test_export_cli_json_reports_sizes_and_parity(tmp_path, tiny_ckpt):
 def test_runtime_session_reports_cpu(tiny_bundle):
     _, status = open_session(tiny_bundle / "driving.onnx", SessionConfig())
     assert status.in_use[0] == "CPUExecutionProvider" and not status.downgraded
+
+
+def test_lm_head_reads_the_embedding_table_in_place(tiny_bundle):
+    """Gemm(transB=1) on the stored (V, D) table, not MatMul(Transpose(table)): onnxruntime folds the
+    latter into a second, transposed copy of the table when it loads the graph."""
+    model = onnx.load(str(tiny_bundle / "decoder.onnx"))
+    table = next(i.name for i in model.graph.initializer if tuple(i.dims) == (151655, 32))
+    consumers = [n for n in model.graph.node if table in n.input]
+    assert sorted(n.op_type for n in consumers) == ["Gather", "Gemm"]
+    gemm = next(n for n in consumers if n.op_type == "Gemm")
+    assert {a.name: a.i for a in gemm.attribute}.get("transB") == 1

@@ -29,7 +29,11 @@ class Decoder(nn.Module):
 
     def logits(self, hidden: torch.Tensor) -> torch.Tensor:
         weight = self.embed_tokens.weight if self.lm_head is None else self.lm_head.weight
-        return F.linear(hidden, weight)
+        # Through a 2-D linear so the ONNX graph holds Gemm(transB=1) reading the (V, D) table as
+        # stored; a 3-D linear exports as MatMul(Transpose(W)), which onnxruntime folds into a
+        # second, transposed 151,655-row copy of the table at load time.
+        flat = F.linear(hidden.reshape(-1, hidden.shape[-1]), weight)  # (B*T, V)
+        return flat.view(*hidden.shape[:-1], weight.shape[0])
 
     def hidden_states(self, x, attention_mask=None, position_ids=None, past_key_values: KV | None = None):
         """Run the block stack on embeddings x (B, T, D); masks and positions default to a dense causal run."""

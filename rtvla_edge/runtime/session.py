@@ -48,6 +48,10 @@ class SessionConfig:
     allow_downgrade: bool = False
     threads: int | None = None
     spin: bool = True
+    # onnxruntime repacks constant GEMM weights into its kernel layout at load. Measured on rtvla-small's
+    # decoder: 13.2 ms/token with packing vs 16.0 without, at 720 MB vs 313 MB resident. Keep it for
+    # latency; turn it off where memory is the tighter budget.
+    prepack_weights: bool = True
     provider_options: dict = field(default_factory=dict)  # {"cuda": {...}, "tensorrt": {...}}
     enable_profiling: bool = False
     profile_prefix: str = ""
@@ -89,6 +93,8 @@ def session_options(config: SessionConfig) -> ort.SessionOptions:
     options.enable_cpu_mem_arena = True
     options.enable_mem_pattern = True
     options.add_session_config_entry("session.intra_op.allow_spinning", "1" if config.spin else "0")
+    if not config.prepack_weights:
+        options.add_session_config_entry("session.disable_prepacking", "1")
     options.log_severity_level = 3  # errors only: provider failures are reported by us, not by its log
     if config.enable_profiling:
         options.enable_profiling = True
