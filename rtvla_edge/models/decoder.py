@@ -14,6 +14,7 @@ from torch import nn
 
 from rtvla_edge.config import DecoderConfig
 from rtvla_edge.models.layers import TransformerStack
+from rtvla_edge.tokens import before_stop
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]
 
@@ -69,12 +70,8 @@ class Generation:
     stop_ids: tuple[int, ...]
 
     def sequences(self) -> list[list[int]]:
-        """Per sample, the generated ids up to (excluding) the first stop token."""
-        out = []
-        for row in self.tokens.tolist():
-            cut = next((i for i, tok in enumerate(row) if tok in self.stop_ids), len(row))
-            out.append(row[:cut])
-        return out
+        """Per sample, the ids before the first stop token."""
+        return before_stop(self.tokens.tolist(), self.stop_ids)
 
 
 @torch.no_grad()

@@ -1,7 +1,7 @@
 """The embedded runtime: what a vehicle image carries.
 
 Imports numpy, opencv, onnxruntime and the standard library only, never torch, and nothing from
-rtvla_edge but `rtvla_edge.errors`, `rtvla_edge.config` and this package.
+rtvla_edge but `rtvla_edge.errors`, `rtvla_edge.config`, `rtvla_edge.tokens` and this package.
 """
 
 from rtvla_edge.runtime.controller import Control, WaypointController

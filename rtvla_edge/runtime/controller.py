@@ -22,13 +22,13 @@ Where the constants come from (all visible in `ControllerConfig`):
 from __future__ import annotations
 
 import math
-import numbers
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from rtvla_edge.errors import InputError
+from rtvla_edge.runtime.checks import finite_number, finite_points
 
 
 @dataclass(frozen=True)
@@ -130,9 +130,9 @@ class WaypointController:
 
     def step(self, path: np.ndarray, speed_waypoints: np.ndarray, speed_mps: float) -> Control:
         # Check everything before touching any state: a rejected frame must not advance the PIDs.
-        path = _points("path", path, min_rows=1)
-        speed_waypoints = _points("speed_waypoints", speed_waypoints, min_rows=3)
-        speed = _finite_number("speed_mps", speed_mps)
+        path = finite_points("path", path, min_rows=1)
+        speed_waypoints = finite_points("speed_waypoints", speed_waypoints, min_rows=3)
+        speed = finite_number("speed_mps", speed_mps)
 
         throttle, brake = self._longitudinal(speed_waypoints, speed)
         steer = self._lateral(path, speed)
@@ -175,28 +175,3 @@ class WaypointController:
             self._creep_frames_left -= 1
             return max(c.creep_throttle, throttle), False
         return throttle, brake
-
-
-def _points(name: str, value: object, *, min_rows: int) -> np.ndarray:
-    """`value` as a float64 (N, 2) array of finite ego-frame points, N >= min_rows."""
-    try:
-        array = np.asarray(value)
-    except ValueError as exc:  # ragged nested sequences
-        raise InputError(f"{name}: expected an (N, 2) array of numbers, found {type(value).__name__} ({exc})") from exc
-    if array.dtype.kind not in "iuf":
-        raise InputError(f"{name}: expected real numbers, found dtype {array.dtype}")
-    if array.ndim != 2 or array.shape[1] != 2 or array.shape[0] < min_rows:
-        raise InputError(f"{name}: expected shape (N, 2) with N >= {min_rows}, found {array.shape}")
-    finite = np.isfinite(array)
-    if not finite.all():
-        row, col = np.argwhere(~finite)[0]
-        raise InputError(f"{name}: expected finite values, found {array[row, col]} at [{row}, {col}]")
-    return array.astype(np.float64)
-
-
-def _finite_number(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise InputError(f"{name}: expected a real number, found {type(value).__name__}")
-    if not math.isfinite(value):
-        raise InputError(f"{name}: expected a finite number, found {value}")
-    return float(value)

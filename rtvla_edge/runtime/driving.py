@@ -34,6 +34,7 @@ from rtvla_edge.errors import BundleError, InputError
 from rtvla_edge.runtime.manifest import Bundle, GraphInfo, open_bundle
 from rtvla_edge.runtime.preprocess import Preprocessor
 from rtvla_edge.runtime.session import SessionConfig, open_session
+from rtvla_edge.runtime.checks import count, positive_number
 
 # A speed above this is a sensor fault or a unit error (mm/s, cm/s), not driving: 100 m/s is
 # 360 km/h, far above road traffic. It cannot catch km/h passed as m/s below 100, which is why
@@ -170,9 +171,9 @@ class DrivingRunner:
                  allow_downgrade: bool = False, threads: int | None = None, deadline_ms: float = 50.0,
                  warmup: int = 3, session_config: SessionConfig | None = None,
                  stats_window: int = DEFAULT_STATS_WINDOW):
-        check_positive("deadline_ms", deadline_ms)
-        check_count("warmup", warmup, minimum=0)
-        check_count("stats_window", stats_window, minimum=1)
+        positive_number("deadline_ms", deadline_ms)
+        count("warmup", warmup, minimum=0)
+        count("stats_window", stats_window, minimum=1)
         self.session_config = merge_session_config(session_config, providers, allow_downgrade, threads)
         self.bundle: Bundle = open_bundle(bundle_dir)  # hashes before any graph is loaded
         self.graph = driving_graph(self.bundle)
@@ -265,16 +266,6 @@ def check_target_points(value: object) -> np.ndarray:
     return value
 
 
-def check_positive(name: str, value: object) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) or value <= 0:
-        raise InputError(f"{name}: expected a finite number > 0, found {value!r}")
-
-
-def check_count(name: str, value: object, *, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise InputError(f"{name}: expected an int >= {minimum}, found {value!r}")
-
-
 def merge_session_config(base: SessionConfig | None, providers, allow_downgrade: bool,
                          threads: int | None) -> SessionConfig:
     """The runner's provider policy and threads on top of `base`; a conflict is an error, not a pick."""
@@ -286,7 +277,7 @@ def merge_session_config(base: SessionConfig | None, providers, allow_downgrade:
         raise InputError(f"session_config: {moved} must be passed to DrivingRunner itself, not in session_config "
                          f"(found {[getattr(base, name) for name in moved]})")
     if threads is not None:
-        check_count("threads", threads, minimum=1)
+        count("threads", threads, minimum=1)
     return replace(base, providers=providers, allow_downgrade=allow_downgrade, threads=threads)
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from rtvla_edge.errors import InputError
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus, open_session
+from rtvla_edge.tokens import before_stop
 
 GPU_PROVIDERS = ("CUDAExecutionProvider", "TensorrtExecutionProvider")
 
@@ -41,11 +42,7 @@ class Commentary:
 
     def sequences(self) -> list[list[int]]:
         """Per sample, the ids before the first stop token."""
-        out = []
-        for row in self.tokens.tolist():
-            cut = next((i for i, t in enumerate(row) if t in self.stop_ids), len(row))
-            out.append(row[:cut])
-        return out
+        return before_stop(self.tokens.tolist(), self.stop_ids)
 
 
 @dataclass(frozen=True)

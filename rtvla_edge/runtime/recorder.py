@@ -44,7 +44,6 @@ to float64 when it is recorded, so live `frames()` and a loaded log agree value 
 from __future__ import annotations
 
 import json
-import math
 import numbers
 import os
 import shutil
@@ -60,6 +59,7 @@ import cv2
 import numpy as np
 
 from rtvla_edge.errors import InputError, LogFormatError, LogWriteError
+from rtvla_edge.runtime.checks import count, finite_number, finite_points, positive_number
 
 LOG_FORMAT = "rtvla-edge/log"
 LOG_VERSION = 1
@@ -120,7 +120,7 @@ class Recorder:
         fps: float = 20.0,
         jpeg_quality: int = 95,
     ):
-        self.fps = _positive_number("fps", fps)
+        self.fps = positive_number("fps", fps)
         quality_is_int = isinstance(jpeg_quality, numbers.Integral) and not isinstance(jpeg_quality, bool)
         if not quality_is_int or not 0 <= jpeg_quality <= 100:
             raise InputError(f"jpeg_quality: expected an int in [0, 100], found {jpeg_quality!r}")
@@ -151,10 +151,10 @@ class Recorder:
         """Add one observation; the oldest is dropped once the buffer is full."""
         record = _Record(
             jpeg=_encode_jpeg(frame, self.jpeg_quality),
-            frame_id=_frame_id(frame_id),
-            timestamp=_finite_number("timestamp", timestamp),
-            speed=_finite_number("speed", speed),
-            target_points=_target_points(target_points),
+            frame_id=count("frame_id", frame_id, minimum=0),
+            timestamp=finite_number("timestamp", timestamp),
+            speed=finite_number("speed", speed),
+            target_points=finite_points("target_points", target_points, rows=2),
             plan=_plan(plan),
         )
         with self._lock:
@@ -356,7 +356,7 @@ def _frame_bound(max_frames: int | None, max_seconds: float | None, fps: float) 
         bounds.append(int(max_frames))
     if max_seconds is not None:
         # round(), not int(): 0.29 s * 100 fps is 28.999... and should keep 29 frames.
-        frames = round(_positive_number("max_seconds", max_seconds) * fps)
+        frames = round(positive_number("max_seconds", max_seconds) * fps)
         if frames < 1:
             raise InputError(f"max_seconds: {max_seconds} s at {fps} fps holds no frame; expected at least 1 / fps")
         bounds.append(frames)
@@ -376,41 +376,6 @@ def _encode_jpeg(frame: object, quality: int) -> bytes:
     if not ok:  # e.g. a side longer than JPEG's 65535 pixels
         raise InputError(f"frame: JPEG encoding failed for shape {frame.shape}")
     return buffer.tobytes()
-
-
-def _frame_id(value: object) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 0:
-        raise InputError(f"frame_id: expected an int >= 0, found {value!r}")
-    return int(value)
-
-
-def _finite_number(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise InputError(f"{name}: expected a real number, found {type(value).__name__}")
-    if not math.isfinite(value):
-        raise InputError(f"{name}: expected a finite number, found {value}")
-    return float(value)
-
-
-def _positive_number(name: str, value: object) -> float:
-    number = _finite_number(name, value)
-    if number <= 0:
-        raise InputError(f"{name}: expected a number > 0, found {value}")
-    return number
-
-
-def _target_points(value: object) -> np.ndarray:
-    try:
-        array = np.asarray(value)
-    except ValueError as exc:
-        raise InputError(f"target_points: expected a (2, 2) array of numbers ({exc})") from exc
-    if array.dtype.kind not in "iuf" or array.shape != (2, 2):
-        raise InputError(
-            f"target_points: expected a (2, 2) array of real numbers, found shape {array.shape} dtype {array.dtype}"
-        )
-    if not np.isfinite(array).all():
-        raise InputError(f"target_points: expected finite values, found {array.tolist()}")
-    return array.astype(np.float64)
 
 
 def _plan(plan: object) -> dict[str, PlanValue]:

@@ -21,6 +21,7 @@ from rtvla_edge.errors import InputError
 from rtvla_edge.runtime.language import KVCache, KVDecoder, greedy
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus, open_session
+from rtvla_edge.tokens import before_stop
 
 
 @dataclass
@@ -46,11 +47,7 @@ class Explanation:
 
     def sequences(self) -> list[list[int]]:
         """Per sample, the ids before the first stop token."""
-        out = []
-        for row in self.tokens.tolist():
-            cut = next((i for i, t in enumerate(row) if t in self.stop_ids), len(row))
-            out.append(row[:cut])
-        return out
+        return before_stop(self.tokens.tolist(), self.stop_ids)
 
 
 def check_speed(speed: np.ndarray, integer_digits: int) -> None:

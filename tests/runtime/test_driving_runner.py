@@ -150,8 +150,8 @@ def test_speed_and_targets_accept_numpy_scalars_and_small_arrays(runner):
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"deadline_ms": 0}, "deadline_ms: expected a finite number > 0, found 0"),
-    ({"deadline_ms": float("nan")}, "deadline_ms: expected a finite number > 0, found nan"),
+    ({"deadline_ms": 0}, "deadline_ms: expected a number > 0, found 0"),
+    ({"deadline_ms": float("nan")}, "deadline_ms: expected a finite number, found nan"),
     ({"warmup": -1}, "warmup: expected an int >= 0, found -1"),
     ({"threads": 0}, "threads: expected an int >= 1, found 0"),
     ({"session_config": SessionConfig(providers=("cuda",))},

@@ -194,7 +194,7 @@ def test_wrong_format_and_missing_index_are_refused(tmp_path):
         ({"frame": np.zeros((4, 4), np.uint8)}, r"frame: expected shape \(H, W, 3\) BGR or \(H, W, 4\) BGRA, found \(4, 4\)"),
         ({"frame_id": -1}, "frame_id: expected an int >= 0, found -1"),
         ({"timestamp": float("nan")}, "timestamp: expected a finite number, found nan"),
-        ({"target_points": np.zeros((3, 2))}, r"target_points: expected a \(2, 2\) array of real numbers, found shape \(3, 2\)"),
+        ({"target_points": np.zeros((3, 2))}, r"target_points: expected shape \(2, 2\), found \(3, 2\)"),
         ({"target_points": np.full((2, 2), np.inf)}, "target_points: expected finite values"),
         ({"plan": {"path": np.zeros((0, 2))}}, r"plan\['path'\]: expected a scalar or a non-empty array, found shape \(0, 2\)"),
         ({"plan": {"nested": {"a": 1}}}, r"plan\['nested'\]: expected None, a bool, number, string or numeric array"),
