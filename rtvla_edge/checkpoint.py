@@ -67,8 +67,6 @@ def save_checkpoint(path, model, config: ModelConfig, *, metadata: dict | None =
     only plain values (str, int, float, bool, None, lists and dicts of them) so that a weights-only
     load can read it back.
     """
-    import torch
-
     path = Path(path)
     directory = path.parent
     if not directory.is_dir():
@@ -92,6 +90,16 @@ def save_checkpoint(path, model, config: ModelConfig, *, metadata: dict | None =
     if tokenizer_json is not None:
         payload["tokenizer_json"] = tokenizer_json
 
+    atomic_torch_save(path, payload)
+    return path
+
+
+def atomic_torch_save(path: Path, payload) -> None:
+    """torch.save into a temp file beside `path`, fsync, rename: `path` is either the old file or the
+    complete new one, never half of it."""
+    import torch
+
+    directory = path.parent
     try:
         fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
     except OSError as exc:
@@ -108,7 +116,6 @@ def save_checkpoint(path, model, config: ModelConfig, *, metadata: dict | None =
             raise CheckpointError(f"checkpoint {path}: writing failed ({exc}); nothing was written") from None
         raise
     _fsync_dir(directory)
-    return path
 
 
 def init_checkpoint(profile: str, path, *, seed: int = 0, force: bool = False) -> LoadedCheckpoint:

@@ -11,13 +11,12 @@ refuses a pair whose records disagree (a crash between the two writes) rather th
 
 from __future__ import annotations
 
-import os
 import pickle
-import tempfile
 from pathlib import Path
 
 import torch
 
+from rtvla_edge.checkpoint import atomic_torch_save
 from rtvla_edge.errors import CheckpointError, CheckpointNotFoundError, NotACheckpointError
 
 FORMAT = "rtvla-edge/distill-state"
@@ -31,16 +30,7 @@ def state_path(checkpoint) -> Path:
 def save_state(path: Path, stage: str, step: int, projections, optimizer, options: dict) -> None:
     payload = {"format": FORMAT, "format_version": FORMAT_VERSION, "stage": stage, "step": step,
                "projections": projections.state_dict(), "optimizer": optimizer.state_dict(), "options": options}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_torch_save(path, payload)
 
 
 def load_state(path: Path) -> dict:
