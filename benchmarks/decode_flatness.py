@@ -7,7 +7,8 @@ must not grow with position (as SimLingo's as-shipped decoding does, re-reading 
 Each timed run is a `LanguageRunner.generate` of 1 + N steps (the prefill, then N decode steps),
 timed by `rtvla_edge.profiling`'s harness, which keeps every step's time; per position the median
 over runs. The figure: median of the last 10 positions / median of the first 10 (flat: within
-10 %), and the slope of a least-squares line through all N, in microseconds per position.
+10 %), the slope of a least-squares line through all N, in microseconds per position, and the
+positions more than 10 % away from the median of all of them (a slow start shows up here).
 `decode_floor.py` relates the same per-token time to this machine's memory bandwidth.
 """
 
@@ -54,6 +55,8 @@ def main() -> None:
     per_position = np.median(np.reshape(timing.parts["token_ms"], (args.iters, args.tokens)), axis=0)
     early, late = float(np.median(per_position[:EDGE])), float(np.median(per_position[-EDGE:]))
     slope_us = float(np.polyfit(np.arange(1, args.tokens + 1), per_position, 1)[0] * 1e3)
+    typical = float(np.median(per_position))
+    off = [i + 1 for i, v in enumerate(per_position) if abs(v / typical - 1) > FLAT_WITHIN]
     record = {
         "stamp": stamp(threads=threads, providers=runner.status[1].in_use, bundle=str(bundle.root),
                        profile=bundle.manifest["model"]["profile"], machine_load=contention.stop()),
@@ -62,6 +65,8 @@ def main() -> None:
         "late_over_early": late / early,
         "flat": abs(late / early - 1) <= FLAT_WITHIN,
         "slope_us_per_position": slope_us,
+        "median_ms": typical,
+        "positions_off_median": off,  # more than FLAT_WITHIN from the median of all positions
         "per_position_ms": per_position.tolist(),
         "raw": timing.to_json(),
     }
@@ -74,6 +79,8 @@ def main() -> None:
     print(f"  positions 1-{EDGE}: {early:.2f} ms, {args.tokens - EDGE + 1}-{args.tokens}: {late:.2f} ms "
           f"-> {record['late_over_early']:.3f}x ({'flat' if record['flat'] else 'NOT flat'}, within {FLAT_WITHIN:.0%})")
     print(f"  least-squares slope: {slope_us:+.2f} us per position")
+    shown = ", ".join(f"{i} ({per_position[i - 1]:.2f} ms)" for i in off[:12]) + (" ..." if len(off) > 12 else "")
+    print(f"  positions more than {FLAT_WITHIN:.0%} from the median {typical:.2f} ms: {shown or 'none'}")
 
 
 if __name__ == "__main__":

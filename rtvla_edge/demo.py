@@ -49,8 +49,11 @@ def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None) -
     left = budget_s - (time.perf_counter() - start)
     tokens = LONG_TOKENS if left >= LONG_TOKENS_NEEDS_S else SHORT_TOKENS
     teacher_budget = max(1.0, (left - PROFILE_RESERVE_S) / 3)
+    spent = budget_s - left
     choices = [
-        f"{left:.0f} s left for profiling after init/export/validate",
+        f"{left:.0f} s left for profiling after init/export/validate" if left > 0 else
+        f"init/export/validate took {spent:.0f} s, over the {budget_s:.0f} s budget: profiling at its minimum "
+        f"(a warm run, with everything cached, starts here)",
         f"student: {STUDENT_WARMUP} warm-up + {STUDENT_ITERS} timed runs per mode",
         f"commentary: {tokens} tokens per vision+language run (stop ids disabled)",
         f"teacher: {teacher_budget:.0f} s per mode (at least one timed run each; fewer runs than "

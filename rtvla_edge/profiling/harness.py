@@ -72,44 +72,33 @@ def run_profile(options: ProfileOptions, progress=lambda message: None, bar=None
     contention = CpuContention().start()
     progress("measure machine limits (GEMM, bandwidth)")
     limits = [measure_limits(threads)]
-    timings: dict[str, Timing] = {}
-    timings["student_vision"] = measure(student.vision(), warmup=options.warmup, iters=options.iters,
-                                        on_call=bar("student vision-only"))
-    timings["student_vision_language"] = measure(student.vision_language(options.tokens), warmup=options.warmup,
-                                                 iters=options.iters, on_call=bar("student vision+language"))
-    eager_reason = unavailable_reason(options.checkpoint)
-    eager = None
+    timings = {
+        "student_vision": measure(student.vision(), warmup=options.warmup, iters=options.iters,
+                                  on_call=bar("student vision-only")),
+        "student_vision_language": measure(student.vision_language(options.tokens), warmup=options.warmup,
+                                           iters=options.iters, on_call=bar("student vision+language")),
+    }
+    eager_reason, eager = unavailable_reason(options.checkpoint), None
     if eager_reason is None:
         progress(f"PyTorch eager baseline from {options.checkpoint}")
         eager = EagerDriving(options.checkpoint, student.bundle, student.scene, threads)
         timings["student_eager"] = measure(eager.run(), warmup=options.warmup, iters=options.iters,
                                            on_call=bar("student PyTorch eager"))
-        del eager.model
+        del eager.model  # the teacher's weights need the memory more
     if teacher is not None:
-        progress("teacher warm-up: one KV-cached explain of 2 tokens")
-        teacher.warm_up()
-        for name, label, fn in (
-            ("teacher_vision", "teacher vision-only", teacher.vision()),
-            ("teacher_kv", "teacher KV-cached V+L", teacher.vision_language(options.tokens, use_cache=True)),
-            ("teacher_shipped", "teacher as shipped V+L", teacher.vision_language(options.tokens, use_cache=False)),
-        ):
-            timing = measure(fn, warmup=0, iters=options.iters, budget_s=options.teacher_budget_s, on_call=bar(label))
-            timing.note = " ".join(filter(None, [SHARED_WARMUP, timing.note]))
-            timings[name] = timing
+        timings.update(measure_teacher(teacher, options, bar, progress))
     progress("measure machine limits again")
     limits.append(measure_limits(threads))
     load = contention.stop()
+    trace = trace_graphs(options, target, threads, teacher is not None, progress) if options.trace_dir else None
 
-    trace = None
-    if options.trace_dir is not None:
-        trace = trace_graphs(options, target, threads, teacher is not None, progress)
-
+    runners = student.status + (teacher.status if teacher else ())
     stamp = machine(threads)
     stamp.update({
         "target": target.to_json(),
         "providers_requested": list(student.status[0].requested),
-        "providers_in_use": sorted({p for s in student.status + (teacher.status if teacher else ()) for p in s.in_use}),
-        "downgrades": [s.reason for s in student.status + (teacher.status if teacher else ()) if s.downgraded],
+        "providers_in_use": sorted({p for s in runners for p in s.in_use}),
+        "downgrades": [s.reason for s in runners if s.downgraded],
         "precision": {"bundle": student.bundle.manifest.get("precision"), "execution": target.precision},
         "student_bundle": bundle_identity(student.bundle),
         "teacher_bundle": bundle_identity(teacher.bundle) if teacher else None,
@@ -117,6 +106,39 @@ def run_profile(options: ProfileOptions, progress=lambda message: None, bar=None
     })
     graphs = graph_costs(student, teacher)
     stricter = max(limits, key=lambda lim: lim.gemm_gflops_peak)
+    return build_report(
+        settings={"provider": target.name, "warmup": options.warmup, "iters": options.iters, "tokens": options.tokens,
+                  "threads": threads, "teacher_budget_s": options.teacher_budget_s if teacher else None,
+                  "statistic": "p50_ms", "stop_ids": "disabled: every V+L run decodes exactly `tokens` tokens",
+                  "teacher_warmup": "1 shared run (explain, KV-cached, 2 tokens) before the teacher modes" if teacher else None},
+        stamp=stamp, limits=limits, timings=timings, descriptions=DESCRIPTIONS,
+        efficiency=efficiency.of_modes(timings, graphs, stricter, spinning=target.spin), graphs=graphs,
+        eager={"available": eager is not None, "reason": eager_reason,
+               "checkpoint_matches_bundle": eager.matches_bundle if eager else None},
+        student_profile=student.bundle.manifest["model"].get("profile"),
+        teacher_profile=teacher.bundle.manifest["model"].get("profile") if teacher else None,
+        notes=run_notes(options, target, eager_reason, eager, load), trace=trace,
+    )
+
+
+def measure_teacher(teacher: TeacherModes, options: ProfileOptions, bar, progress) -> dict[str, Timing]:
+    """The three teacher modes after one shared warm-up, each within the teacher's time budget."""
+    progress("teacher warm-up: one KV-cached explain of 2 tokens")
+    teacher.warm_up()
+    timings = {}
+    for name, label, fn in (
+        ("teacher_vision", "teacher vision-only", teacher.vision()),
+        ("teacher_kv", "teacher KV-cached V+L", teacher.vision_language(options.tokens, use_cache=True)),
+        ("teacher_shipped", "teacher as shipped V+L", teacher.vision_language(options.tokens, use_cache=False)),
+    ):
+        timing = measure(fn, warmup=0, iters=options.iters, budget_s=options.teacher_budget_s, on_call=bar(label))
+        timing.note = " ".join(filter(None, [SHARED_WARMUP, timing.note]))
+        timings[name] = timing
+    return timings
+
+
+def run_notes(options: ProfileOptions, target, eager_reason: str | None, eager: EagerDriving | None, load: dict) -> list[str]:
+    """What a reader of the numbers must know about how this run was made."""
     notes = list(options.notes)
     if eager_reason:
         notes.append(eager_reason)
@@ -131,19 +153,7 @@ def run_profile(options: ProfileOptions, progress=lambda message: None, bar=None
     if load["others_cpu_share"] and load["others_cpu_share"] > 0.05:
         notes.append(f"other processes used {load['others_cpu_share']:.0%} of the machine's CPU time during the run: "
                      f"latencies are slower than on an idle machine")
-    return build_report(
-        settings={"provider": target.name, "warmup": options.warmup, "iters": options.iters, "tokens": options.tokens,
-                  "threads": threads, "teacher_budget_s": options.teacher_budget_s if teacher else None,
-                  "statistic": "p50_ms", "stop_ids": "disabled: every V+L run decodes exactly `tokens` tokens",
-                  "teacher_warmup": "1 shared run (explain, KV-cached, 2 tokens) before the teacher modes" if teacher else None},
-        stamp=stamp, limits=limits, timings=timings, descriptions=DESCRIPTIONS,
-        efficiency=efficiency.of_modes(timings, graphs, stricter, spinning=target.spin), graphs=graphs,
-        eager={"available": eager is not None, "reason": eager_reason,
-               "checkpoint_matches_bundle": eager.matches_bundle if eager else None},
-        student_profile=student.bundle.manifest["model"].get("profile"),
-        teacher_profile=teacher.bundle.manifest["model"].get("profile") if teacher else None,
-        notes=notes, trace=trace,
-    )
+    return notes
 
 
 def graph_costs(student: StudentModes, teacher: TeacherModes | None) -> dict:
