@@ -20,13 +20,10 @@ import sys
 
 import numpy as np
 
-from _bundle import default_bundle
+from _language import open_language
 from _stamp import format_stamp, stamp
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.profiling.timing import measure
-from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.manifest import open_bundle
-from rtvla_edge.runtime.session import SessionConfig, physical_cores
 
 FLAT_WITHIN = 0.10
 EDGE = 10  # positions averaged at each end
@@ -42,10 +39,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.tokens < 2 * EDGE:
         parser.error(f"--tokens: at least {2 * EDGE}")
-    bundle = open_bundle(args.bundle or default_bundle())
-    threads = args.threads or physical_cores()
-    runner = LanguageRunner(bundle, SessionConfig(threads=threads))
-    visual = np.random.default_rng(0).standard_normal((1, *runner.visual_shape), np.float32)
+    bundle, threads, runner, visual = open_language(args.bundle, args.threads)
 
     def commentary():
         return {"token_ms": runner.generate(visual, args.tokens + 1, stop_ids=()).token_ms}

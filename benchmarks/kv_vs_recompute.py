@@ -17,13 +17,11 @@ import sys
 
 import numpy as np
 
-from _bundle import default_bundle
+from _language import open_language
 from _stamp import format_stamp, stamp
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.profiling.timing import measure
 from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.manifest import open_bundle
-from rtvla_edge.runtime.session import SessionConfig, physical_cores
 
 
 def recompute_tokens(runner: LanguageRunner, visual: np.ndarray, tokens: int) -> np.ndarray:
@@ -43,10 +41,7 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=3, help="timed runs per length and strategy")
     parser.add_argument("--json", action="store_true", help="print the record as JSON")
     args = parser.parse_args()
-    bundle = open_bundle(args.bundle or default_bundle())
-    threads = args.threads or physical_cores()
-    runner = LanguageRunner(bundle, SessionConfig(threads=threads))
-    visual = np.random.default_rng(0).standard_normal((1, *runner.visual_shape), np.float32)
+    bundle, threads, runner, visual = open_language(args.bundle, args.threads)
 
     contention = CpuContention().start()
     rows = []
