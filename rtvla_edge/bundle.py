@@ -135,7 +135,7 @@ def metadata_props(loaded: LoadedCheckpoint, opset: int, precision: str) -> dict
 
 def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | None = None, opset: int = DEFAULT_OPSET,
                   images: str | Path | None = None, tokenizer: str | Path | None = None, samples: int = 4,
-                  force: bool = False, progress=lambda message: None) -> ExportResult:
+                  force: bool = False, fuse_rope: bool = False, progress=lambda message: None) -> ExportResult:
     start = time.perf_counter()
     out = Path(out)
     check_output_dir(out, force)
@@ -153,7 +153,7 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
     except OSError as exc:  # root passes os.access everywhere; the filesystem has the last word
         raise OutputDirError(f"output {out}: cannot write in {out.parent} ({exc.strerror})") from None
     try:
-        specs = _export_graphs(loaded, staging, opset, precision, progress)
+        specs = _export_graphs(loaded, staging, opset, precision, progress, fuse_rope)
         if tokenizer is not None:
             shutil.copyfile(tokenizer, staging / TOKENIZER_NAME)
         manifest = build_manifest(loaded, specs, opset, precision, str(tokenizer) if tokenizer else None)
@@ -176,12 +176,14 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
     return ExportResult(out, manifest, report, time.perf_counter() - start)
 
 
-def _export_graphs(loaded: LoadedCheckpoint, directory: Path, opset: int, precision: str, progress):
+def _export_graphs(loaded: LoadedCheckpoint, directory: Path, opset: int, precision: str, progress, fuse_rope: bool):
     props = metadata_props(loaded, opset, precision)
     if isinstance(loaded.config, StudentConfig):
         from rtvla_edge.exporters.student import export_student
 
-        return export_student(loaded.model, directory, opset, props, progress)
+        return export_student(loaded.model, directory, opset, props, progress, fuse_rope=fuse_rope)
+    if fuse_rope:
+        raise ExportError("--fuse-rope applies to the student's EVA-02 encoder; the teacher (InternViT) has no RoPE")
     from rtvla_edge.exporters.teacher import export_teacher
 
     return export_teacher(loaded.model, directory, opset, props, progress)

@@ -158,8 +158,10 @@ def info_cmd(checkpoint: str, profile: str | None, as_json: bool) -> None:
 @click.option("--tokenizer", type=click.Path(dir_okay=False), help="A Hugging Face tokenizer.json to ship in the bundle.")
 @click.option("--samples", default=4, show_default=True, type=click.IntRange(1, 256), help="Parity samples.")
 @click.option("--force", is_flag=True, help="Replace an existing, non-empty output directory.")
+@click.option("--fuse-rope", is_flag=True,
+              help="Fuse the student's EVA-02 RoPE into onnxruntime's RotaryEmbedding (faster; onnxruntime-only graph).")
 @json_option
-def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, as_json) -> None:
+def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, as_json) -> None:
     """Export a checkpoint to a verified deployment bundle (ONNX graphs + manifest).
 
     The bundle appears only if every graph exported, passed onnx.checker and passed parity
@@ -174,7 +176,7 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
     from rtvla_edge.parity import format_report
 
     result = export_bundle(checkpoint, output, profile=profile, opset=opset, images=images, tokenizer=tokenizer,
-                           samples=samples, force=force, progress=progress)
+                           samples=samples, force=force, fuse_rope=fuse_rope, progress=progress)
     files = result.manifest["files"]
     sizes = {name: (result.bundle / name).stat().st_size for name in files}
     data = {"bundle": str(result.bundle), "seconds": round(result.seconds, 2), "bytes": sizes,

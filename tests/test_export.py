@@ -272,3 +272,13 @@ def test_lm_head_reads_the_embedding_table_in_place(tiny_bundle):
     assert sorted(n.op_type for n in consumers) == ["Gather", "Gemm"]
     gemm = next(n for n in consumers if n.op_type == "Gemm")
     assert {a.name: a.i for a in gemm.attribute}.get("transB") == 1
+
+
+def test_fused_rope_export_passes_parity_and_is_recorded(tmp_path, tiny_ckpt):
+    result = export_bundle(tiny_ckpt, tmp_path / "bundle", samples=1, fuse_rope=True)
+    assert result.report.passed
+    passes = result.manifest["graphs"]["driving"]["graph_passes"]
+    assert passes == [{"pass": "fuse_patch_rope", "rewrites": 4}]  # q and k of 2 blocks
+    ops = {(n.domain, n.op_type) for n in onnx.load(str(result.bundle / "driving.onnx")).graph.node}
+    assert ("com.microsoft", "RotaryEmbedding") in ops
+    assert "graph_passes" not in result.manifest["graphs"]["decoder"]

@@ -101,7 +101,7 @@ def name_symbolic_dims(model: onnx.ModelProto, spec: GraphSpec) -> None:
 
 
 def export_graph(module: torch.nn.Module, example_args: tuple, arg_names: list[str], spec: GraphSpec,
-                 directory: Path, opset: int, metadata_props: dict[str, str]) -> Path:
+                 directory: Path, opset: int, metadata_props: dict[str, str], passes=()) -> Path:
     """Export `module(*example_args)` to `directory/spec.file` and check it (onnx.checker, full)."""
     path = directory / spec.file
     dynamic = dynamic_shapes_for(spec, arg_names)
@@ -116,6 +116,9 @@ def export_graph(module: torch.nn.Module, example_args: tuple, arg_names: list[s
             raise ExportError(f"graph {spec.name}: torch.onnx.export failed: {type(exc).__name__}: {exc}") from exc
     model = program.model_proto
     name_symbolic_dims(model, spec)
+    for graph_pass in passes:  # graph passes (exporters.passes): each rewrites `model` in place
+        rewrites = graph_pass(model)
+        spec.metadata.setdefault("graph_passes", []).append({"pass": graph_pass.__name__, "rewrites": rewrites})
     for key, value in metadata_props.items():
         model.metadata_props.add(key=key, value=value)
     size = sum(t.ByteSize() for t in model.graph.initializer)

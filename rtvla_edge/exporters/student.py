@@ -19,6 +19,7 @@ from torch import nn
 
 from rtvla_edge.config import StudentConfig
 from rtvla_edge.exporters.decoder import DecoderGraph, decoder_example, decoder_spec
+from rtvla_edge.exporters.passes import fuse_patch_rope
 from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec, export_graph
 
 EGO = "ego frame: x forward, y right, origin at the ego vehicle (SimLingo convention)"
@@ -72,8 +73,14 @@ def resampler_spec(cfg: StudentConfig) -> GraphSpec:
     ])
 
 
-def export_student(student, directory: Path, opset: int, metadata_props: dict[str, str], progress) -> list[GraphSpec]:
-    """Write the three student graphs into `directory`; returns their specs (for the manifest)."""
+def export_student(student, directory: Path, opset: int, metadata_props: dict[str, str], progress,
+                   fuse_rope: bool = False) -> list[GraphSpec]:
+    """Write the three student graphs into `directory`; returns their specs (for the manifest).
+
+    fuse_rope: rewrite the driving graph's EVA-02 RoPE into onnxruntime's contrib RotaryEmbedding
+    (measured -7% per frame on rtvla-small on this CPU); off by default because the graph then runs
+    on onnxruntime only.
+    """
     cfg: StudentConfig = student.cfg
     example = student.example_inputs(batch=2)
     specs = []
@@ -84,7 +91,8 @@ def export_student(student, directory: Path, opset: int, metadata_props: dict[st
          decoder_example(cfg.decoder)),
     ):
         progress(f"export {spec.file}")
+        passes = (fuse_patch_rope,) if fuse_rope and spec.name == "driving" else ()
         export_graph(module, args, [t.name for t in spec.inputs], spec, directory, opset,
-                     {**metadata_props, "rtvla_edge.graph": spec.name})
+                     {**metadata_props, "rtvla_edge.graph": spec.name}, passes=passes)
         specs.append(spec)
     return specs
