@@ -20,6 +20,7 @@ from rtvla_edge.checkpoint import LoadedCheckpoint, load_checkpoint
 from rtvla_edge.config import StudentConfig, to_dict
 from rtvla_edge.errors import ExportError, OutputDirError, ParityError
 from rtvla_edge.parity import ParityReport
+from rtvla_edge.parity_runs import PARITY_TOKENS
 from rtvla_edge.profiles import Tolerance, load_profile
 from rtvla_edge.runtime.manifest import BUNDLE_FORMAT, MANIFEST_NAME, SCHEMA_VERSION, sha256_file
 from rtvla_edge.runtime.preprocess import describe as describe_preprocess
@@ -135,7 +136,10 @@ def metadata_props(loaded: LoadedCheckpoint, opset: int, precision: str) -> dict
 
 def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | None = None, opset: int = DEFAULT_OPSET,
                   images: str | Path | None = None, tokenizer: str | Path | None = None, samples: int = 4,
-                  force: bool = False, fuse_rope: bool = False, progress=lambda message: None) -> ExportResult:
+                  force: bool = False, fuse_rope: bool = False, parity_tokens: int = PARITY_TOKENS,
+                  progress=lambda message: None) -> ExportResult:
+    """Export, check and prove a bundle; `parity_tokens` greedy tokens are compared (32 by default;
+    fewer only where time forbids, e.g. the demo's true-size teacher, and the report says how many)."""
     start = time.perf_counter()
     out = Path(out)
     check_output_dir(out, force)
@@ -159,7 +163,7 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
         manifest = build_manifest(loaded, specs, opset, precision, str(tokenizer) if tokenizer else None)
         write_manifest(staging, manifest)
         progress(f"validate: parity against {Path(checkpoint).name} on {samples} samples")
-        report = run_parity(loaded, staging, tolerance, samples, images)
+        report = run_parity(loaded, staging, tolerance, samples, images, parity_tokens)
         report.tolerance_source = tolerance_source
         (staging / PARITY_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
         if not report.passed:
@@ -189,17 +193,18 @@ def _export_graphs(loaded: LoadedCheckpoint, directory: Path, opset: int, precis
     return export_teacher(loaded.model, directory, opset, props, progress)
 
 
-def run_parity(loaded: LoadedCheckpoint, bundle_dir: Path, tolerance: Tolerance, samples: int, images) -> ParityReport:
+def run_parity(loaded: LoadedCheckpoint, bundle_dir: Path, tolerance: Tolerance, samples: int, images,
+               tokens: int = PARITY_TOKENS) -> ParityReport:
     from rtvla_edge.runtime.manifest import open_bundle
 
     bundle = open_bundle(bundle_dir)
     if isinstance(loaded.config, StudentConfig):
         from rtvla_edge.parity_runs import student_parity
 
-        return student_parity(loaded.model, bundle, tolerance, samples, images)
+        return student_parity(loaded.model, bundle, tolerance, samples, images, tokens)
     from rtvla_edge.parity_runs import teacher_parity
 
-    return teacher_parity(loaded.model, bundle, tolerance, samples, images)
+    return teacher_parity(loaded.model, bundle, tolerance, samples, images, tokens)
 
 
 def _check_tokenizer(path: Path) -> None:

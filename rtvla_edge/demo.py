@@ -29,6 +29,9 @@ PROFILE_RESERVE_S = 75.0
 LONG_TOKENS, SHORT_TOKENS, LONG_TOKENS_NEEDS_S = 16, 8, 150.0
 
 
+TEACHER_PARITY_TOKENS = 8
+
+
 def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None) -> dict:
     from rtvla_edge.bundle import validate_bundle
 
@@ -43,7 +46,10 @@ def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None) -
     if not validation.report.passed:
         raise ParityError("demo: the student bundle failed validation: " + "; ".join(validation.report.failures()),
                           validation.report)
-    teacher = cached_artefacts(TEACHER, SEED, progress=progress)
+    # The true-size teacher's parity re-runs its 0.5B decoder once per compared token (the
+    # KV-vs-recompute check): 32 tokens cost ~100 s here, 8 tokens a quarter of it; the demo
+    # compares 8 and says so in the bundle's parity report. `rtvla-edge export` keeps 32.
+    teacher = cached_artefacts(TEACHER, SEED, parity_tokens=TEACHER_PARITY_TOKENS, progress=progress)
     steps.update({f"teacher {name}": s for name, s in teacher.seconds.items()})
 
     left = budget_s - (time.perf_counter() - start)
@@ -56,6 +62,7 @@ def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None) -
         f"(a warm run, with everything cached, starts here)",
         f"student: {STUDENT_WARMUP} warm-up + {STUDENT_ITERS} timed runs per mode",
         f"commentary: {tokens} tokens per vision+language run (stop ids disabled)",
+        f"teacher export: parity over {TEACHER_PARITY_TOKENS} greedy tokens (rtvla-edge export compares 32)",
         f"teacher: {teacher_budget:.0f} s per mode (at least one timed run each; fewer runs than "
         f"{STUDENT_ITERS} are reported as such)",
     ]

@@ -32,7 +32,8 @@ def artefact_dir(profile: str, seed: int, root: Path | None = None) -> Path:
 
 
 def cached_artefacts(profile: str, seed: int = 0, *, root: Path | None = None, samples: int = 1,
-                     tokenizer: str | Path | None = None, progress=lambda message: None) -> Artefacts:
+                     parity_tokens: int | None = None, tokenizer: str | Path | None = None,
+                     progress=lambda message: None) -> Artefacts:
     """The checkpoint and bundle of `profile` at `seed`, made only when not cached yet."""
     from rtvla_edge.bundle import export_bundle
     from rtvla_edge.checkpoint import init_checkpoint
@@ -50,7 +51,8 @@ def cached_artefacts(profile: str, seed: int = 0, *, root: Path | None = None, s
     if not (bundle / "manifest.json").is_file():
         progress(f"export {profile} -> {bundle}")
         start = time.perf_counter()
-        export_bundle(checkpoint, bundle, tokenizer=tokenizer, samples=samples, force=True, progress=progress)
+        extra = {} if parity_tokens is None else {"parity_tokens": parity_tokens}
+        export_bundle(checkpoint, bundle, tokenizer=tokenizer, samples=samples, force=True, progress=progress, **extra)
         built.append("bundle")
         seconds["export"] = time.perf_counter() - start
     return Artefacts(checkpoint, bundle, tuple(built), seconds)
