@@ -23,6 +23,8 @@ from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import open_bundle, sha256_file
 from rtvla_edge.runtime.session import SessionConfig, open_session
 
+from tests.decoder_feeds import decoder_feed
+
 GRAPHS = ("driving.onnx", "resampler.onnx", "decoder.onnx")
 
 
@@ -89,26 +91,12 @@ def test_graphs_pass_the_full_onnx_checker(tiny_bundle, name):
     onnx.checker.check_model(str(tiny_bundle / name), full_check=True)
 
 
-def _decoder_feed(runner: LanguageRunner, batch: int, new_ids: int, prefix: int, past: int, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    feed = {
-        "input_ids": rng.integers(0, 151655, (batch, new_ids), dtype=np.int64),
-        "inputs_embeds": rng.normal(size=(batch, prefix, runner.hidden)).astype(np.float32),
-        "attention_mask": np.ones((batch, past + prefix + new_ids), np.int64),
-        "position_ids": np.broadcast_to(np.arange(past, past + prefix + new_ids), (batch, prefix + new_ids)).copy(),
-    }
-    for i in range(runner.layers):
-        for kind in ("key", "value"):
-            feed[f"past_key_values.{i}.{kind}"] = rng.normal(size=(batch, runner.kv_heads, past, runner.head_dim)).astype(np.float32)
-    return feed
-
-
 @pytest.mark.parametrize("batch", [1, 2])
 @pytest.mark.parametrize("past", [0, 1, 17])
 def test_decoder_runs_at_any_batch_and_past_length(tiny_bundle, batch, past):
     runner = LanguageRunner(open_bundle(tiny_bundle))
     new_ids, prefix = (15, 8) if past == 0 else (1, 0)  # prefill, or one decode step
-    outputs = runner.decoder.run(None, _decoder_feed(runner, batch, new_ids, prefix, past))
+    outputs = runner.decoder.run(None, decoder_feed(runner, batch, new_ids, prefix, past))
     assert outputs[0].shape == (batch, 1, 151655)
     assert outputs[1].shape == (batch, runner.kv_heads, past + prefix + new_ids, runner.head_dim)
     assert np.isfinite(outputs[0]).all()
@@ -221,8 +209,8 @@ def test_parity_failure_during_export_leaves_no_bundle(tmp_path, tiny_ckpt, monk
 
     real_export = student.export_graph
 
-    def export_then_corrupt(module, args, names, spec, directory, opset, props):
-        path = real_export(module, args, names, spec, directory, opset, props)
+    def export_then_corrupt(module, args, names, spec, directory, opset, props, passes=()):
+        path = real_export(module, args, names, spec, directory, opset, props, passes=passes)
         if spec.name == "driving":
             model = onnx.load(str(path))
             weight = max(model.graph.initializer, key=lambda t: np.prod(t.dims))

@@ -16,6 +16,8 @@ from rtvla_edge.models.teacher import speed_text_ids
 from rtvla_edge.runtime.manifest import open_bundle, sha256_file
 from rtvla_edge.runtime.teacher import TeacherRunner
 
+from tests.decoder_feeds import decoder_feed
+
 GRAPHS = ("prefix.onnx", "decoder.onnx", "waypoint_heads.onnx")
 
 
@@ -93,26 +95,12 @@ def test_decoder_weights_are_stored_once(teacher_export, teacher_ckpt):
     assert not [t.name for t in prefix.graph.initializer if 151655 in t.dims]  # no LLM weights in the prefix
 
 
-def _decoder_feed(kv, batch: int, ids: int, prefix: int, past: int, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    feed = {
-        "input_ids": rng.integers(0, 151655, (batch, ids), dtype=np.int64),
-        "inputs_embeds": rng.normal(size=(batch, prefix, kv.hidden)).astype(np.float32),
-        "attention_mask": np.ones((batch, past + prefix + ids), np.int64),
-        "position_ids": np.broadcast_to(np.arange(past, past + prefix + ids), (batch, prefix + ids)).copy(),
-    }
-    for i in range(kv.layers):
-        for kind in ("key", "value"):
-            feed[f"past_key_values.{i}.{kind}"] = rng.normal(size=(batch, kv.kv_heads, past, kv.head_dim)).astype(np.float32)
-    return feed
-
-
 @pytest.mark.parametrize("batch", [1, 2])
 @pytest.mark.parametrize("past", [0, 1, 17])
 @pytest.mark.parametrize("ids, prefix", [(15, 8), (1, 0), (0, 30)])  # prefill, decode step, the query pass
 def test_decoder_runs_at_any_batch_past_and_length(runner, batch, past, ids, prefix):
     kv = runner.kv
-    outputs = dict(zip(kv.output_names, kv.session.run(None, _decoder_feed(kv, batch, ids, prefix, past))))
+    outputs = dict(zip(kv.output_names, kv.session.run(None, decoder_feed(kv, batch, ids, prefix, past))))
     assert outputs["logits"].shape == (batch, 1, 151655)
     assert outputs["present.1.value"].shape == (batch, kv.kv_heads, past + prefix + ids, kv.head_dim)
     assert outputs["hidden_states"].shape == (batch, prefix + ids, kv.hidden)
@@ -122,7 +110,7 @@ def test_decoder_runs_at_any_batch_past_and_length(runner, batch, past, ids, pre
 def test_input_ids_of_length_zero_match_torch(runner, teacher_ckpt):
     """The query pass: embeddings only, no ids, after a cache; as torch computes it."""
     llm = teacher_ckpt[1].llm
-    feed = _decoder_feed(runner.kv, batch=2, ids=0, prefix=30, past=5, seed=1)
+    feed = decoder_feed(runner.kv, batch=2, ids=0, prefix=30, past=5, seed=1)
     outputs = dict(zip(runner.kv.output_names, runner.kv.session.run(None, feed)))
     past = [(torch.from_numpy(feed[f"past_key_values.{i}.key"]), torch.from_numpy(feed[f"past_key_values.{i}.value"]))
             for i in range(runner.kv.layers)]

@@ -25,7 +25,7 @@ import numpy as np
 
 from rtvla_edge.errors import InputError
 from rtvla_edge.runtime.manifest import Bundle
-from rtvla_edge.runtime.session import SessionConfig, SessionStatus, open_session
+from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_session
 from rtvla_edge.tokens import before_stop
 
 GPU_PROVIDERS = ("CUDAExecutionProvider", "TensorrtExecutionProvider")
@@ -175,7 +175,7 @@ def greedy(next_logits, batch: int, steps: int, stop_ids: tuple[int, ...], retur
 class LanguageRunner:
     def __init__(self, bundle: Bundle, session_config: SessionConfig = SessionConfig()):
         self.bundle = bundle
-        self.resampler, status_r = open_session(bundle.path("resampler"), session_config)
+        self.resampler, status_r = open_session(bundle.path("resampler"), one_shot(session_config))
         self.decoder, status_d = open_session(bundle.path("decoder"), session_config)
         self.status: tuple[SessionStatus, ...] = (status_r, status_d)
         self.kv = KVDecoder(self.decoder, bundle.manifest["graphs"]["decoder"])

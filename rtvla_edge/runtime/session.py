@@ -8,6 +8,7 @@ the caller allowed it, a downgrade that is logged and recorded in `SessionStatus
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 from dataclasses import dataclass, field
@@ -55,6 +56,14 @@ class SessionConfig:
     provider_options: dict = field(default_factory=dict)  # {"cuda": {...}, "tensorrt": {...}}
     enable_profiling: bool = False
     profile_prefix: str = ""
+
+
+def one_shot(config: SessionConfig) -> SessionConfig:
+    """`config` for a session that runs once and hands over to another (the resampler before the
+    decoder, the teacher's prefix and heads): its workers must not spin after the run. Measured on
+    rtvla-small, 2 cores: a spinning resampler pool kept the decoder's first ~6 steps at 8-9 ms
+    instead of 4.5 ms, and its prefill at 21 ms instead of 15."""
+    return dataclasses.replace(config, spin=False)
 
 
 def resolve_providers(requested: tuple[str, ...] | list[str] | str) -> tuple[str, ...]:
