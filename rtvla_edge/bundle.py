@@ -109,10 +109,17 @@ def build_manifest(loaded: LoadedCheckpoint, specs, opset: int, precision: str, 
 
 
 def write_manifest(directory: Path, manifest: dict) -> None:
-    """Hash every file in the bundle but the manifest itself, then write the manifest atomically."""
+    """Hash every file in the bundle but the manifest itself, then write the manifest atomically.
+
+    Files already hashed by an earlier write of this staging directory keep their hash: export
+    writes the manifest twice (before parity, then with its summary) and only parity.json is new;
+    re-reading 3.7 GB of teacher graphs for the second write would cost seconds for nothing.
+    """
+    known = manifest.get("files", {})
     manifest["files"] = {
-        str(p.relative_to(directory)): sha256_file(p)
+        name: known.get(name) or sha256_file(p)
         for p in sorted(directory.rglob("*")) if p.is_file() and p.name != MANIFEST_NAME
+        for name in [str(p.relative_to(directory))]
     }
     tmp = directory / (MANIFEST_NAME + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")

@@ -190,50 +190,6 @@ def _check_plain(value: Any, where: str) -> None:
                     f"found {type(value).__name__}")
 
 
-def describe(loaded: LoadedCheckpoint) -> dict:
-    """What `rtvla-edge info` prints: plain data (JSON-ready), the architecture summarised and in full."""
-    from rtvla_edge.stats import count_parameters
-
-    return {
-        "path": str(loaded.path),
-        "source_format": loaded.source_format,
-        "kind": loaded.config.kind,
-        "parameters": count_parameters(loaded.model),
-        "architecture": architecture_summary(loaded.config),
-        "metadata": loaded.metadata,
-        "tokenizer": loaded.tokenizer_json is not None,
-        "config": to_dict(loaded.config),
-    }
-
-
-def architecture_summary(config: ModelConfig) -> dict[str, str]:
-    """One line per branch: the numbers a reader checks first."""
-    h, w = config.preprocess.resize_hw
-
-    def stack(t) -> str:
-        return f"{t.layers} layers, {t.hidden} wide, {t.heads} heads ({t.kv_heads} KV), FFN {t.ffn}"
-
-    if config.kind == "student":
-        v, d, r, dec = config.vision, config.driving, config.resampler, config.decoder
-        return {
-            "vision": f"EVA-02 {v.width} wide, {v.depth} deep, {v.heads} heads, patch {v.patch_size}, "
-                      f"input {h}x{w} ({config.grid_hw[0] * config.grid_hw[1]} tokens)",
-            "driving": f"{stack(d.transformer)}; {d.num_queries} queries, {d.num_path} path + "
-                       f"{d.num_speed} speed waypoints",
-            "resampler": f"{r.num_latents} latents, depth {r.depth}, {r.heads} heads x {r.dim_head}",
-            "decoder": f"{stack(dec.transformer)}; vocab {dec.vocab_size}, "
-                       f"{'tied' if dec.tie_embeddings else 'untied'} head",
-        }
-    v, llm = config.vision, config.llm
-    return {
-        "vision": f"InternViT {v.width} wide, {v.depth} deep, {v.heads} heads, patch {v.patch_size}, "
-                  f"{config.num_tiles} tiles of {v.image_size} (input {h}x{w})",
-        "llm": f"{stack(llm.transformer)}; vocab {llm.vocab_size}, "
-               f"{'tied' if llm.tie_embeddings else 'untied'} head",
-        "driving": f"{config.num_path} path + {config.num_speed} speed waypoints",
-    }
-
-
 # --- reading -------------------------------------------------------------------------------------
 def load_checkpoint(path, profile: str | None = None) -> LoadedCheckpoint:
     """Read a checkpoint as untrusted input and return the model with its weights loaded.

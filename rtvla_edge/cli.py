@@ -136,7 +136,8 @@ def info_cmd(checkpoint: str, profile: str | None, as_json: bool) -> None:
     rtvla-edge info ckpt.pt
     rtvla-edge info lightning.ckpt --profile rtvla-small --json
     """
-    from rtvla_edge.checkpoint import describe, load_checkpoint
+    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.stats import describe
 
     info = describe(load_checkpoint(checkpoint, profile=profile))
     lines = [f"{info['path']}: {info['kind']} ({info['source_format']} format), "
