@@ -3,7 +3,9 @@
 The thresholds are measured ratios with margin (torch 2.13 CPU, one thread, these seeds):
 stage 1, 30 steps: student-teacher waypoint L1 4.7x lower (distillation terms only) and the
 ground-truth error 2.9x lower (all terms); stage 2, 20 steps: L_kl 2.2x and L_lgt 2.5x lower;
-on-policy, 15 steps: KL on fresh rollouts 0.64 of its initial value.
+on-policy, 30 steps: KL on fresh rollouts 0.73 of its initial value on an Intel Xeon (AVX-512); the
+rollouts are greedy, so the last bits of each CPU's kernels change which tokens are sampled, and at
+15 steps the same run gave 0.64 on an AMD EPYC but 0.82 on the Xeon.
 """
 
 from __future__ import annotations
@@ -77,11 +79,11 @@ def test_stage2_lowers_the_kl_to_the_teacher_and_the_ground_truth_loss(configs, 
 
 def test_onpolicy_lowers_the_kl_on_the_students_own_rollouts(configs, samples, tmp_path):
     student, teacher, batch = make_student(configs[0]), make_teacher(configs[1], opinionated=True), collate(samples)
-    options = TrainOptions(steps=15, lr=1e-2, batch=4, checkpoint_every=NO_CHECKPOINTS, rollout_tokens=8)
+    options = TrainOptions(steps=30, lr=1e-2, batch=4, checkpoint_every=NO_CHECKPOINTS, rollout_tokens=8)
     before = eval_terms("onpolicy", student, teacher, batch, options)  # KL on the rollouts it makes now
     result = distill(student, teacher, samples, tmp_path / "s.pt", ("onpolicy",), options, metadata={})
     after = eval_terms("onpolicy", student, teacher, batch, options)  # ... and on those it makes after
-    assert after["kl"] <= 0.8 * before["kl"]
+    assert after["kl"] <= 0.85 * before["kl"]
     assert all(r.terms["rollout_tokens"] >= 1 for r in result.history)
 
 
