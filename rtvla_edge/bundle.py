@@ -1,8 +1,11 @@
 """Export: checkpoint -> a verified deployment bundle directory (design.md section 3).
 
 The bundle is assembled in a hidden sibling directory and renamed into place only after every
-graph exported, passed `onnx.checker`, and passed parity against the checkpoint: a failed export
-leaves nothing behind at the output path.
+graph exported, passed `onnx.checker`, and passed parity against the checkpoint: a failed or
+interrupted export (SIGINT, SIGTERM) leaves nothing behind at the output path, and `--force`
+replaces only a bundle, never a directory that holds anything else (`rtvla_edge.publish`).
+Every graph carries the digest of the manifest (`runtime.binding`), so no manifest field can be
+edited unnoticed; `sign` adds an Ed25519 signature over the manifest (`runtime.signature`).
 """
 
 from __future__ import annotations
@@ -11,7 +14,6 @@ import json
 import os
 import shutil
 import time
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,13 +24,24 @@ from rtvla_edge.errors import ExportError, OutputDirError, ParityError
 from rtvla_edge.parity import ParityReport
 from rtvla_edge.parity_runs import PARITY_TOKENS
 from rtvla_edge.profiles import Tolerance, load_profile
-from rtvla_edge.runtime.manifest import BUNDLE_FORMAT, MANIFEST_NAME, SCHEMA_VERSION, sha256_file
+from rtvla_edge.publish import check_target, remove_stale, staging, swap_in, terminate_as_exit
+from rtvla_edge.runtime.binding import BINDING_KEY, UNBOUND_FIELDS, bind_graphs
+from rtvla_edge.runtime.manifest import BUNDLE_FORMAT, MANIFEST_NAME, SCHEMA_VERSION, is_bundle_dir, sha256_file
 from rtvla_edge.runtime.preprocess import describe as describe_preprocess
 from rtvla_edge.scenes import read_image_folder
 
 DEFAULT_OPSET = 18
+# Opsets with which both model kinds export, pass onnx.checker and parity (tested in
+# tests/test_export.py::test_every_offered_opset_exports; see OPSETS_FAILING for the others).
+OPSETS = (18, 19, 20, 21, 22, 23)
 PARITY_NAME = "parity.json"
 TOKENIZER_NAME = "tokenizer.json"
+# The most positions (latents or image embeddings, prompt, commentary) a generation may hold in its
+# KV cache. The decoders' RoPE is computed from position ids, so this is a memory bound, not a
+# table size: 4,096 positions are 25 MB of KV per sample for rtvla-small's decoder and 101 MB for
+# SimLingo's Qwen2-0.5B, while a commentary is ~100 tokens after a prefix of 47 (rtvla-small) or
+# ~560 (SimLingo) positions.
+MAX_POSITIONS = 4096
 
 
 @dataclass
@@ -54,16 +67,16 @@ def tolerance_for(loaded: LoadedCheckpoint, profile: str | None, precision: str)
     return source.tolerance(precision), source.name
 
 
-def check_output_dir(out: Path, force: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise OutputDirError(f"output {out}: expected a directory path, found a file")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise OutputDirError(f"output {out}: exists and is not empty (pass --force to replace it)")
-    parent = out.parent if out.parent != Path("") else Path(".")
-    if not parent.is_dir():
-        raise OutputDirError(f"output {out}: parent directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputDirError(f"output {out}: cannot write in {parent} (permission denied)")
+def check_output_dir(out: Path, force: bool, inputs=()) -> None:
+    """What export may write or, with `force`, replace (rtvla_edge.publish.check_target)."""
+    check_target(out, force=force, is_ours=is_bundle_dir, kind="bundle", inputs=inputs)
+
+
+def check_opset(opset: object) -> int:
+    if isinstance(opset, bool) or opset not in OPSETS:
+        raise ExportError(f"opset: expected one of {list(OPSETS)}, the opsets both model kinds export with, "
+                          f"found {opset!r}")
+    return int(opset)
 
 
 def versions() -> dict[str, str]:
@@ -101,8 +114,12 @@ def build_manifest(loaded: LoadedCheckpoint, specs, opset: int, precision: str, 
             "prompt_ids": list(config.language.prompt_ids),
             "stop_ids": list(config.language.stop_ids),
             "max_new_tokens": config.language.max_new_tokens,
+            "max_positions": MAX_POSITIONS,
         },
         "tokenizer": TOKENIZER_NAME if tokenizer else None,
+        "binding": {"metadata_key": BINDING_KEY, "in": "every graph's metadata_props",
+                    "digest": "sha256 of this manifest as canonical JSON (sorted keys, no whitespace, ASCII), "
+                              f"without {list(UNBOUND_FIELDS)}"},
         "files": {},
         "parity": None,
     }
@@ -144,46 +161,59 @@ def metadata_props(loaded: LoadedCheckpoint, opset: int, precision: str) -> dict
 def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | None = None, opset: int = DEFAULT_OPSET,
                   images: str | Path | None = None, tokenizer: str | Path | None = None, samples: int = 4,
                   force: bool = False, fuse_rope: bool = False, parity_tokens: int = PARITY_TOKENS,
-                  progress=lambda message: None) -> ExportResult:
+                  sign: str | Path | None = None, progress=lambda message: None) -> ExportResult:
     """Export, check and prove a bundle; `parity_tokens` greedy tokens are compared (32 by default;
-    fewer only where time forbids, e.g. the demo's true-size teacher, and the report says how many)."""
+    fewer only where time forbids, e.g. the demo's true-size teacher, and the report says how many).
+    `sign`: an Ed25519 private key file; the bundle then carries manifest.sig."""
     start = time.perf_counter()
     out = Path(out)
-    check_output_dir(out, force)
+    opset = check_opset(opset)
+    inputs = [("the checkpoint", Path(checkpoint))]
+    inputs += [("the --images folder", Path(images))] if images is not None else []
+    inputs += [("the tokenizer", Path(tokenizer))] if tokenizer is not None else []
+    check_output_dir(out, force, inputs)
+    signing_key = None
+    if sign is not None:  # a bad key fails now, not after minutes of export
+        from rtvla_edge.runtime.signature import load_private_key
+
+        signing_key = load_private_key(sign)
     if images is not None:
         read_image_folder(images)  # fail before minutes of export, not after
     if tokenizer is not None:
         _check_tokenizer(Path(tokenizer))
+    for line in remove_stale(out):
+        progress(line)
     progress(f"load {checkpoint}")
     loaded = load_checkpoint(checkpoint, profile)
     precision = "fp32"
     tolerance, tolerance_source = tolerance_for(loaded, profile, precision)
-    staging = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
-    try:
-        staging.mkdir()
-    except OSError as exc:  # root passes os.access everywhere; the filesystem has the last word
-        raise OutputDirError(f"output {out}: cannot write in {out.parent} ({exc.strerror})") from None
-    try:
-        specs = _export_graphs(loaded, staging, opset, precision, progress, fuse_rope)
-        if tokenizer is not None:
-            shutil.copyfile(tokenizer, staging / TOKENIZER_NAME)
-        manifest = build_manifest(loaded, specs, opset, precision, str(tokenizer) if tokenizer else None)
-        write_manifest(staging, manifest)
-        progress(f"validate: parity against {Path(checkpoint).name} on {samples} samples")
-        report = run_parity(loaded, staging, tolerance, samples, images, parity_tokens)
-        report.tolerance_source = tolerance_source
-        (staging / PARITY_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
-        if not report.passed:
-            raise ParityError("export: parity failed, no bundle written: " + "; ".join(report.failures()), report)
-        manifest["parity"] = report.summary()
-        write_manifest(staging, manifest)
-        progress(f"save {out}")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(staging, out)
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging, ignore_errors=True)
+    with terminate_as_exit():  # SIGTERM unwinds like SIGINT: the finally below removes the staging dir
+        built = staging(out)
+        try:
+            specs = _export_graphs(loaded, built, opset, precision, progress, fuse_rope)
+            if tokenizer is not None:
+                shutil.copyfile(tokenizer, built / TOKENIZER_NAME)
+            manifest = build_manifest(loaded, specs, opset, precision, str(tokenizer) if tokenizer else None)
+            bind_graphs(built, manifest)  # before hashing: the graphs' hashes cover the digest they hold
+            write_manifest(built, manifest)
+            progress(f"validate: parity against {Path(checkpoint).name} on {samples} samples")
+            report = run_parity(loaded, built, tolerance, samples, images, parity_tokens)
+            report.tolerance_source = tolerance_source
+            (built / PARITY_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
+            if not report.passed:
+                raise ParityError("export: parity failed, no bundle written: " + "; ".join(report.failures()), report)
+            manifest["parity"] = report.summary()
+            write_manifest(built, manifest)
+            if signing_key is not None:
+                from rtvla_edge.runtime.signature import sign_manifest
+
+                progress(f"sign manifest.json with key {sign_manifest(built, signing_key)}")
+            progress(f"save {out}")
+            check_output_dir(out, force, inputs)  # again: the directory may have changed meanwhile
+            swap_in(built, out)
+        finally:
+            if built.exists():
+                shutil.rmtree(built, ignore_errors=True)
     return ExportResult(out, manifest, report, time.perf_counter() - start)
 
 
@@ -228,18 +258,26 @@ def _check_tokenizer(path: Path) -> None:
 @dataclass
 class ValidateResult:
     report: ParityReport
-    saved: Path
+    saved: Path | None  # where the JSON report was written, when asked for
     checkpoint_matches: bool  # the checkpoint is the one the bundle was exported from
 
 
 def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: str | None = None, samples: int = 4,
-                    images: str | Path | None = None, progress=lambda message: None) -> ValidateResult:
-    """Re-run parity of an existing bundle against a checkpoint; the report is saved under reports/."""
+                    images: str | Path | None = None, report_path: str | Path | None = None, trusted_keys=None,
+                    progress=lambda message: None) -> ValidateResult:
+    """Re-run parity of an existing bundle against a checkpoint, preprocessing as its manifest says
+    (what the runtime does). Reads the bundle only: a deployed, read-only bundle validates; the JSON
+    report goes to `report_path` when given (atomically), never into the bundle."""
+    from rtvla_edge.parity_runs import manifest_mismatches
     from rtvla_edge.runtime.manifest import open_bundle
 
     bundle_dir = Path(bundle_dir)
+    if report_path is not None:
+        report_path = Path(report_path)
+        if report_path.is_dir() or not report_path.parent.is_dir():
+            raise OutputDirError(f"--report {report_path}: expected a file path in an existing directory")
     progress(f"verify {bundle_dir}")
-    bundle = open_bundle(bundle_dir)  # hashes first: a tampered file is named before any inference
+    bundle = open_bundle(bundle_dir, trusted_keys)  # hashes first: a tampered file is named before any inference
     if images is not None:
         read_image_folder(images)
     progress(f"load {checkpoint}")
@@ -251,11 +289,14 @@ def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: 
     progress(f"parity on {samples} samples")
     report = run_parity(loaded, bundle_dir, tolerance, samples, images)
     report.tolerance_source = source
-    reports = bundle_dir / "reports"
-    reports.mkdir(exist_ok=True)
-    saved = reports / f"validate-{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:4]}.json"
-    data = {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches}
-    tmp = saved.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, saved)
-    return ValidateResult(report, saved, matches)
+    report.manifest_mismatches = manifest_mismatches(loaded.config, bundle)
+    if report_path is not None:
+        data = {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches}
+        tmp = report_path.with_name(f".{report_path.name}.tmp")
+        try:
+            tmp.write_text(json.dumps(data, indent=2) + "\n")
+            os.replace(tmp, report_path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise OutputDirError(f"--report {report_path}: could not be written ({exc.strerror})") from None
+    return ValidateResult(report, report_path, matches)

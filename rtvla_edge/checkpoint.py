@@ -21,7 +21,7 @@ from __future__ import annotations
 import datetime
 import os
 import pickle
-import tempfile
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -96,12 +96,18 @@ def save_checkpoint(path, model, config: ModelConfig, *, metadata: dict | None =
 
 def atomic_torch_save(path: Path, payload) -> None:
     """torch.save into a temp file beside `path`, fsync, rename: `path` is either the old file or the
-    complete new one, never half of it."""
+    complete new one, never half of it.
+
+    The temp file is created with mode 0666 less the umask, as `open()` would create `path` itself
+    (tempfile.mkstemp forces 0600): a checkpoint holds no secret, and a team that shares one via a
+    group umask of 002 should not have to chmod every file a run writes.
+    """
     import torch
 
     directory = path.parent
+    tmp_name = str(directory / f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
     try:
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+        fd = os.open(tmp_name, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     except OSError as exc:
         raise CheckpointError(f"checkpoint {path}: cannot write in {directory} ({exc.strerror})") from None
     try:
@@ -130,6 +136,8 @@ def init_checkpoint(profile: str, path, *, seed: int = 0, force: bool = False) -
     from rtvla_edge.profiles import load_profile
 
     path = Path(path)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**64:
+        raise ConfigError(f"seed: expected an int in [0, 2**64), what torch.manual_seed takes, found {seed!r}")
     if path.exists() and not force:
         raise CheckpointError(f"checkpoint {path}: expected a new file, found an existing one; "
                               f"pass --force to replace it")

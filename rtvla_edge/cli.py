@@ -20,14 +20,35 @@ import click
 import rtvla_edge
 from rtvla_edge.errors import ParityError, RtvlaError
 
+# Kept in step with rtvla_edge.bundle.OPSETS (a test checks), without importing the torch side here.
+EXPORT_OPSETS = (18, 19, 20, 21, 22, 23)
+SEED_RANGE = click.IntRange(0, 2**64 - 1)  # what torch.manual_seed takes
+
 EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_USAGE = 2
 EXIT_PARITY = 3
 
 
+def _set_debug(ctx: click.Context, param, value: bool) -> None:
+    if value:
+        ctx.meta["rtvla_edge.debug"] = True  # ctx.meta is shared by the group and its commands
+
+
+def debug_option(f):
+    return click.option("--debug", is_flag=True, expose_value=False, is_eager=True, callback=_set_debug,
+                        help="Show the full traceback on errors.")(f)
+
+
 class _Main(click.Group):
-    """Turns library errors into a clean message and an exit code (or a traceback under --debug)."""
+    """Turns library errors into a clean message and an exit code (or a traceback under --debug).
+
+    Every command also takes `--debug` itself, so it works after the command name as well as before.
+    """
+
+    def add_command(self, cmd: click.Command, name: str | None = None) -> None:
+        debug_option(cmd)
+        super().add_command(cmd, name)
 
     def invoke(self, ctx: click.Context):
         try:
@@ -40,10 +61,9 @@ class _Main(click.Group):
 
 
 @click.group(cls=_Main)
-@click.option("--debug", is_flag=True, help="Show the full traceback on errors.")
+@debug_option
 @click.version_option(rtvla_edge.__version__, prog_name="rtvla-edge")
-@click.pass_context
-def main(ctx: click.Context, debug: bool) -> None:
+def main() -> None:
     """Take a distilled RT-VLA driving model from a PyTorch checkpoint to a car.
 
     \b
@@ -51,7 +71,6 @@ def main(ctx: click.Context, debug: bool) -> None:
     rtvla-edge init --profile rtvla-tiny -o ckpt.pt --seed 0
     rtvla-edge info ckpt.pt
     """
-    ctx.meta["rtvla_edge.debug"] = debug
 
 
 # --- shared options and output ---------------------------------------------------------------------
@@ -81,7 +100,8 @@ def progress(message: str) -> None:
 @main.command("init")
 @profile_option(required=True)
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Checkpoint file to write.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Seed for the random initialisation.")
+@click.option("--seed", default=0, show_default=True, type=SEED_RANGE,
+              help="Seed for the random initialisation (0 to 2**64 - 1, what torch.manual_seed takes).")
 @click.option("--force", is_flag=True, help="Replace an existing output file.")
 @json_option
 def init_cmd(profile: str, output: str, seed: int, force: bool, as_json: bool) -> None:
@@ -154,15 +174,19 @@ def info_cmd(checkpoint: str, profile: str | None, as_json: bool) -> None:
 @click.option("-o", "--output", default="bundle", show_default=True, type=click.Path(file_okay=False),
               help="Bundle directory to write.")
 @profile_option(help="Architecture of a Lightning checkpoint or bare state dict (built-in name or .toml).")
-@click.option("--opset", default=18, show_default=True, type=click.IntRange(17, 23), help="ONNX opset.")
+@click.option("--opset", default="18", show_default=True, type=click.Choice([str(v) for v in EXPORT_OPSETS]),
+              callback=lambda ctx, param, value: int(value), help="ONNX opset (those both model kinds export with).")
 @click.option("--images", type=click.Path(file_okay=False), help="Folder of camera frames for parity (default: synthetic scenes).")
 @click.option("--tokenizer", type=click.Path(dir_okay=False), help="A Hugging Face tokenizer.json to ship in the bundle.")
 @click.option("--samples", default=4, show_default=True, type=click.IntRange(1, 256), help="Parity samples.")
 @click.option("--force", is_flag=True, help="Replace an existing, non-empty output directory.")
 @click.option("--fuse-rope", is_flag=True,
               help="Fuse the student's EVA-02 RoPE into onnxruntime's RotaryEmbedding (faster; onnxruntime-only graph).")
+@click.option("--sign", "sign_key", type=click.Path(dir_okay=False),
+              help="Sign the bundle with this Ed25519 private key (rtvla-edge keygen); writes manifest.sig.")
 @json_option
-def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, as_json) -> None:
+def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, sign_key,
+               as_json) -> None:
     """Export a checkpoint to a verified deployment bundle (ONNX graphs + manifest).
 
     The bundle appears only if every graph exported, passed onnx.checker and passed parity
@@ -172,12 +196,13 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
     \b
     rtvla-edge export ckpt.pt -o bundle
     rtvla-edge export ckpt.pt -o bundle --tokenizer tokenizer.json --images frames/ --force
+    rtvla-edge export ckpt.pt -o bundle --sign signing.key
     """
     from rtvla_edge.bundle import export_bundle
     from rtvla_edge.parity import format_report
 
     result = export_bundle(checkpoint, output, profile=profile, opset=opset, images=images, tokenizer=tokenizer,
-                           samples=samples, force=force, fuse_rope=fuse_rope, progress=progress)
+                           samples=samples, force=force, fuse_rope=fuse_rope, sign=sign_key, progress=progress)
     files = result.manifest["files"]
     sizes = {name: (result.bundle / name).stat().st_size for name in files}
     data = {"bundle": str(result.bundle), "seconds": round(result.seconds, 2), "bytes": sizes,
@@ -194,24 +219,30 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
 @profile_option(help="Architecture of a Lightning checkpoint or bare state dict (built-in name or .toml).")
 @click.option("--samples", default=4, show_default=True, type=click.IntRange(1, 256), help="Parity samples.")
 @click.option("--images", type=click.Path(file_okay=False), help="Folder of camera frames (default: synthetic scenes).")
+@click.option("--report", "report_path", type=click.Path(dir_okay=False), help="Also write the JSON report to this file.")
+@click.option("--trusted-key", "trusted_keys", multiple=True, type=click.Path(dir_okay=False),
+              help="Require a signature by this Ed25519 public key (repeatable).")
 @json_option
-def validate_cmd(bundle, checkpoint, profile, samples, images, as_json) -> None:
+def validate_cmd(bundle, checkpoint, profile, samples, images, report_path, trusted_keys, as_json) -> None:
     """Prove a bundle computes what its checkpoint computes (tensors and greedy tokens).
 
     Exit 0 when parity holds, 3 when it ran and failed, 1 on an error (e.g. a tampered bundle).
-    The JSON report is also saved under BUNDLE/reports/.
+    Reads the bundle only (a read-only, deployed bundle validates); --report saves the JSON report.
 
     \b
     rtvla-edge validate bundle --ckpt ckpt.pt
-    rtvla-edge validate bundle --ckpt ckpt.pt --samples 16 --images frames/ --json
+    rtvla-edge validate bundle --ckpt ckpt.pt --samples 16 --images frames/ --json --report parity.json
+    rtvla-edge validate bundle --ckpt ckpt.pt --trusted-key signing.pub
     """
     from rtvla_edge.bundle import validate_bundle
     from rtvla_edge.parity import format_report
 
-    result = validate_bundle(bundle, checkpoint, profile=profile, samples=samples, images=images, progress=progress)
-    data = {**result.report.to_json(), "report_file": str(result.saved),
+    result = validate_bundle(bundle, checkpoint, profile=profile, samples=samples, images=images,
+                             report_path=report_path, trusted_keys=list(trusted_keys) or None, progress=progress)
+    data = {**result.report.to_json(), "report_file": str(result.saved) if result.saved else None,
             "checkpoint_matches_export": result.checkpoint_matches}
-    emit(data, as_json, format_report(result.report) + f"\nreport saved to {result.saved}")
+    saved = f"\nreport saved to {result.saved}" if result.saved else ""
+    emit(data, as_json, format_report(result.report) + saved)
     if not result.report.passed:
         raise ParityError("validate: parity failed: " + "; ".join(result.report.failures()), result.report)
 
@@ -429,7 +460,7 @@ def demo_cmd(budget, as_json) -> None:
 @click.option("--rollout-tokens", type=click.IntRange(1), help="On-policy rollout length (default: the student's max_new_tokens).")
 @click.option("--weight", "weights", multiple=True, metavar="NAME=VALUE",
               help="A loss weight or the KL temperature: gt, vision, query, waypoint, language_gt, kl, temperature.")
-@click.option("--seed", default=0, show_default=True, type=int, help="Student and projection init, batch order.")
+@click.option("--seed", default=0, show_default=True, type=SEED_RANGE, help="Student and projection init, batch order.")
 @click.option("--resume", is_flag=True, help="Continue the run saved at OUTPUT (and OUTPUT.state).")
 @json_option
 def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, batch, checkpoint_every, rollout_tokens,
@@ -467,7 +498,7 @@ def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, ba
 @click.option("-o", "--output", required=True, type=click.Path(file_okay=False), help="New data folder.")
 @click.option("--student-profile", default="rtvla-small", show_default=True, metavar="NAME_OR_TOML")
 @click.option("--teacher-profile", default="simlingo", show_default=True, metavar="NAME_OR_TOML")
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--seed", default=0, show_default=True, type=SEED_RANGE)
 @json_option
 def distill_data_cmd(samples, output, student_profile, teacher_profile, seed, as_json) -> None:
     """Write a synthetic distillation data folder (frames, ego state, waypoints, commentary).
@@ -488,6 +519,12 @@ def distill_data_cmd(samples, output, student_profile, teacher_profile, seed, as
     result = {"data": str(path), "samples": samples, "student_hw": list(student.config.preprocess.resize_hw),
               "teacher_hw": list(teacher.config.preprocess.resize_hw)}
     emit(result, as_json, f"wrote {path}: {samples} synthetic samples for {student.name} / {teacher.name}")
+
+
+from rtvla_edge.signing.cli import keygen_cmd, sign_cmd  # noqa: E402 (registered after the group exists)
+
+main.add_command(keygen_cmd)
+main.add_command(sign_cmd)
 
 
 def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:

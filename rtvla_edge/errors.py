@@ -60,7 +60,21 @@ class BundleError(RtvlaError):
 
 
 class BundleIntegrityError(BundleError):
-    """A file's sha256 does not match the manifest, or a path escapes the bundle directory."""
+    """A file's sha256 does not match the manifest, a path escapes the bundle directory, or the
+    manifest is not the one its graphs were exported with (the digest they carry differs)."""
+
+
+class ManifestSchemaError(BundleError):
+    """A manifest field the runtime reads is missing or of the wrong type or range; `field` names it."""
+
+    def __init__(self, message: str, field: str):
+        super().__init__(message)
+        self.field = field
+
+
+class SignatureError(BundleError):
+    """Trusted keys were given and the bundle is unsigned, signed by another key, or its signature
+    does not verify; or a signing key cannot be read."""
 
 
 class ExportError(RtvlaError):

@@ -87,6 +87,8 @@ def explain_log(log_dir: str | os.PathLike, bundle_dir: str | os.PathLike, *,
     # No warm-up: nothing here has a deadline, and warm-up runs would not change any output.
     runner = DrivingRunner(bundle_dir, providers=providers, allow_downgrade=allow_downgrade, warmup=0)
     language = LanguageRunner(runner.bundle, SessionConfig(providers=providers, allow_downgrade=allow_downgrade))
+    if max_new_tokens is not None:
+        language.max_tokens_for(max_new_tokens)  # within what the decoder holds: refused before any frame runs
     results = []
     for i, entry in enumerate(entries, start=1):
         explanation = explain_frame(runner, language, entry.image, entry.speed, entry.target_points,

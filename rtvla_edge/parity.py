@@ -98,10 +98,14 @@ class ParityReport:
     checks: dict[str, TokenReport] = field(default_factory=dict)  # "greedy tokens ...": token equality
     inputs: str = "synthetic"
     tolerance_source: str = ""  # the profile whose tolerances were applied
+    # Manifest fields the runtime acts on (preprocessing, camera) that differ from the checkpoint's
+    # config: the graphs may agree with torch and the car still drive on other pixels.
+    manifest_mismatches: list[str] = field(default_factory=list)
 
     @property
     def passed(self) -> bool:
-        return all(o.passed for o in self.outputs) and all(c.equal for c in self.checks.values())
+        return (all(o.passed for o in self.outputs) and all(c.equal for c in self.checks.values())
+                and not self.manifest_mismatches)
 
     def failures(self) -> list[str]:
         out = [f"{o.name}: max abs {o.max_abs:.3g} (atol {self.tolerance.atol:g}), max rel {o.max_rel:.3g} "
@@ -109,7 +113,7 @@ class ParityReport:
                f"atol {o.min_atol_to_pass:.3g}" for o in self.outputs if not o.passed]
         out += [f"{name}: first mismatch at sample {c.first_mismatch[0]}, step {c.first_mismatch[1]}"
                 for name, c in self.checks.items() if not c.equal]
-        return out
+        return out + self.manifest_mismatches
 
     def to_json(self) -> dict:
         return {
@@ -117,6 +121,7 @@ class ParityReport:
             "samples": self.samples, "inputs": self.inputs, "tolerance_source": self.tolerance_source,
             "outputs": [asdict(o) for o in self.outputs],
             "checks": {k: asdict(v) for k, v in self.checks.items()},
+            "manifest_mismatches": list(self.manifest_mismatches),
             "failures": self.failures(),
         }
 

@@ -22,10 +22,12 @@ from rtvla_edge.scenes import scene_feeds
 PARITY_TOKENS = 32
 
 
-def driving_feed(config, samples: int, images) -> dict[str, np.ndarray]:
-    """Raw frames -> the runtime's preprocessing -> one batch of driving inputs."""
-    preprocess = Preprocessor(to_dict(config.preprocess))
-    feeds = list(scene_feeds(samples, (config.camera.height, config.camera.width), images))
+def driving_feed(bundle: Bundle, samples: int, images) -> dict[str, np.ndarray]:
+    """Raw frames -> the runtime's preprocessing, as the bundle's manifest describes it (what a car
+    runs) -> one batch of driving inputs."""
+    preprocess = Preprocessor(bundle.config["preprocess"])
+    camera = bundle.manifest["camera"]
+    feeds = list(scene_feeds(samples, (camera["height"], camera["width"]), images))
     return {
         "image": np.concatenate([preprocess(f["frame"]).copy() for f in feeds]),
         "speed": np.stack([f["speed"] for f in feeds]),
@@ -33,9 +35,21 @@ def driving_feed(config, samples: int, images) -> dict[str, np.ndarray]:
     }
 
 
+def manifest_mismatches(config, bundle: Bundle) -> list[str]:
+    """The manifest's preprocessing and camera against the checkpoint config's, field by field."""
+    found = []
+    for section, expected, actual in (("preprocess", to_dict(config.preprocess), bundle.config["preprocess"]),
+                                      ("camera", to_dict(config.camera), bundle.manifest["camera"])):
+        for key in sorted(set(expected) | set(actual)):
+            if expected.get(key) != actual.get(key):
+                found.append(f"manifest {section}.{key} is {actual.get(key)!r}, the checkpoint's config says "
+                             f"{expected.get(key)!r}")
+    return found
+
+
 def student_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=None,
                    tokens: int = PARITY_TOKENS, session_config: SessionConfig = SessionConfig()) -> ParityReport:
-    feed = driving_feed(model.cfg, samples, images)
+    feed = driving_feed(bundle, samples, images)
     with torch.no_grad():
         expected = model(**{k: torch.from_numpy(v) for k, v in feed.items()})
     driving, _ = open_session(bundle.path("driving"), session_config)
@@ -78,7 +92,7 @@ def teacher_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=N
     from rtvla_edge.models.decoder import greedy_generate
     from rtvla_edge.runtime.teacher import TeacherRunner
 
-    feed = driving_feed(model.cfg, samples, images)
+    feed = driving_feed(bundle, samples, images)
     inputs = {k: torch.from_numpy(v) for k, v in feed.items()}
     runner = TeacherRunner(bundle, session_config)
     outputs, checks = [], {}

@@ -39,14 +39,29 @@ Where this differs from SimLingo's agent (team_code/agent_simlingo.py):
 - The first BRAKE_FRAMES controls sent are full brake. SimLingo sends its computed control and
   feeds "brake" only to its filter's motion model, relying on CARLA not moving the car yet.
 - The speed goes to the model as measured; SimLingo rounds it to 0.1 m/s for its text prompt.
+
+The vehicle loop never crashes a route (`run_step`):
+- The leaderboard's speedometer is signed (the forward component of the velocity): a car rolling
+  back on a slope reads slightly negative. Down to -ROLLBACK_MPS (carla_sensors) it is taken as 0 m/s; below that,
+  or above the runner's MAX_SPEED_MPS, or not a finite number, the reading is invalid.
+- A camera frame must be a non-empty uint8 image of exactly the size `sensors()` declared; another
+  size is a fault, never resized.
+- A tick whose inputs are invalid, whose plan is not finite or not plausible
+  (`Plan.output_error`), or that raises anywhere (route planner, runner, controller, recorder)
+  sends a full-brake control; its reason is kept in `faults` (the last MAX_FAULTS), counted in
+  `tick_stats()` and logged as a warning, and the next tick runs as usual.
+- The deadline covers the whole tick, from `run_step`'s entry to the control it returns (JPEG round
+  trip, route planner, runner, controller, recorder), not the graph alone.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import numbers
 import os
+import time
 import tomllib
 from collections import deque
 from dataclasses import dataclass
@@ -58,6 +73,9 @@ import numpy as np
 from rtvla_edge.config import CameraConfig
 from rtvla_edge.errors import InputError
 from rtvla_edge.runtime.controller import Control, WaypointController
+from rtvla_edge.runtime.carla_sensors import (
+    CAMERA_ID, GNSS_ID, IMU_ID, SPEED_ID, check_camera_frame, compass_reading, gnss_reading, reading, speed_reading,
+)
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.recorder import Recorder
 
@@ -73,8 +91,11 @@ JPEG_QUALITY = 95  # cv2's default, what SimLingo's agent round trip uses
 ROUTE_MIN_DISTANCE = 7.5  # m: a route point this close is reached (SimLingo's route_planner_min_distance)
 ROUTE_MAX_DISTANCE = 50.0  # m of route, from the oldest point, searched for reached points
 
-CAMERA_ID, SPEED_ID, GNSS_ID, IMU_ID = "rgb_front", "speed", "gps", "imu"
-SENSOR_IDS = (CAMERA_ID, SPEED_ID, GNSS_ID, IMU_ID)
+MAX_FAULTS = 1000  # faults kept in `faults` (all are counted)
+SAFE_STOP = Control(steer=0.0, throttle=0.0, brake=1.0)
+
+log = logging.getLogger(__name__)
+
 
 
 def get_entry_point() -> str:
@@ -232,12 +253,31 @@ def _vehicle_control_type():
     return carla.VehicleControl
 
 
+@dataclass(frozen=True)
+class TickFault:
+    """A tick that sent SAFE_STOP instead of the model's control, and why."""
+
+    frame_id: int
+    timestamp: float
+    reason: str  # "<ErrorType>: message"
+
+
+@dataclass(frozen=True)
+class TickStats:
+    ticks: int  # run_step calls
+    faults: int  # ticks that braked because of a fault
+    deadline_ms: float
+    deadline_misses: int  # ticks whose whole run_step took longer than deadline_ms
+    last_tick_ms: float
+
+
 def as_recorded(frame: np.ndarray) -> np.ndarray:
     """The BGR image the recorder's log will decode `frame` to (module docstring: frames the model sees)."""
-    if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] not in (3, 4):
+    if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] not in (3, 4) \
+            or frame.size == 0:
         found = f"{frame.dtype} {frame.shape}" if isinstance(frame, np.ndarray) else type(frame).__name__
-        raise InputError(f"input_data[{CAMERA_ID!r}]: expected a uint8 (H, W, 4) BGRA or (H, W, 3) BGR image, "
-                         f"found {found}")
+        raise InputError(f"input_data[{CAMERA_ID!r}]: expected a non-empty uint8 (H, W, 4) BGRA or (H, W, 3) "
+                         f"BGR image, found {found}")
     bgr = cv2.cvtColor(frame, cv2.COLOR_BGRA2BGR) if frame.shape[2] == 4 else frame
     ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(bgr), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     if not ok:
@@ -265,9 +305,16 @@ class RTVLAAgent(_AgentBase):
         self.controller = WaypointController()
         self.recorder = Recorder(max_frames=self.options.record_frames, fps=CARLA_FPS, jpeg_quality=JPEG_QUALITY)
         self.frame_id = -1  # counts run_step calls from 0: the id the log records
+        self.faults: deque[TickFault] = deque(maxlen=MAX_FAULTS)
+        self._fault_count = self._deadline_misses = 0
+        self._last_tick_ms = 0.0
         self._route: RoutePlanner | None = None
         self._compass = 0.0
         self._control_type = _vehicle_control_type()
+
+    def tick_stats(self) -> TickStats:
+        return TickStats(ticks=self.frame_id + 1, faults=self._fault_count, deadline_ms=self.options.deadline_ms,
+                         deadline_misses=self._deadline_misses, last_tick_ms=self._last_tick_ms)
 
     def sensors(self) -> list[dict]:
         """SimLingo's sensor rig: the front camera the bundle was trained with, IMU, GNSS, speedometer."""
@@ -294,27 +341,50 @@ class RTVLAAgent(_AgentBase):
         self._route = None
 
     def run_step(self, input_data: dict, timestamp: float):
+        """One simulator tick -> a VehicleControl. Never raises: a faulty tick brakes (module docstring)."""
+        start = time.perf_counter()
         self.frame_id += 1
-        frame = _reading(input_data, CAMERA_ID)
-        speed = _speed(_reading(input_data, SPEED_ID))
-        position = gnss_to_world(*_gnss(_reading(input_data, GNSS_ID)), self.options.lat_ref, self.options.lon_ref)
-        compass = _compass(_reading(input_data, IMU_ID))
+        try:
+            control = self._drive(input_data, timestamp, start)
+        except Exception as exc:  # the vehicle loop: a crash would end the route, a brake is safe
+            control = SAFE_STOP
+            self._fault(timestamp, f"{type(exc).__name__}: {exc}")
+        tick_ms = (time.perf_counter() - start) * 1e3
+        self._last_tick_ms = tick_ms
+        self._deadline_misses += tick_ms > self.options.deadline_ms
+        return self._control_type(steer=control.steer, throttle=control.throttle, brake=control.brake)
+
+    def _drive(self, input_data: dict, timestamp: float, start: float) -> Control:
+        camera = self.camera
+        frame = check_camera_frame(reading(input_data, CAMERA_ID), camera.height, camera.width)
+        speed = speed_reading(reading(input_data, SPEED_ID))
+        position = gnss_to_world(*gnss_reading(reading(input_data, GNSS_ID)), self.options.lat_ref, self.options.lon_ref)
+        compass = compass_reading(reading(input_data, IMU_ID))
         if compass is not None:  # CARLA's IMU now and then reports NaN: keep the last heading
             self._compass = compass
         target_points = world_to_ego(self._route_planner().step(position), position, self._compass)
 
         plan = self.runner.step(as_recorded(frame), speed, target_points)
+        if not plan.ok:
+            raise InputError(f"driving outputs: {plan.output_error}")
         control = self.controller.step(plan.path, plan.speed_waypoints, speed)
         if self.frame_id < BRAKE_FRAMES:
-            control = Control(steer=0.0, throttle=0.0, brake=1.0)
+            control = SAFE_STOP
         self.recorder.record(frame, frame_id=self.frame_id, timestamp=timestamp, speed=speed,
                              target_points=target_points,
                              plan={"path": plan.path, "speed_waypoints": plan.speed_waypoints,
                                    "latency_ms": plan.latency_ms, "inference_ms": plan.inference_ms,
                                    "deadline_missed": plan.deadline_missed, "steer": control.steer,
                                    "throttle": control.throttle, "brake": control.brake,
-                                   "world_position": position, "compass": self._compass})
-        return self._control_type(steer=control.steer, throttle=control.throttle, brake=control.brake)
+                                   "world_position": position, "compass": self._compass,
+                                   "tick_ms": (time.perf_counter() - start) * 1e3})  # up to this record
+        return control
+
+    def _fault(self, timestamp: object, reason: str) -> None:
+        stamp = float(timestamp) if isinstance(timestamp, numbers.Real) else math.nan
+        self.faults.append(TickFault(self.frame_id, stamp, reason))
+        self._fault_count += 1
+        log.warning("frame %d: braking: %s", self.frame_id, reason)
 
     def dump_recording(self, directory: str | os.PathLike) -> Path:
         """Write the last `record_frames` frames as a log for `rtvla-edge explain` (atomic)."""
@@ -342,52 +412,3 @@ def _plan_point(index: int, entry: object) -> tuple[float, float]:
         raise InputError(f"global_plan_gps[{index}]: expected ({{'lat': deg, 'lon': deg, 'z': m}}, RoadOption), "
                          f"found {entry!r}")
     return float(lat), float(lon)
-
-
-# --- sensor readings ------------------------------------------------------------------------------
-def _reading(input_data: object, sensor_id: str):
-    """The data of `input_data[sensor_id]`, which CARLA's sensor interface delivers as (frame, data)."""
-    if not isinstance(input_data, dict):
-        raise InputError(f"input_data: expected a dict of sensor id -> (frame, data), "
-                         f"found {type(input_data).__name__}")
-    if sensor_id not in input_data:
-        raise InputError(f"input_data: sensor {sensor_id!r} is missing (found {sorted(map(str, input_data))}); "
-                         f"expected every id sensors() declares: {list(SENSOR_IDS)}")
-    entry = input_data[sensor_id]
-    if not isinstance(entry, (tuple, list)) or len(entry) != 2:
-        raise InputError(f"input_data[{sensor_id!r}]: expected a (frame, data) pair, found {type(entry).__name__}")
-    return entry[1]
-
-
-def _numbers(sensor_id: str, data: object, length: int, meaning: str) -> np.ndarray:
-    try:
-        values = np.asarray(data, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"input_data[{sensor_id!r}]: expected {meaning}, found {type(data).__name__} ({exc})") from exc
-    if values.shape != (length,):
-        raise InputError(f"input_data[{sensor_id!r}]: expected {meaning}, found shape {values.shape}")
-    return values
-
-
-def _speed(data: object) -> float:
-    speed = data.get("speed") if isinstance(data, dict) else None
-    if isinstance(speed, bool) or not isinstance(speed, numbers.Real) or not math.isfinite(speed):
-        raise InputError(f"input_data[{SPEED_ID!r}]: expected {{'speed': m/s}} with a finite number, found {data!r}")
-    return float(speed)
-
-
-def _gnss(data: object) -> tuple[float, float]:
-    lat, lon, _alt = _numbers(GNSS_ID, data, 3, "[lat, lon, alt]")
-    if not (math.isfinite(lat) and math.isfinite(lon)):
-        raise InputError(f"input_data[{GNSS_ID!r}]: expected a finite latitude and longitude, found {lat}, {lon}")
-    return float(lat), float(lon)
-
-
-def _compass(data: object) -> float | None:
-    """The heading in radians, or None when the IMU reported NaN."""
-    compass = _numbers(IMU_ID, data, 7, "[ax, ay, az, gx, gy, gz, compass]")[-1]
-    if math.isnan(compass):
-        return None
-    if not math.isfinite(compass):
-        raise InputError(f"input_data[{IMU_ID!r}]: expected a finite compass heading, found {compass}")
-    return float(compass)

@@ -30,6 +30,10 @@ import numpy as np
 from rtvla_edge.errors import InputError
 from rtvla_edge.runtime.checks import finite_number, finite_points
 
+# A waypoint farther than this from the car is not a plan but a fault (the driving runner's own
+# bound, runtime.driving.MAX_WAYPOINT_DISTANCE_M); refusing it also bounds the arithmetic.
+MAX_POINT_DISTANCE_M = 1000.0
+
 
 @dataclass(frozen=True)
 class Control:
@@ -92,8 +96,10 @@ class PIDController:
         return self.kp * error + self.ki * integral + self.kd * derivative
 
 
-def resample_path(path: np.ndarray, spacing: float) -> np.ndarray:
-    """Points every `spacing` metres along the polyline ego origin -> path[0] -> ... -> path[-1].
+def resample_path(path: np.ndarray, spacing: float, max_samples: int | None = None) -> np.ndarray:
+    """Points every `spacing` metres along the polyline ego origin -> path[0] -> ... -> path[-1],
+    at most `max_samples` of them (the controller never aims past its farthest aim point, so a
+    long path costs no more than a short one).
 
     Sample i lies (i + 1) * spacing metres along the path from the car, as in SimLingo. SimLingo
     interpolates with PCHIP (scipy); linear interpolation keeps the runtime free of scipy and, on
@@ -105,11 +111,23 @@ def resample_path(path: np.ndarray, spacing: float) -> np.ndarray:
     moving = segments > 0
     points = np.concatenate([points[:1], points[1:][moving]])
     arc = np.concatenate([[0.0], np.cumsum(segments[moving])])
-    stations = np.arange(spacing, arc[-1], spacing)
+    end = arc[-1] if max_samples is None else min(arc[-1], (max_samples + 0.5) * spacing)
+    stations = np.arange(spacing, end, spacing)
     if stations.size == 0:
         # A path shorter than one spacing (e.g. all points at the origin): SimLingo aims at its end.
         return points[-1:]
     return np.stack([np.interp(stations, arc, points[:, 0]), np.interp(stations, arc, points[:, 1])], axis=1)
+
+
+def near_points(name: str, value: object, *, min_rows: int) -> np.ndarray:
+    """finite_points, each within MAX_POINT_DISTANCE_M of the car."""
+    points = finite_points(name, value, min_rows=min_rows)
+    distance = np.hypot(points[:, 0], points[:, 1])
+    far = int(distance.argmax())
+    if distance[far] > MAX_POINT_DISTANCE_M:
+        raise InputError(f"{name}: expected points within {MAX_POINT_DISTANCE_M:g} m of the ego vehicle, found "
+                         f"{points[far].tolist()} at row {far}, {distance[far]:.4g} m away")
+    return points
 
 
 class WaypointController:
@@ -130,8 +148,8 @@ class WaypointController:
 
     def step(self, path: np.ndarray, speed_waypoints: np.ndarray, speed_mps: float) -> Control:
         # Check everything before touching any state: a rejected frame must not advance the PIDs.
-        path = finite_points("path", path, min_rows=1)
-        speed_waypoints = finite_points("speed_waypoints", speed_waypoints, min_rows=3)
+        path = near_points("path", path, min_rows=1)
+        speed_waypoints = near_points("speed_waypoints", speed_waypoints, min_rows=3)
         speed = finite_number("speed_mps", speed_mps)
 
         throttle, brake = self._longitudinal(speed_waypoints, speed)
@@ -153,7 +171,7 @@ class WaypointController:
 
     def _lateral(self, path: np.ndarray, speed: float) -> float:
         c = self.config
-        dense = resample_path(path, c.path_spacing)
+        dense = resample_path(path, c.path_spacing, max_samples=c.aim_max_samples + 1)
         speed_kmh = speed * 3.6
         aim = int(np.clip(c.aim_speed_scale * speed_kmh + c.aim_speed_offset, c.aim_min_samples, c.aim_max_samples))
         aim_x, aim_y = dense[min(aim, len(dense) - 1)]

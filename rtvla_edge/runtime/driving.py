@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from rtvla_edge.errors import BundleError, InputError
-from rtvla_edge.runtime.manifest import Bundle, GraphInfo, open_bundle
+from rtvla_edge.runtime.manifest import Bundle, GraphInfo, as_bundle
 from rtvla_edge.runtime.preprocess import Preprocessor
 from rtvla_edge.runtime.session import SessionConfig, open_session
 from rtvla_edge.runtime.checks import count, positive_number
@@ -45,6 +45,11 @@ MAX_SPEED_MPS = 100.0
 # One farther than 1 km is a frame error, not a route: world or map coordinates passed as ego ones
 # (UTM eastings are 1e5-1e6 m), or a GNSS fix in degrees scaled wrongly.
 MAX_TARGET_DISTANCE_M = 1000.0
+
+# A predicted waypoint farther than this is not a plan: the model emits 20 path points 1 m apart and
+# 10 speed waypoints over 2.5 s (at most 250 m at MAX_SPEED_MPS). Beyond it, weights or inputs are
+# broken (overflow, a wrong unit), and `Plan.output_error` says so instead of passing it on.
+MAX_WAYPOINT_DISTANCE_M = 1000.0
 
 DRIVING_INPUTS = {"image": "uint8", "speed": "float32", "target_points": "float32"}
 DRIVING_OUTPUTS = ("path", "speed_waypoints", "visual_tokens")
@@ -65,6 +70,13 @@ class Plan:
     inference_ms: float  # the graph run alone
     deadline_missed: bool  # latency_ms > the runner's deadline_ms
     visual_tokens: np.ndarray | None = None  # (N, D) float32 V^S, only with keep_visual_tokens=True
+    # None when path and speed waypoints are finite and within MAX_WAYPOINT_DISTANCE_M; otherwise what
+    # is wrong with them. A plan with an output_error must not be driven on (the CARLA agent brakes).
+    output_error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.output_error is None
 
 
 @dataclass(frozen=True)
@@ -153,8 +165,11 @@ def bind_input(binding, name: str, array: np.ndarray) -> None:
 
 
 class DrivingRunner:
-    """Runs a bundle's driving graph frame by frame, with checked inputs and timing.
+    """Runs a bundle's driving graph frame by frame, with checked inputs, checked outputs and timing.
 
+    bundle: a bundle directory, or a Bundle from `open_bundle` (e.g. one shared with a LanguageRunner).
+    trusted_keys: Ed25519 public keys (runtime.signature); when given, a bundle not signed by one of
+        them is refused with a SignatureError.
     providers: "cpu", "cuda", "tensorrt" (or onnxruntime names), in priority order. A requested
         provider that is missing or did not load is a ProviderError, or with allow_downgrade=True a
         logged downgrade recorded in `status`.
@@ -167,15 +182,15 @@ class DrivingRunner:
         arguments set them.
     """
 
-    def __init__(self, bundle_dir: str | Path, *, providers: tuple[str, ...] | str = ("cpu",),
+    def __init__(self, bundle: str | Path | Bundle, *, providers: tuple[str, ...] | str = ("cpu",),
                  allow_downgrade: bool = False, threads: int | None = None, deadline_ms: float = 50.0,
                  warmup: int = 3, session_config: SessionConfig | None = None,
-                 stats_window: int = DEFAULT_STATS_WINDOW):
+                 stats_window: int = DEFAULT_STATS_WINDOW, trusted_keys=None):
         positive_number("deadline_ms", deadline_ms)
         count("warmup", warmup, minimum=0)
         count("stats_window", stats_window, minimum=1)
         self.session_config = merge_session_config(session_config, providers, allow_downgrade, threads)
-        self.bundle: Bundle = open_bundle(bundle_dir)  # hashes before any graph is loaded
+        self.bundle: Bundle = as_bundle(bundle, trusted_keys)  # hashes (and signature) before any graph loads
         self.graph = driving_graph(self.bundle)
         self.session, self.status = open_session(self.bundle.path("driving"), self.session_config)
         check_session_matches(self.session, self.graph, self.bundle.root)
@@ -196,9 +211,10 @@ class DrivingRunner:
         path = read_only_copy(lane.outputs["path"][0])
         speed_waypoints = read_only_copy(lane.outputs["speed_waypoints"][0])
         visual_tokens = read_only_copy(lane.outputs["visual_tokens"][0]) if keep_visual_tokens else None
+        output_error = check_waypoints(path, speed_waypoints)
         latency_ms = (time.perf_counter() - start) * 1e3
         frame_id, missed = self._log.record(latency_ms, inference_ms)
-        return Plan(frame_id, path, speed_waypoints, latency_ms, inference_ms, missed, visual_tokens)
+        return Plan(frame_id, path, speed_waypoints, latency_ms, inference_ms, missed, visual_tokens, output_error)
 
     def stats(self) -> RunnerStats:
         return self._log.stats()
@@ -216,6 +232,18 @@ class DrivingRunner:
         for _ in range(runs):
             lane.load(frame, 0.0, [[10.0, 0.0], [20.0, 0.0]])
             self.session.run_with_iobinding(lane.binding)
+
+
+def check_waypoints(path: np.ndarray, speed_waypoints: np.ndarray) -> str | None:
+    """What is wrong with a step's outputs, or None. Two reductions over 60 floats: ~2 us a frame."""
+    for name, points in (("path", path), ("speed_waypoints", speed_waypoints)):
+        largest = float(np.abs(points).max())  # NaN propagates through max
+        if not math.isfinite(largest):
+            return f"{name}: the graph produced non-finite values ({int((~np.isfinite(points)).sum())} of {points.size})"
+        if largest > MAX_WAYPOINT_DISTANCE_M:
+            return (f"{name}: the graph produced a point {largest:.4g} m from the ego vehicle, beyond the "
+                    f"{MAX_WAYPOINT_DISTANCE_M:g} m any plan lies within")
+    return None
 
 
 def check_speed(value: object) -> float:

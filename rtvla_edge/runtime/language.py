@@ -20,11 +20,12 @@ from __future__ import annotations
 import numbers
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from rtvla_edge.errors import InputError
-from rtvla_edge.runtime.manifest import Bundle
+from rtvla_edge.runtime.manifest import Bundle, as_bundle
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_session
 from rtvla_edge.tokens import before_stop
 
@@ -66,6 +67,7 @@ class KVDecoder:
         self.session = session
         self.layers, self.kv_heads = graph["num_layers"], graph["num_kv_heads"]
         self.head_dim, self.hidden = graph["head_dim"], graph["hidden"]
+        self.vocab_size = graph["vocab_size"]
         self.output_names = [o.name for o in session.get_outputs()]
         self.past_names = [f"past_key_values.{i}.{kind}" for i in range(self.layers) for kind in ("key", "value")]
         self.present_names = [name.replace("past_key_values", "present") for name in self.past_names]
@@ -95,6 +97,7 @@ class KVDecoder:
         `outputs["logits"]` is (B, V), the last position's. Returned arrays are views of values
         onnxruntime allocated for this call alone: later calls do not overwrite them.
         """
+        check_token_ids("input_ids", input_ids, self.vocab_size)
         batch, new = input_ids.shape[0], inputs_embeds.shape[1] + input_ids.shape[1]
         total = cache.length + new
         binding = self.session.io_binding()
@@ -117,6 +120,32 @@ class KVDecoder:
         outputs = {name: value.numpy() for name, value in values.items() if not name.startswith("present.")}
         outputs["logits"] = outputs["logits"][:, -1]
         return outputs, next_cache
+
+
+def check_token_ids(name: str, ids: object, vocab_size: int) -> None:
+    """Integer ids in [0, vocab_size): onnxruntime's Gather would fail on a larger one with its own
+    message, and silently wrap a negative one to a token from the end of the vocabulary."""
+    if not isinstance(ids, np.ndarray) or ids.dtype.kind not in "iu":
+        found = ids.dtype if isinstance(ids, np.ndarray) else type(ids).__name__
+        raise InputError(f"{name}: expected an integer array of token ids, found {found}")
+    if ids.size and (ids.min() < 0 or ids.max() >= vocab_size):
+        bad = ids[(ids < 0) | (ids >= vocab_size)]
+        raise InputError(f"{name}: expected token ids in [0, {vocab_size}), the decoder's vocabulary, "
+                         f"found {bad[:8].tolist()}")
+
+
+def check_new_tokens(steps: object, used_positions: int, max_positions: int) -> int:
+    """max_new_tokens as an int that fits the decoder: `used_positions` (latents or image embeds,
+    prompt ids, and anything fed after the commentary) plus the new tokens within the bundle's
+    `language.max_positions`, which bounds the KV cache a generation may grow."""
+    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
+        raise InputError(f"max_new_tokens: expected an int >= 0, found {steps!r}")
+    room = max_positions - used_positions
+    if steps > room:
+        raise InputError(f"max_new_tokens: expected at most {max(room, 0)} (the bundle's decoder holds "
+                         f"language.max_positions = {max_positions} positions, {used_positions} of them taken "
+                         f"before the commentary), found {steps}")
+    return int(steps)
 
 
 def positions(batch: int, start: int, count: int) -> np.ndarray:
@@ -173,8 +202,12 @@ def greedy(next_logits, batch: int, steps: int, stop_ids: tuple[int, ...], retur
 
 
 class LanguageRunner:
-    def __init__(self, bundle: Bundle, session_config: SessionConfig = SessionConfig()):
-        self.bundle = bundle
+    """Greedy commentary from a bundle's resampler and decoder. `bundle`: a bundle directory or an
+    opened Bundle; `trusted_keys`: when given, the bundle must be signed by one of them."""
+
+    def __init__(self, bundle: "str | Path | Bundle", session_config: SessionConfig = SessionConfig(), *,
+                 trusted_keys=None):
+        self.bundle = bundle = as_bundle(bundle, trusted_keys)
         self.resampler, status_r = open_session(bundle.path("resampler"), one_shot(session_config))
         self.decoder, status_d = open_session(bundle.path("decoder"), session_config)
         self.status: tuple[SessionStatus, ...] = (status_r, status_d)
@@ -186,7 +219,13 @@ class LanguageRunner:
         self.prompt_ids = np.asarray(bundle.language["prompt_ids"], dtype=np.int64)
         self.stop_ids = tuple(bundle.language["stop_ids"])
         self.max_new_tokens = int(bundle.language["max_new_tokens"])
+        self.max_positions = int(bundle.language["max_positions"])
+        self.num_latents = int(bundle.graphs["resampler"].output("latents").shape[1])
         self._tokenizer = None
+
+    def max_tokens_for(self, steps: object) -> int:
+        """`steps` checked against the room the decoder has after the latents and the prompt."""
+        return check_new_tokens(steps, self.num_latents + len(self.prompt_ids), self.max_positions)
 
     def latents(self, visual_tokens: np.ndarray) -> np.ndarray:
         visual_tokens = check_visual_tokens(visual_tokens, self.visual_shape)
@@ -198,6 +237,7 @@ class LanguageRunner:
     def logits_without_cache(self, latents: np.ndarray, token_ids: np.ndarray) -> np.ndarray:
         """Next-token logits after [latents; prompt; token_ids], recomputed from scratch (past 0)."""
         batch = latents.shape[0]
+        check_token_ids("token_ids", token_ids, self.kv.vocab_size)
         ids = np.concatenate([self.prompt(batch), token_ids], axis=1)
         outputs, _ = self.kv.step(ids, latents, self.kv.empty_cache(batch))
         return outputs["logits"]
@@ -206,9 +246,7 @@ class LanguageRunner:
                  stop_ids: tuple[int, ...] | None = None, return_logits: bool = False) -> Commentary:
         """Greedy commentary for V^S (B, N, Dv): prefill once, then one id per step."""
         stop_ids = self.stop_ids if stop_ids is None else tuple(stop_ids)
-        steps = self.max_new_tokens if max_new_tokens is None else max_new_tokens
-        if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
-            raise InputError(f"max_new_tokens: expected an int >= 0, found {steps!r}")
+        steps = self.max_tokens_for(self.max_new_tokens if max_new_tokens is None else max_new_tokens)
         start = time.perf_counter()
         latents = self.latents(visual_tokens)
         batch = latents.shape[0]

@@ -1,33 +1,41 @@
 """Read and verify a deployment bundle's `manifest.json` (torch-free, onnx-free).
 
-A bundle is trusted only after `open_bundle` has checked, in this order: the manifest exists and is
-of a schema version this code knows; every path the manifest names lies inside the bundle
-directory; every listed file's sha256 matches; every external-data location written inside each
-ONNX graph lies inside the bundle and is a file the manifest lists. Nothing is loaded into
+A bundle is trusted only after `open_bundle` has checked, in this order: when trusted keys are
+given, the Ed25519 signature over manifest.json (`runtime.signature`); the manifest is JSON of a
+format and schema version this code knows, and every field the runtime reads has the type and range
+it needs (`runtime.schema`); every path the manifest names lies inside the bundle directory; every
+listed file's sha256 matches; every external-data location written inside each ONNX graph lies
+inside the bundle and is a file the manifest lists; every graph carries the digest of this very
+manifest (`runtime.binding`), so no field of it was edited after export. Nothing is loaded into
 onnxruntime before that.
 
-Why read the ONNX files ourselves: the manifest is not signed, so whoever can edit a graph can
-rewrite its hash too. Hashes catch corruption and accidental edits; they cannot stop a graph that
-names `../../somewhere` as its external data. onnxruntime 1.32 refuses such a graph on its own
+Why read the ONNX files ourselves: whoever can edit a graph of an unsigned bundle can rewrite its
+hash too. Hashes catch corruption and accidental edits; they cannot stop a graph that names
+`../../somewhere` as its external data. onnxruntime 1.32 refuses such a graph on its own
 (absolute locations, `..` escapes and symlinks out of the model directory all fail session
 creation with a generic `Fail`), but older releases did not, and a vehicle image may pin one. So
-the locations are read from the protobuf here, with a few lines of wire-format parsing instead of
-the `onnx` package, which a vehicle image does not carry.
+the locations are read from the protobuf here (`runtime.onnx_wire`), without the `onnx` package,
+which a vehicle image does not carry.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import mmap
 from dataclasses import dataclass
 from pathlib import Path
 
 from rtvla_edge.errors import BundleError, BundleIntegrityError
+from rtvla_edge.runtime.binding import verify_binding
+from rtvla_edge.runtime.onnx_wire import external_data_locations
+from rtvla_edge.runtime.schema import check_manifest
 
 BUNDLE_FORMAT = "rtvla-edge/bundle"
-SCHEMA_VERSION = 1
+# 2: manifests bound to their graphs (runtime.binding) and language.max_positions.
+SCHEMA_VERSION = 2
 MANIFEST_NAME = "manifest.json"
+# A manifest is a few hundred kB even for the true-size teacher; a larger one is not ours.
+MAX_MANIFEST_BYTES = 16 << 20
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
@@ -74,6 +82,8 @@ class Bundle:
     root: Path
     manifest: dict
     graphs: dict[str, GraphInfo]
+    manifest_bytes: bytes = b""  # exactly what was read and verified: what a signature covers
+    signed_by: str | None = None  # the trusted key's id when opened with trusted_keys
 
     def path(self, name: str) -> Path:
         return self.root / self.graphs[name].file
@@ -92,28 +102,66 @@ class Bundle:
         return self.root / name if name else None
 
 
-def open_bundle(root: str | Path) -> Bundle:
+def open_bundle(root: str | Path, trusted_keys=None) -> Bundle:
+    """Verify and open the bundle at `root`; with `trusted_keys` (public keys, see
+    runtime.signature) it must also carry a signature by one of them."""
     root = Path(root)
     if not root.is_dir():
         found = "a file" if root.exists() else "nothing"
         raise BundleError(f"bundle {root}: expected a bundle directory, found {found}")
-    manifest = read_manifest(root)
+    raw = read_manifest_bytes(root)
+    signed_by = None
+    if trusted_keys is not None:
+        from rtvla_edge.runtime.signature import verify_signature  # needs `cryptography`: only here
+
+        signed_by = verify_signature(root, raw, trusted_keys)
+    manifest = parse_manifest(root, raw)
     graphs = parse_graphs(root, manifest)
     verify_files(root, manifest)
     for name, graph in graphs.items():
         allowed = set(manifest["graphs"][name].get("external_data", []))
         verify_external_data_locations(root, root / graph.file, allowed)
-    return Bundle(root=root, manifest=manifest, graphs=graphs)
+    verify_binding(root, manifest)
+    return Bundle(root=root, manifest=manifest, graphs=graphs, manifest_bytes=raw, signed_by=signed_by)
 
 
-def read_manifest(root: Path) -> dict:
+def as_bundle(bundle: "str | Path | Bundle", trusted_keys=None) -> Bundle:
+    """A runner's bundle argument: a directory (opened and verified here) or an opened Bundle (its
+    signature re-checked against `trusted_keys` when they are given)."""
+    if isinstance(bundle, Bundle):
+        if trusted_keys is not None:
+            from rtvla_edge.runtime.signature import verify_signature
+
+            signed_by = verify_signature(bundle.root, bundle.manifest_bytes, trusted_keys)
+            return Bundle(bundle.root, bundle.manifest, bundle.graphs, bundle.manifest_bytes, signed_by)
+        return bundle
+    if not isinstance(bundle, (str, Path)) and not hasattr(bundle, "__fspath__"):
+        raise BundleError(f"bundle: expected a bundle directory or an opened Bundle, found {type(bundle).__name__}")
+    return open_bundle(bundle, trusted_keys)
+
+
+def read_manifest_bytes(root: Path) -> bytes:
     manifest_path = root / MANIFEST_NAME
     if not manifest_path.is_file():
         raise BundleError(f"bundle {root}: expected a {MANIFEST_NAME}, found none (is this an exported bundle?)")
+    size = manifest_path.stat().st_size
+    if size > MAX_MANIFEST_BYTES:
+        raise BundleError(f"bundle {root}: {MANIFEST_NAME} is {size:,} bytes, expected at most {MAX_MANIFEST_BYTES:,}")
+    return manifest_path.read_bytes()
+
+
+def read_manifest(root: Path) -> dict:
+    return parse_manifest(root, read_manifest_bytes(root))
+
+
+def parse_manifest(root: Path, raw: bytes) -> dict:
+    """The manifest's JSON, of our format and schema version, every field the runtime reads checked."""
     try:
-        manifest = json.loads(manifest_path.read_text())
+        manifest = json.loads(raw.decode("utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise BundleError(f"bundle {root}: {MANIFEST_NAME} is not valid JSON ({exc})") from None
+    except RecursionError:  # nesting deeper than the parser's stack: never a manifest of ours
+        raise BundleError(f"bundle {root}: {MANIFEST_NAME} nests too deeply to be a manifest") from None
     if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
         found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
         raise BundleError(f"bundle {root}: expected format {BUNDLE_FORMAT!r}, found {found!r}")
@@ -123,12 +171,18 @@ def read_manifest(root: Path) -> dict:
             f"bundle {root}: manifest schema version {version!r} is not one this rtvla-edge reads "
             f"(expected {SCHEMA_VERSION}); re-export the bundle or upgrade rtvla-edge"
         )
-    files = manifest.get("files")
-    if not isinstance(files, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
-        raise BundleError(f"bundle {root}: manifest 'files' must map relative paths to sha256 strings")
-    if not isinstance(manifest.get("graphs"), dict) or not manifest["graphs"]:
-        raise BundleError(f"bundle {root}: manifest lists no graphs")
+    check_manifest(root, manifest)
     return manifest
+
+
+def is_bundle_dir(path: Path) -> bool:
+    """Whether `path` holds a manifest of ours (format tag), whatever its version or state: the test
+    for a directory that `export --force` may replace."""
+    try:
+        data = json.loads((path / MANIFEST_NAME).read_bytes()[:MAX_MANIFEST_BYTES].decode("utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(data, dict) and data.get("format") == BUNDLE_FORMAT
 
 
 def parse_graphs(root: Path, manifest: dict) -> dict[str, GraphInfo]:
@@ -206,99 +260,3 @@ def verify_external_data_locations(root: Path, onnx_path: Path, allowed: set[str
             raise BundleIntegrityError(f"{where}, which escapes the bundle directory")
         if path.relative_to(bundle).as_posix() not in allowed:
             raise BundleIntegrityError(f"{where}, which the manifest does not list for this graph")
-
-
-# --- ONNX protobuf, just enough to find external-data locations -------------------------------
-# Each message type -> {field number: message type of that field}, for the fields that can hold a
-# TensorProto at any depth (subgraphs of If/Loop, function bodies, training graphs, sparse tensors).
-# Numbers from onnx.proto; tests check them against the onnx package's own descriptors.
-ONNX_MESSAGE_FIELDS = {
-    "ModelProto": {7: "GraphProto", 20: "TrainingInfoProto", 25: "FunctionProto"},
-    "TrainingInfoProto": {1: "GraphProto", 2: "GraphProto"},
-    "FunctionProto": {7: "NodeProto", 11: "AttributeProto"},
-    "GraphProto": {1: "NodeProto", 5: "TensorProto", 15: "SparseTensorProto"},
-    "NodeProto": {5: "AttributeProto"},
-    "AttributeProto": {5: "TensorProto", 6: "GraphProto", 10: "TensorProto", 11: "GraphProto",
-                       22: "SparseTensorProto", 23: "SparseTensorProto"},
-    "SparseTensorProto": {1: "TensorProto", 2: "TensorProto"},
-}
-TENSOR_NAME, TENSOR_EXTERNAL_DATA = 8, 13  # TensorProto.name, TensorProto.external_data
-ENTRY_KEY, ENTRY_VALUE = 1, 2  # StringStringEntryProto
-
-
-class _Malformed(Exception):
-    pass
-
-
-def external_data_locations(onnx_path: Path) -> list[tuple[str, str]]:
-    """(tensor name, location) of every tensor in the file that names external data."""
-    try:
-        with open(onnx_path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
-            return _locations(buf)
-    except (_Malformed, ValueError) as exc:  # mmap raises ValueError on an empty file
-        raise BundleError(f"bundle graph {onnx_path}: not a readable ONNX model ({exc})") from None
-
-
-def _locations(buf) -> list[tuple[str, str]]:
-    found = []
-    stack = [("ModelProto", 0, len(buf))]  # explicit stack: nesting depth is the file's to choose
-    while stack:
-        kind, start, end = stack.pop()
-        if kind == "TensorProto":
-            name, locations = "", []
-            for number, begin, stop in _fields(buf, start, end):
-                if number == TENSOR_NAME:
-                    name = _text(buf, begin, stop)
-                elif number == TENSOR_EXTERNAL_DATA:
-                    entry = {n: _text(buf, b, s) for n, b, s in _fields(buf, begin, stop)}
-                    if entry.get(ENTRY_KEY) == "location":
-                        locations.append(entry.get(ENTRY_VALUE, ""))
-            found += [(name, location) for location in locations]
-            continue
-        children = ONNX_MESSAGE_FIELDS[kind]
-        stack += [(children[n], b, s) for n, b, s in _fields(buf, start, end) if n in children]
-    return found
-
-
-def _fields(buf, start: int, end: int):
-    """(field number, start, end) of each length-delimited field of the message in buf[start:end];
-    scalar fields are skipped (none of them can name a file)."""
-    pos = start
-    while pos < end:
-        key, pos = _varint(buf, pos, end)
-        number, wire_type = key >> 3, key & 7
-        if wire_type == 0:
-            _, pos = _varint(buf, pos, end)
-        elif wire_type == 1:
-            pos += 8
-        elif wire_type == 5:
-            pos += 4
-        elif wire_type == 2:
-            length, pos = _varint(buf, pos, end)
-            if pos + length > end:
-                raise _Malformed(f"field {number} runs past the end of its message at byte {pos}")
-            yield number, pos, pos + length
-            pos += length
-        else:  # groups (3, 4) are not used by ONNX; 6, 7 do not exist
-            raise _Malformed(f"unexpected protobuf wire type {wire_type} at byte {pos}")
-    if pos != end:
-        raise _Malformed(f"a field runs past the end of its message at byte {end}")
-
-
-def _varint(buf, pos: int, end: int) -> tuple[int, int]:
-    result = shift = 0
-    while pos < end and shift < 64:
-        byte = buf[pos]
-        pos += 1
-        result |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return result, pos
-        shift += 7
-    raise _Malformed(f"truncated or overlong varint before byte {pos}")
-
-
-def _text(buf, start: int, end: int) -> str:
-    try:
-        return bytes(buf[start:end]).decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise _Malformed(f"a string field is not UTF-8 ({exc})") from None

@@ -11,14 +11,13 @@ their timings differ by the decoding strategy alone.
 
 from __future__ import annotations
 
-import numbers
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from rtvla_edge.errors import InputError
-from rtvla_edge.runtime.language import KVCache, KVDecoder, greedy
+from rtvla_edge.runtime.language import KVCache, KVDecoder, check_new_tokens, greedy
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_session
 from rtvla_edge.tokens import before_stop
@@ -74,6 +73,7 @@ class TeacherRunner:
         self.prefix_names = [o.name for o in self.prefix_session.get_outputs()]
         self.stop_ids = tuple(bundle.language["stop_ids"])
         self.max_new_tokens = int(bundle.language["max_new_tokens"])
+        self.max_positions = int(bundle.language["max_positions"])
 
     def prefix(self, image: np.ndarray, speed: np.ndarray, target_points: np.ndarray) -> dict[str, np.ndarray]:
         """prefix_embeds, commentary_ids, driving_ids and query_embeds of a batch of scenes."""
@@ -103,16 +103,16 @@ class TeacherRunner:
         """
         stop_ids = self.stop_ids if stop_ids is None else tuple(stop_ids)
         steps = self.max_new_tokens if max_new_tokens is None else max_new_tokens
-        if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
-            raise InputError(f"max_new_tokens: expected an int >= 0, found {steps!r}")
+        check_new_tokens(steps, 0, self.max_positions)  # the type, and a first bound before the prefix runs
         start = time.perf_counter()
         prefix = self.prefix(image, speed, target_points)
         prefix_ms = (time.perf_counter() - start) * 1e3
         batch = prefix["prefix_embeds"].shape[0]
         # The next pass feeds `embeds` and `ids` after `cache`.
         cache, embeds, ids = self.kv.empty_cache(batch), prefix["prefix_embeds"], prefix["commentary_ids"]
-        self.kv.reserve(batch, embeds.shape[1] + ids.shape[1] + steps + len(self.after_commentary_ids)
-                        + prefix["query_embeds"].shape[1])
+        around = embeds.shape[1] + ids.shape[1] + len(self.after_commentary_ids) + prefix["query_embeds"].shape[1]
+        steps = check_new_tokens(steps, around, self.max_positions)
+        self.kv.reserve(batch, around + steps)
 
         def next_logits(last_ids):
             nonlocal cache, embeds, ids

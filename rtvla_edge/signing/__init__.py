@@ -1,0 +1,6 @@
+"""Signing keys and signatures for bundles (the verifying side is `rtvla_edge.runtime.signature`,
+which a vehicle image carries): `generate_keypair`, `sign_bundle`, and their CLI commands."""
+
+from rtvla_edge.signing.keys import generate_keypair, sign_bundle
+
+__all__ = ["generate_keypair", "sign_bundle"]
