@@ -14,9 +14,11 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from rtvla_edge.errors import BundleError, BundleIntegrityError
-from rtvla_edge.runtime import manifest as manifest_module
+from rtvla_edge.runtime import onnx_wire as manifest_module
+from rtvla_edge.runtime.binding import BINDING_KEY, manifest_digest
 from rtvla_edge.runtime.driving import DrivingRunner
-from rtvla_edge.runtime.manifest import external_data_locations, open_bundle, sha256_file
+from rtvla_edge.runtime.manifest import open_bundle, sha256_file
+from rtvla_edge.runtime.onnx_wire import external_data_locations
 
 
 def read_manifest(bundle: Path) -> dict:
@@ -30,6 +32,17 @@ def write_manifest(bundle: Path, manifest: dict, *, rehash: bool = True) -> None
         manifest["files"] = {name: sha256_file(bundle / name) if (bundle / name).is_file() else digest
                              for name, digest in manifest["files"].items()}
     (bundle / "manifest.json").write_text(json.dumps(manifest))
+
+
+def rebind(bundle: Path, manifest: dict) -> None:
+    """What a legitimate exporter does after changing the manifest: every graph gets its new digest."""
+    digest = manifest_digest(manifest)
+    for graph in manifest["graphs"].values():
+        model = onnx.load(str(bundle / graph["file"]), load_external_data=False)
+        for prop in model.metadata_props:
+            if prop.key == BINDING_KEY:
+                prop.value = digest
+        onnx.save(model, str(bundle / graph["file"]))
 
 
 def move_weight_to_external_data(graph_path: Path, location: str, data_path: Path) -> str:
@@ -130,15 +143,16 @@ def test_external_data_inside_the_bundle_must_be_listed_for_its_graph(bundle_cop
                                                    r"which the manifest does not list for this graph"):
         open_bundle(bundle_copy)
     manifest["graphs"]["driving"]["external_data"] = ["driving.onnx.data"]
+    rebind(bundle_copy, manifest)
     write_manifest(bundle_copy, manifest)
-    open_bundle(bundle_copy)  # listed and hashed: a legitimate large-model bundle
+    open_bundle(bundle_copy)  # listed, hashed and bound: a legitimate large-model bundle
 
 
 def test_an_unknown_schema_version_is_refused(bundle_copy):
     manifest = read_manifest(bundle_copy)
-    manifest["schema_version"] = 2
+    manifest["schema_version"] = 3
     write_manifest(bundle_copy, manifest)
-    with pytest.raises(BundleError, match=r"manifest schema version 2 is not one this rtvla-edge reads \(expected 1\)"):
+    with pytest.raises(BundleError, match=r"manifest schema version 3 is not one this rtvla-edge reads \(expected 2\)"):
         open_bundle(bundle_copy)
 
 
@@ -164,7 +178,7 @@ def test_a_malformed_graph_entry_is_a_bundle_error(bundle_copy):
     manifest = read_manifest(bundle_copy)
     del manifest["graphs"]["driving"]["inputs"]
     write_manifest(bundle_copy, manifest)
-    with pytest.raises(BundleError, match=r"manifest graph 'driving' is malformed \(missing or bad 'inputs'\)"):
+    with pytest.raises(BundleError, match=r"manifest field 'graphs\.driving\.inputs' is missing"):
         open_bundle(bundle_copy)
 
 

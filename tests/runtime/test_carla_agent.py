@@ -6,13 +6,16 @@ increasing clockwise (pi/2 = east); ego frame x forward, y right.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -206,33 +209,89 @@ def test_a_nan_compass_keeps_the_last_heading(agent, tmp_path):
     assert np.array_equal(second.target_points, first.target_points)
 
 
+def assert_braked_for(agent, control, reason: str) -> None:
+    """The tick sent a full brake and recorded why: the route goes on."""
+    assert (control.steer, control.throttle, control.brake) == (0.0, 0.0, 1.0)
+    assert re.search(reason, agent.faults[-1].reason), agent.faults[-1].reason
+    assert agent.faults[-1].frame_id == agent.frame_id
+
+
 @pytest.mark.parametrize("sensor_id", ["rgb_front", "speed", "gps", "imu"])
-def test_a_missing_sensor_is_an_input_error_naming_it(agent, sensor_id):
+def test_a_missing_sensor_brakes_and_names_it(agent, sensor_id):
     data = sensor_data(0)
     del data[sensor_id]
-    with pytest.raises(InputError, match=f"'{sensor_id}' is missing"):
-        agent.run_step(data, timestamp=0.0)
+    assert_braked_for(agent, agent.run_step(data, timestamp=0.0), f"InputError: .*'{sensor_id}' is missing")
 
 
 @pytest.mark.parametrize("sensor_id, value, match", [
     ("speed", (0, {"velocity": 3.0}), "speed"),
+    ("speed", (0, {"speed": -1.5}), r"expected a speed in \[-1, 100\] m/s \(negative: rolling back\), found -1.5"),
+    ("speed", (0, {"speed": 250.0}), r"found 250.0"),
     ("gps", (0, [0.0, 0.0]), r"\[lat, lon, alt\]"),
     ("imu", (0, [0.0] * 6), "compass"),
     ("rgb_front", (0, np.zeros((4, 4), np.float32)), "BGRA"),
+    ("rgb_front", (0, np.zeros((0, 1024, 4), np.uint8)), r"expected a 1024x512 image, found an empty frame"),
+    ("rgb_front", (0, np.zeros((256, 512, 4), np.uint8)),
+     r"expected the declared sensor's 1024x512 \(W x H\), found 512x256; frames are not resized"),
     ("gps", np.zeros(3), "frame, data"),
 ])
-def test_malformed_readings_are_input_errors(agent, sensor_id, value, match):
+def test_malformed_readings_brake_with_the_reason(agent, sensor_id, value, match):
     data = sensor_data(0)
     data[sensor_id] = value
-    with pytest.raises(InputError, match=match):
-        agent.run_step(data, timestamp=0.0)
+    assert_braked_for(agent, agent.run_step(data, timestamp=0.0), match)
+    assert agent.tick_stats().faults == 1
+    agent.run_step(sensor_data(1), timestamp=0.05)  # the next tick runs as usual
+    assert agent.tick_stats().faults == 1 and len(agent.recorder) == 1
 
 
-def test_run_step_without_a_route_says_so(tiny_bundle):
+@pytest.mark.parametrize("speed", [-0.05, -1.0, -1e-9])
+def test_a_rolling_back_speedometer_is_a_normal_reading(agent, tmp_path, speed):
+    """The leaderboard's speedometer is signed: rolling back gives -0.05 m/s, which crashed the route."""
+    for i in range(BRAKE_FRAMES + 1):
+        agent.run_step(sensor_data(i, speed=speed), timestamp=i / 20.0)
+    assert list(agent.faults) == []
+    assert load_log(agent.dump_recording(tmp_path / "log")).entries[-1].speed == 0.0
+
+
+def test_the_deadline_covers_the_whole_tick(agent, monkeypatch):
+    """A slow step outside the graph (here the controller) is a missed tick, not only a slow graph."""
+    agent.options = dataclasses.replace(agent.options, deadline_ms=30.0)
+    slow_step = agent.controller.step
+
+    def slow(*args):
+        time.sleep(0.04)
+        return slow_step(*args)
+
+    monkeypatch.setattr(agent.controller, "step", slow)
+    agent.run_step(sensor_data(0), timestamp=0.0)
+    stats = agent.tick_stats()
+    assert stats.deadline_misses == 1 and stats.last_tick_ms > 40.0
+    assert agent.runner.stats().deadline_misses == 0  # the graph alone was in time (deadline 1 s)
+
+
+def test_an_unsound_plan_brakes(agent, monkeypatch):
+    step = agent.runner.step
+    monkeypatch.setattr(agent.runner, "step", lambda *a: dataclasses.replace(step(*a), output_error="path: NaN"))
+    for i in range(BRAKE_FRAMES + 1):
+        control = agent.run_step(sensor_data(i), timestamp=i / 20.0)
+    assert_braked_for(agent, control, r"InputError: driving outputs: path: NaN")
+
+
+def test_an_unexpected_error_anywhere_in_the_tick_brakes_and_is_logged(agent, monkeypatch, caplog):
+    def fail(*args, **kwargs):
+        raise RuntimeError("onnxruntime: CUDA failure 700")
+
+    monkeypatch.setattr(agent.runner, "step", fail)
+    with caplog.at_level("WARNING", logger="rtvla_edge.runtime.carla_agent"):
+        control = agent.run_step(sensor_data(0), timestamp=0.0)
+    assert_braked_for(agent, control, r"^RuntimeError: onnxruntime: CUDA failure 700$")
+    assert "frame 0: braking: RuntimeError: onnxruntime: CUDA failure 700" in caplog.text
+
+
+def test_run_step_without_a_route_brakes_and_says_so(tiny_bundle):
     agent = RTVLAAgent()
     agent.setup(tiny_bundle)
-    with pytest.raises(InputError, match="set_global_plan"):
-        agent.run_step(sensor_data(0), timestamp=0.0)
+    assert_braked_for(agent, agent.run_step(sensor_data(0), timestamp=0.0), "set_global_plan")
 
 
 def test_entry_point_names_the_agent_class():
