@@ -137,12 +137,23 @@ def _perturb_weight(bundle_dir, graph: str = "driving.onnx"):
     manifest_path.write_text(json.dumps(manifest))
 
 
-def test_validate_passes_on_an_intact_bundle(bundle_copy, tiny_ckpt):
-    result = CliRunner().invoke(main, ["validate", str(bundle_copy), "--ckpt", str(tiny_ckpt), "--samples", "2", "--json"])
+def test_validate_passes_on_a_read_only_bundle_and_reports_where_asked(bundle_copy, tiny_ckpt, tmp_path):
+    """A deployed bundle is read-only: validate must not write into it (it used to add reports/)."""
+    before = sorted((p.relative_to(bundle_copy), p.stat().st_mtime_ns) for p in bundle_copy.rglob("*"))
+    for path in [bundle_copy, *bundle_copy.iterdir()]:
+        path.chmod(path.stat().st_mode & ~0o222)
+    try:
+        result = CliRunner().invoke(main, ["validate", str(bundle_copy), "--ckpt", str(tiny_ckpt), "--samples", "2",
+                                           "--json", "--report", str(tmp_path / "parity-report.json")])
+    finally:
+        for path in [bundle_copy, *bundle_copy.iterdir()]:
+            path.chmod(path.stat().st_mode | 0o200)
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert report["passed"] and report["checkpoint_matches_export"]
-    assert list((bundle_copy / "reports").glob("validate-*.json"))
+    assert report["report_file"] == str(tmp_path / "parity-report.json")
+    assert json.loads((tmp_path / "parity-report.json").read_text())["passed"] is True
+    assert sorted((p.relative_to(bundle_copy), p.stat().st_mtime_ns) for p in bundle_copy.rglob("*")) == before
 
 
 def test_perturbed_graph_fails_validate_with_the_parity_code_and_names_the_output(bundle_copy, tiny_ckpt):
@@ -168,7 +179,7 @@ def test_export_refuses_a_non_empty_output_dir_unless_forced(tmp_path, tiny_ckpt
     out = tmp_path / "bundle"
     out.mkdir()
     (out / "keep.txt").write_text("user data")
-    with pytest.raises(OutputDirError, match=r"exists and is not empty \(pass --force to replace it\)"):
+    with pytest.raises(OutputDirError, match=r"exists and is not empty \(pass --force to replace a bundle\)"):
         export_bundle(tiny_ckpt, out)
     assert (out / "keep.txt").read_text() == "user data"
 

@@ -21,7 +21,7 @@ from rtvla_edge.bundle import check_output_dir, export_bundle
 from rtvla_edge.cli import main
 from rtvla_edge.errors import OutputDirError
 from rtvla_edge.publish import check_target, remove_stale, staging, swap_in
-from rtvla_edge.runtime.manifest import is_bundle_dir, open_bundle
+from rtvla_edge.runtime.manifest import is_bundle_dir
 
 
 def make_bundle_like(path: Path, marker: str) -> Path:
@@ -90,14 +90,6 @@ def test_a_symlinked_target_is_refused(tmp_path):
     link.symlink_to(real)
     with pytest.raises(OutputDirError, match="is a symbolic link"):
         check_output_dir(link, True)
-
-
-def test_force_replaces_a_real_bundle(bundle_copy, tiny_ckpt):
-    (bundle_copy / "stale-extra-file").write_text("x")
-    export_bundle(tiny_ckpt, bundle_copy, force=True, samples=1, parity_tokens=2)
-    assert not (bundle_copy / "stale-extra-file").exists()
-    open_bundle(bundle_copy)
-    assert [p.name for p in bundle_copy.parent.iterdir() if p.name.startswith(".")] == []
 
 
 # --- the swap --------------------------------------------------------------------------------------

@@ -27,6 +27,19 @@ class Artefacts:
     seconds: dict[str, float]  # per step made
 
 
+def _current_bundle(bundle: Path) -> bool:
+    """A cached bundle of this schema version (an older one is re-exported; its hashes are checked
+    when it is opened, not here: hashing the true-size teacher takes seconds)."""
+    import json
+
+    from rtvla_edge.runtime.manifest import MANIFEST_NAME, SCHEMA_VERSION
+
+    try:
+        return json.loads((bundle / MANIFEST_NAME).read_text()).get("schema_version") == SCHEMA_VERSION
+    except (OSError, ValueError, AttributeError, RecursionError):
+        return False
+
+
 def artefact_dir(profile: str, seed: int, root: Path | None = None) -> Path:
     return (root or cache_root() / "demo") / f"{profile}-seed{seed}-v{__version__}"
 
@@ -48,7 +61,7 @@ def cached_artefacts(profile: str, seed: int = 0, *, root: Path | None = None, s
         init_checkpoint(profile, checkpoint, seed=seed)
         built.append("checkpoint")
         seconds["init"] = time.perf_counter() - start
-    if not (bundle / "manifest.json").is_file():
+    if not _current_bundle(bundle):
         progress(f"export {profile} -> {bundle}")
         start = time.perf_counter()
         extra = {} if parity_tokens is None else {"parity_tokens": parity_tokens}

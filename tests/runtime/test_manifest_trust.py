@@ -255,3 +255,13 @@ def test_export_sign_and_keygen_cli(tmp_path, tiny_ckpt):
     assert result.exit_code == 1 and "expected an unencrypted Ed25519 private key in PEM" in result.output
     assert not (tmp_path / "c").exists()
     np.testing.assert_array_equal(sorted(p.name for p in tmp_path.iterdir()), ["b", "k.key", "k.key.pub"])
+
+
+def test_both_runners_take_a_path_or_an_opened_bundle(tiny_bundle):
+    bundle = open_bundle(tiny_bundle)
+    assert DrivingRunner(bundle, warmup=0).bundle is bundle
+    assert DrivingRunner(tiny_bundle, warmup=0).bundle.root == tiny_bundle
+    assert LanguageRunner(bundle).bundle is bundle
+    assert LanguageRunner(str(tiny_bundle)).bundle.root == tiny_bundle
+    with pytest.raises(BundleError, match="expected a bundle directory or an opened Bundle, found int"):
+        LanguageRunner(3)
