@@ -20,6 +20,7 @@ import numpy as np
 
 from _bundle import default_bundle
 from _stamp import format_stamp, stamp
+from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.runtime.driving import DrivingRunner, check_waypoints
 from rtvla_edge.runtime.session import physical_cores
 from rtvla_edge.scenes import synthetic_frame
@@ -37,6 +38,7 @@ def main() -> None:
     frame = cv2.cvtColor(synthetic_frame(0), cv2.COLOR_BGR2BGRA)
     targets = np.array([[12.0, 0.4], [30.0, -2.0]])
     step_ms, check_us = [], []
+    contention = CpuContention().start()
     for _ in range(args.iterations):
         t0 = time.perf_counter()
         plan = runner.step(frame, 6.5, targets)
@@ -47,7 +49,9 @@ def main() -> None:
         step_ms.append((t1 - t0) * 1e3)
         check_us.append((t2 - t1) / 100 * 1e6)
     step, check = statistics.median(step_ms), statistics.median(check_us)
+    load = contention.stop()["others_cpu_share"]
     print(format_stamp(stamp(threads=threads, providers=runner.status.in_use)))
+    print(f"other processes' share of the CPU during the run: {load:.0%}" if load is not None else "")
     print(f"{runner.bundle.manifest['model']['profile']}, {args.iterations} iterations after warm-up, medians:")
     print(f"  runner.step (raw BGRA 1024x512 frame)  {step:9.3f} ms")
     print(f"  check_waypoints (path + speed)         {check:9.2f} us  = {100 * check / 1e3 / step:.3f} % of the step")

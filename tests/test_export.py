@@ -43,7 +43,7 @@ def test_tiny_student_passes_fp32_parity_at_atol_1e_4(tiny_export):
 
 def test_manifest_describes_every_graph_and_file(tiny_bundle):
     manifest = json.loads((tiny_bundle / "manifest.json").read_text())
-    assert manifest["schema_version"] == 1 and manifest["precision"] == "fp32"
+    assert manifest["schema_version"] == 2 and manifest["precision"] == "fp32"
     assert set(manifest["graphs"]) == {"driving", "resampler", "decoder"}
     driving = manifest["graphs"]["driving"]
     assert [t["name"] for t in driving["inputs"]] == ["image", "speed", "target_points"]
