@@ -90,16 +90,14 @@ def test_an_absurd_path_is_refused_without_resampling_it(length):
 
 def test_resampling_stops_at_the_farthest_aim_point_and_steers_the_same():
     path = straight(900.0)
-    assert len(resample_path(path, 0.1, max_samples=106)) == 106
-    assert len(resample_path(path, 0.1)) == 8999
-    long_path = np.concatenate([straight(20.0), straight(900.0)[1:] + [20.0, 3.0]])
-    a, b = WaypointController(), WaypointController()
-    for _ in range(5):
-        bounded = a.step(long_path, SPEED_WAYPOINTS, 5.0)
-        reference = b._lateral(long_path, 5.0)  # recompute with an unbounded resampling below
-    dense = resample_path(long_path, 0.1)
-    assert np.array_equal(dense[:106], resample_path(long_path, 0.1, max_samples=106))
-    assert bounded.steer == reference or abs(bounded.steer - reference) < 1e-12
+    bounded, full = resample_path(path, 0.1, max_samples=106), resample_path(path, 0.1)
+    assert (len(bounded), len(full)) == (106, 8999)
+    np.testing.assert_array_equal(bounded, full[:106])  # every sample the controller can aim at
+    # The steer depends on the first 10.6 m only: a 900 m path steers as its first 20 m do.
+    bend = np.concatenate([straight(20.0) + [[0.0, 0.0]], straight(880.0) + [[20.0, 4.0]]])
+    long, short = WaypointController(), WaypointController()
+    for speed in (2.0, 8.0, 20.0):
+        assert long.step(bend, SPEED_WAYPOINTS, speed) == short.step(bend[:20], SPEED_WAYPOINTS, speed)
 
 
 def test_speed_waypoints_far_away_are_refused():
