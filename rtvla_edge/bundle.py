@@ -171,6 +171,8 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
     inputs = [("the checkpoint", Path(checkpoint))]
     inputs += [("the --images folder", Path(images))] if images is not None else []
     inputs += [("the tokenizer", Path(tokenizer))] if tokenizer is not None else []
+    for line in remove_stale(out):  # first: a crashed swap's bundle, put back, is what --force would replace
+        progress(line)
     check_output_dir(out, force, inputs)
     signing_key = None
     if sign is not None:  # a bad key fails now, not after minutes of export
@@ -181,8 +183,6 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
         read_image_folder(images)  # fail before minutes of export, not after
     if tokenizer is not None:
         _check_tokenizer(Path(tokenizer))
-    for line in remove_stale(out):
-        progress(line)
     progress(f"load {checkpoint}")
     loaded = load_checkpoint(checkpoint, profile)
     precision = "fp32"
