@@ -167,7 +167,10 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
         specs = _export_graphs(loaded, staging, opset, precision, progress, fuse_rope)
         if tokenizer is not None:
             shutil.copyfile(tokenizer, staging / TOKENIZER_NAME)
-        manifest = build_manifest(loaded, specs, opset, precision, str(tokenizer) if tokenizer else None)
+        elif loaded.tokenizer_json is not None:  # the checkpoint's own (an import stores the source's)
+            (staging / TOKENIZER_NAME).write_text(loaded.tokenizer_json, encoding="utf-8")
+        shipped = tokenizer is not None or loaded.tokenizer_json is not None
+        manifest = build_manifest(loaded, specs, opset, precision, TOKENIZER_NAME if shipped else None)
         write_manifest(staging, manifest)
         progress(f"validate: parity against {Path(checkpoint).name} on {samples} samples")
         report = run_parity(loaded, staging, tolerance, samples, images, parity_tokens)

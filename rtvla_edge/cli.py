@@ -500,5 +500,10 @@ def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset
     return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *map(fmt, rows)])
 
 
+# Commands of the subpackages: their click functions live beside their library code.
+from rtvla_edge.interchange.cli import import_cmd  # noqa: E402 (reads the shared options above)
+
+main.add_command(import_cmd)
+
 if __name__ == "__main__":
     sys.exit(main())

@@ -118,3 +118,33 @@ class OutputWriteError(RtvlaError):
 
     Nothing is left behind: outputs are written next to the target and renamed into place.
     """
+
+
+# --- weights interchange (rtvla-edge import) ------------------------------------------------------
+class WeightsImportError(RtvlaError):
+    """Published weights could not become a checkpoint; nothing was written. Names the file (and
+    the tensor, where one is at fault)."""
+
+
+class SourceFormatError(WeightsImportError):
+    """The source is no format `import` reads, or a format it reads holding another architecture."""
+
+
+class SourceConfigMismatchError(WeightsImportError):
+    """The source's own config (config.json, GGUF metadata) disagrees with the target architecture."""
+
+
+class MissingShardError(WeightsImportError):
+    """A sharded safetensors index names a file that is not there."""
+
+
+class SourceTensorError(WeightsImportError):
+    """A source tensor has a shape that does not fit, is missing, or is left over unaccounted."""
+
+
+class UnsupportedTensorTypeError(WeightsImportError):
+    """A GGUF tensor is stored in a type that cannot be dequantized to fp32 here."""
+
+
+class LoraMismatchError(WeightsImportError):
+    """A PEFT LoRA pair does not fit its base weight (ranks or widths disagree)."""
