@@ -239,6 +239,25 @@ def load_checkpoint(path, profile: str | None = None) -> LoadedCheckpoint:
                             path=path, tokenizer_json=tokenizer_json)
 
 
+def read_tensors(path) -> dict:
+    """The tensors of a published torch file (timm's .pth, a .bin, SimLingo's pytorch_model.pt), read
+    as untrusted input exactly as a checkpoint is: a bare state dict, or one under "state_dict",
+    "model" or "module" (training scripts, DeepSpeed)."""
+    import torch
+
+    path = Path(path)
+    obj = _torch_load(path)
+    for key in ("state_dict", "model", "module"):
+        if isinstance(obj, dict) and isinstance(obj.get(key), dict):
+            obj = obj[key]
+            break
+    if not isinstance(obj, dict) or not obj or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        found = type(obj).__name__ if not isinstance(obj, dict) else _describe_values(obj)
+        raise NotACheckpointError(f"weights {path}: expected a state dict (str -> tensor), found {found}")
+    _check_state_dict_types(path, obj)
+    return obj
+
+
 def _torch_load(path: Path):
     """torch.load(weights_only=True), with every way a file can fail turned into a typed error."""
     import torch

@@ -100,3 +100,11 @@ def target_decoder(config: ModelConfig) -> DecoderConfig:
 
 def default_profile(kind: str) -> str:
     return DEFAULT_TEACHER if kind == TeacherConfig.kind else DEFAULT_STUDENT
+
+
+def check_values(pairs: list[tuple[str, object, str, object]], source_label: str, target_label: str) -> None:
+    """(source field, its value, our field, its value) pairs that must agree; all mismatches in one error."""
+    wrong = [f"{theirs} = {a!r} vs {ours} = {b!r}" for theirs, a, ours, b in pairs if not _same(a, b)]
+    if wrong:
+        raise SourceConfigMismatchError(f"{source_label}: not the architecture {target_label} describes "
+                                        f"(source vs target): " + "; ".join(wrong))

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rtvla_edge.config import EvaConfig
+from rtvla_edge.models.keymap import KeyMapping
 from rtvla_edge.models.layers import attend
 
 
@@ -164,4 +165,33 @@ def timm_eva02_state_dict(state_dict: dict[str, torch.Tensor], cfg: EvaConfig, g
         patch_pos = patch_pos.reshape(1, side, side, cfg.width).permute(0, 3, 1, 2)  # (1, D, h, w)
         patch_pos = F.interpolate(patch_pos, size=grid_hw, mode="bicubic", align_corners=False, antialias=True)
         out["pos_embed"] = torch.cat([cls_pos, patch_pos.permute(0, 2, 3, 1).reshape(1, -1, cfg.width)], dim=1)
+    return out
+
+
+def timm_eva02_key_mapping(state_dict: dict[str, torch.Tensor], cfg: EvaConfig, grid_hw: tuple[int, int]) -> KeyMapping:
+    """`timm_eva02_state_dict` with its accounting: which timm key each of ours came from, and why
+    the others are dropped (a classifier head, timm's RoPE buffers, the zero k bias)."""
+    mapped = timm_eva02_state_dict(state_dict, cfg, grid_hw)
+    out = KeyMapping()
+    for key, tensor in mapped.items():
+        source = key
+        if key.startswith("norm.") and key not in state_dict:
+            source = "fc_norm." + key.removeprefix("norm.")
+        if source in state_dict:
+            out.put(key, tensor, source)
+        else:
+            out.unmatched.append(key)
+    reasons = {"head.": "classifier head (the student uses patch tokens)", "rope.": "RoPE table, recomputed for our grid",
+               "fc_norm.": "pooled-feature norm (the token norm is used)"}
+    used = {s for sources in out.sources.values() for s in sources}
+    for key in state_dict:
+        if key in used:
+            continue
+        reason = next((r for prefix, r in reasons.items() if key.startswith(prefix)), None)
+        if reason is None and key.endswith(".k_bias"):
+            reason = "timm's fixed zero k bias"
+        if reason is None:
+            out.unmatched.append(key)
+        else:
+            out.drop(key, reason)
     return out

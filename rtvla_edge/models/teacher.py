@@ -110,10 +110,12 @@ class SimLingoTeacher(nn.Module):
         self.llm = Decoder(cfg.llm)
         self.query_embeds_wps = nn.Parameter(torch.randn(1, cfg.num_path, hidden) * 0.02)
         self.query_embeds_speed = nn.Parameter(torch.randn(1, cfg.num_speed, hidden) * 0.02)
+        # SimLingo's DrivingAdaptor (models/adaptors/adaptors.py, mlp_dim 256): SiLU, and no bias on the
+        # last layer, so its released `adaptors.driving.route_head.{0,2,4}` / `speed_wps_head.{0,2}` load.
         self.route_head = nn.Sequential(
-            nn.Linear(hidden, 512), nn.ReLU(), nn.Linear(512, 256), nn.ReLU(), nn.Linear(256, 2)
+            nn.Linear(hidden, 512), nn.SiLU(), nn.Linear(512, 256), nn.SiLU(), nn.Linear(256, 2, bias=False)
         )
-        self.speed_wps_head = nn.Sequential(nn.Linear(hidden, 256), nn.ReLU(), nn.Linear(256, 2))
+        self.speed_wps_head = nn.Sequential(nn.Linear(hidden, 256), nn.SiLU(), nn.Linear(256, 2, bias=False))
         self.apply(init_small_normal)
 
     @property
