@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from rtvla_edge.config import ModelConfig, StudentConfig, TeacherConfig
-from rtvla_edge.errors import SourceFormatError, WeightsImportError
+from rtvla_edge.errors import LoraMismatchError, SourceFormatError, WeightsImportError
 from rtvla_edge.interchange.source import Source
 from rtvla_edge.interchange.targets import check_values
 from rtvla_edge.interchange.tensor_files import read_weights_file
@@ -77,7 +77,10 @@ def _simlingo_source(path: Path, weights) -> Source:
     def mapping(target: ModelConfig, part: str):
         if not isinstance(target, TeacherConfig):
             raise WeightsImportError(f"{path}: SimLingo's weights fill the teacher; the target is a {target.kind}")
-        return simlingo_teacher_state_dict(weights.tensors, target, scale)
+        try:
+            return simlingo_teacher_state_dict(weights.tensors, target, scale)
+        except LoraMismatchError as exc:
+            raise LoraMismatchError(f"{path}: {exc}") from None
 
     from rtvla_edge.interchange.source import sha256_file
 
