@@ -144,7 +144,12 @@ def info_cmd(checkpoint: str, profile: str | None, as_json: bool) -> None:
              f"{info['parameters'] / 1e6:.2f}M parameters ({info['parameters']:,})"]
     lines += [f"  {k:<10} {v}" for k, v in info["architecture"].items()]
     lines.append("metadata:")
-    lines += [f"  {k:<20} {v}" for k, v in info["metadata"].items()] or ["  (none)"]
+    plain = {k: v for k, v in info["metadata"].items() if k not in ("import", "import_history")}
+    lines += [f"  {k:<20} {v}" for k, v in plain.items()] or ["  (none)"]
+    if "import" in info["metadata"]:
+        from rtvla_edge.interchange import provenance_lines
+
+        lines += provenance_lines(info["metadata"])
     lines.append(f"tokenizer: {'included' if info['tokenizer'] else 'none'}")
     emit(info, as_json, "\n".join(lines))
 

@@ -2,5 +2,6 @@
 rtvla-edge checkpoint out, every tensor accounted for (design.md section 9)."""
 
 from rtvla_edge.interchange.importer import PARTS, ImportResult, import_weights
+from rtvla_edge.interchange.provenance import provenance_lines
 
-__all__ = ["PARTS", "ImportResult", "import_weights"]
+__all__ = ["PARTS", "ImportResult", "import_weights", "provenance_lines"]

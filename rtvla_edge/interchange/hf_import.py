@@ -73,7 +73,7 @@ def _internvl_source(folder: Path, config: dict, where: str) -> Source:
                      f"{decoder.transformer.hidden}x{decoder.transformer.layers}), {len(weights.tensors)} tensors"),
         tensor_count=len(weights.tensors), tensor_files=weights.tensor_files, map=mapping,
         files={**weights.files, "config.json": sha256_file(folder / "config.json"), **_tokenizer_hash(folder)},
-        decoder=decoder, decoder_fields=[f for f in fields], tokenizer_json=read_tokenizer(folder),
+        decoder=decoder, decoder_fields=fields, tokenizer_json=read_tokenizer(folder),
         stored_as=weights.stored_as, notes=["SimLingo's adaptors (wp_encoder, queries, heads) are not in InternVL2"],
     )
 

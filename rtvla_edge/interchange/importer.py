@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rtvla_edge.config import ModelConfig, StudentConfig
+from rtvla_edge.config import ModelConfig
 from rtvla_edge.errors import CheckpointError, SourceConfigMismatchError, SourceTensorError, WeightsImportError
 from rtvla_edge.interchange.detect import open_source
 from rtvla_edge.interchange.source import Source
@@ -49,6 +49,7 @@ class ImportResult:
     dropped: dict[str, str] = field(default_factory=dict)  # source tensor -> why
     widened: dict[str, int] = field(default_factory=dict)  # source dtype -> tensors widened to fp32
     metadata: dict = field(default_factory=dict)
+    model: object = field(default=None, repr=False)  # the filled model (eval mode), as saved
 
 
 def import_weights(source, output, *, profile: str | None = None, into=None, part: str | None = None,
@@ -78,7 +79,8 @@ def import_weights(source, output, *, profile: str | None = None, into=None, par
     from rtvla_edge.checkpoint import save_checkpoint
 
     save_checkpoint(output, model, config, metadata=metadata, tokenizer_json=tokenizer)
-    return ImportResult(output, src, config, sorted(mappings), seeded, kept, used, dropped, widened, metadata)
+    return ImportResult(output, src, config, sorted(mappings), seeded, kept, used, dropped, widened, metadata,
+                        model.eval())
 
 
 def _target(src: Source, profile: str | None, into):
@@ -163,7 +165,8 @@ def _fill(model, mappings: dict[str, KeyMapping], kind_parts: dict, src: Source)
                     f"{src.path}: tensor {_where(src, mapping.sources[key])} has shape {tuple(tensor.shape)}, "
                     f"expected {tuple(want.shape)} for {key}")
             if tensor.dtype != want.dtype:
-                widened[str(tensor.dtype).removeprefix("torch.")] = widened.get(str(tensor.dtype).removeprefix("torch."), 0) + 1
+                stored = str(tensor.dtype).removeprefix("torch.")
+                widened[stored] = widened.get(stored, 0) + 1
                 tensor = tensor.to(want.dtype)
             if not bool(torch.isfinite(tensor).all()):
                 raise SourceTensorError(f"{src.path}: tensor {_where(src, mapping.sources[key])} holds NaN/Inf")

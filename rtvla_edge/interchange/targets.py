@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from rtvla_edge.config import DecoderConfig, LanguageConfig, ModelConfig, StudentConfig, TeacherConfig
+from rtvla_edge.config import DecoderConfig, LanguageConfig, ModelConfig, StudentConfig
 from rtvla_edge.errors import SourceConfigMismatchError
 
 DEFAULT_STUDENT = "rtvla-small"
@@ -21,7 +21,7 @@ DEFAULT_TEACHER = "simlingo"
 COMMENTARY_PROMPT = "<|im_start|>user\nWhat should the ego do next?<|im_end|>\n<|im_start|>assistant\n"
 STOP_TOKENS = ("<|im_end|>", "<|endoftext|>")
 
-# Decoder fields as (our field, attribute path) -- the source reader names its own field for each.
+# The decoder fields a source's config states; each reader names its own field for each.
 DECODER_FIELDS = ("hidden", "layers", "heads", "kv_heads", "ffn", "rope_theta", "norm_eps", "qkv_bias",
                   "vocab_size", "tie_embeddings")
 
@@ -99,7 +99,7 @@ def target_decoder(config: ModelConfig) -> DecoderConfig:
 
 
 def default_profile(kind: str) -> str:
-    return DEFAULT_TEACHER if kind == TeacherConfig.kind else DEFAULT_STUDENT
+    return DEFAULT_TEACHER if kind == "teacher" else DEFAULT_STUDENT
 
 
 def check_values(pairs: list[tuple[str, object, str, object]], source_label: str, target_label: str) -> None:

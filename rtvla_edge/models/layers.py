@@ -1,7 +1,9 @@
 """Building blocks shared by the student and the teacher: RMSNorm, RoPE, GQA attention, SwiGLU.
 
-Layers never import models. Parameter names follow Hugging Face's LLaMA/Qwen2 (`q_proj`,
-`input_layernorm`, ...), so those state dicts map onto these modules by prefix alone.
+Layers never import models. Parameter names inside a block follow Hugging Face's LLaMA/Qwen2
+(`self_attn.q_proj`, `input_layernorm`, ...), but a Hugging Face state dict still needs three renames
+to load (`model.embed_tokens` -> `embed_tokens`, `model.layers` -> `stack.layers`, `model.norm` ->
+`stack.norm`) and a word on the tied head: `models/decoder_keys.py` does that, and maps GGUF too.
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ and a real trained model (SmolLM2-135M-Instruct) through the command."""
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -116,6 +117,22 @@ def test_gguf_llama_matches_transformers_logits_and_32_greedy_tokens(tiny_files,
     assert torch.equal(greedy_generate(decoder, None, prompt, 32).tokens, hf_greedy(tiny_llama, prompt, 32))
 
 
+def test_gguf_tokenizer_goes_into_checkpoint_and_bundle(tiny_files, tiny_llama, tmp_path):
+    from tokenizers import Tokenizer
+
+    from rtvla_edge.bundle import export_bundle
+
+    # No ChatML tokens: the profile's own prompt ids stand (a ChatML vocabulary must match them).
+    tokens = ["<|endoftext|>", "<|user|>", "<|end|>"] + [chr(ord("a") + i % 26) * (1 + i // 26) for i in range(93)]
+    path = write_llama_gguf(tmp_path / "tok.gguf", tiny_llama.state_dict(), tiny_llama.config, tokens=tokens)
+    result = import_weights(path, tmp_path / "s.pt", profile=str(tiny_files / "student.toml"))
+    tokenizer = Tokenizer.from_str(result.source.tokenizer_json)
+    assert tokenizer.get_vocab_size() == 96 and tokenizer.token_to_id("<|end|>") == 2
+    assert tokenizer.encode("<|user|>ab", add_special_tokens=False).tokens == ["<|user|>", "a", "b"]
+    bundle = export_bundle(tmp_path / "s.pt", tmp_path / "bundle", samples=1, parity_tokens=4).bundle
+    assert (bundle / "tokenizer.json").read_text(encoding="utf-8") == result.source.tokenizer_json
+
+
 def test_profile_that_disagrees_names_both_values(tiny_files, tmp_path):
     with pytest.raises(SourceConfigMismatchError) as err:
         import_weights(tiny_files / "tiny.gguf", tmp_path / "x.pt", profile="rtvla-tiny")
@@ -154,35 +171,31 @@ PARAGRAPH = ("The sun rose slowly over the quiet village. Farmers walked to thei
 
 @pytest.fixture(scope="module")
 def smollm2(tmp_path_factory):
-    out = tmp_path_factory.mktemp("smollm2") / "student.pt"
-    result = CliRunner().invoke(main, ["import", str(SMOLLM2), "-o", str(out), "--profile", "rtvla-smollm2",
-                                       "--json"])
-    assert result.exit_code == 0, result.output
-    return out, result, load_checkpoint(out)
+    """The rtvla-smollm2 student, imported once (the command's path is the tiny GGUF test's)."""
+    return import_weights(SMOLLM2, tmp_path_factory.mktemp("smollm2") / "student.pt", profile="rtvla-smollm2")
 
 
 @needs_smollm2
 def test_smollm2_imports_at_its_own_dims_with_every_tensor_used(smollm2):
-    import json
-
-    out, result, loaded = smollm2
-    report = json.loads(result.stdout)
-    assert report["format"] == "gguf" and report["tensors"] == {"source": 272, "used": 272, "dropped": 0}
-    assert report["seeded"] == ["vision", "driving", "resampler"] and report["tokenizer"]
-    t = loaded.config.decoder.transformer
+    assert smollm2.source.format == "gguf" and smollm2.source.tensor_count == 272
+    assert smollm2.used == 272 and smollm2.dropped == {} and smollm2.widened == {}
+    assert smollm2.seeded == ["vision", "driving", "resampler"]
+    t = smollm2.config.decoder.transformer
     assert (t.hidden, t.layers, t.heads, t.kv_heads, t.ffn) == (576, 30, 9, 3, 1536)
-    assert loaded.config.decoder.vocab_size == 49152 and loaded.config.decoder.tie_embeddings
-    record = loaded.metadata["import"]
+    assert (t.rope_theta, t.norm_eps, t.qkv_bias) == (100000.0, 1e-5, False)
+    assert smollm2.config.decoder.vocab_size == 49152 and smollm2.config.decoder.tie_embeddings
+    stored = torch.load(smollm2.path, map_location="cpu", weights_only=True)
+    record = stored["metadata"]["import"]
     assert record["files"] == {SMOLLM2.name: _sha256(SMOLLM2)} and record["partly_initialised"]
-    assert loaded.metadata["trained"] is False
+    assert stored["metadata"]["trained"] is False and stored["metadata"]["profile"] == "rtvla-smollm2"
+    assert stored["tokenizer_json"] == smollm2.source.tokenizer_json
 
 
 @needs_smollm2
 def test_smollm2_is_a_trained_english_model(smollm2):
     from tokenizers import Tokenizer
 
-    loaded = smollm2[2]
-    tokenizer, decoder = Tokenizer.from_str(loaded.tokenizer_json), loaded.model.decoder
+    tokenizer, decoder = Tokenizer.from_str(smollm2.source.tokenizer_json), smollm2.model.decoder
     ids = torch.tensor([tokenizer.encode(PARAGRAPH).ids])
     with torch.no_grad():
         logits, _ = decoder(ids, last_only=False)
@@ -208,7 +221,7 @@ def test_smollm2_decoder_equals_transformers_own_gguf_reading(smollm2):
     state = load_gguf_checkpoint(str(SMOLLM2), return_tensors=True, model_to_load=reference)["tensors"]
     missing, unexpected = reference.load_state_dict(state, strict=False)
     assert missing == ["lm_head.weight"] and not unexpected  # tied: lm_head is embed_tokens
-    decoder = smollm2[2].model.decoder
+    decoder = smollm2.model.decoder
     ids = torch.tensor([[504, 713, 216, 34, 32, 34, 36, 436, 3380, 28, 5603, 982, 357, 47]])
     with torch.no_grad():
         ours, _ = decoder(ids, last_only=False)
@@ -220,3 +233,85 @@ def _sha256(path):
     import hashlib
 
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+SMALL_VISION_SMOLLM2 = """
+name = "smollm2-tiny-vision"
+[model]
+kind = "student"
+[model.preprocess]
+resize_hw = [28, 56]
+[model.vision]
+width = 32
+depth = 1
+heads = 2
+[model.driving]
+num_queries = 2
+state_mlp_hidden = 16
+head_hidden = 16
+[model.driving.transformer]
+hidden = 32
+layers = 1
+heads = 2
+kv_heads = 1
+ffn = 64
+[model.resampler]
+num_latents = 4
+depth = 1
+heads = 2
+dim_head = 8
+[model.decoder]
+vocab_size = 49152
+tie_embeddings = true
+[model.decoder.transformer]
+hidden = 576
+layers = 30
+heads = 9
+kv_heads = 3
+ffn = 1536
+rope_theta = 100000.0
+norm_eps = 1e-5
+[model.language]
+prompt_ids = [1, 4093, 198, 1780, 868, 260, 21693, 536, 1867, 47, 2, 198, 1, 520, 9531, 198]
+stop_ids = [2, 0]
+[tolerances.fp32]
+atol = 1e-4
+rtol = 1e-3
+"""
+
+
+@needs_smollm2
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("RTVLA_EDGE_FULL") != "1",
+                    reason="exports SmolLM2's 30-layer decoder (a 541 MB graph: minutes on a 2-core CPU, over the "
+                           "suite's budget); run with RTVLA_EDGE_FULL=1")
+def test_smollm2_exports_validates_and_generates_english_from_the_bundle(tmp_path):
+    """SmolLM2's decoder at its own dims (a tiny seeded vision, so the decoder is what is measured):
+    import, export (parity passes), and the bundle's own decoder graph continues English text."""
+    from tokenizers import Tokenizer
+
+    from rtvla_edge.bundle import export_bundle
+    from rtvla_edge.runtime.language import KVDecoder
+    from rtvla_edge.runtime.manifest import open_bundle
+    from rtvla_edge.runtime.session import SessionConfig, open_session
+
+    (tmp_path / "p.toml").write_text(SMALL_VISION_SMOLLM2)
+    import_weights(SMOLLM2, tmp_path / "s.pt", profile=str(tmp_path / "p.toml"))
+    export = export_bundle(tmp_path / "s.pt", tmp_path / "bundle", samples=1, parity_tokens=8)
+    assert export.report.passed
+    bundle = open_bundle(export.bundle)
+    assert bundle.tokenizer_path is not None
+    tokenizer = Tokenizer.from_file(str(bundle.tokenizer_path))
+    session, _ = open_session(bundle.path("decoder"), SessionConfig())
+    decoder = KVDecoder(session, bundle.manifest["graphs"]["decoder"])
+    ids = np.asarray([tokenizer.encode("The capital of France is").ids], np.int64)
+    outputs, cache = decoder.step(ids, decoder.no_embeds(1), decoder.empty_cache(1))
+    tokens = []
+    for _ in range(8):
+        tokens.append(int(outputs["logits"][0].argmax()))
+        outputs, cache = decoder.step(np.asarray([[tokens[-1]]], np.int64), decoder.no_embeds(1), cache)
+    text = tokenizer.decode(tokens)
+    print(f"bundle greedy continuation: {text!r}")
+    loaded = load_checkpoint(tmp_path / "s.pt")
+    torch_tokens = greedy_generate(loaded.model.decoder, None, torch.from_numpy(ids), 8).tokens[0].tolist()
+    assert tokens == torch_tokens and text.startswith(" Paris")

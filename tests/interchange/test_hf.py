@@ -15,6 +15,7 @@ from rtvla_edge.cli import main
 from rtvla_edge.errors import MissingShardError, SourceConfigMismatchError, SourceFormatError, SourceTensorError
 from rtvla_edge.interchange import import_weights
 from rtvla_edge.models.decoder import greedy_generate
+from rtvla_edge.profiles import load_profile
 from tests.conftest import SHARED_TOKENIZER
 from tests.interchange.tiny import hf_greedy, student_profile, widen
 
@@ -122,9 +123,7 @@ def test_shape_that_does_not_fit_names_file_and_tensor(tmp_path):
 
 
 @pytest.mark.skipif(not SHARED_TOKENIZER.is_file(), reason="needs the shared Qwen2 tokenizer (shared/data)")
-def test_tokenizer_beside_the_weights_goes_into_checkpoint_and_bundle(tmp_path):
-    from rtvla_edge.bundle import export_bundle
-
+def test_tokenizer_beside_the_weights_goes_into_the_checkpoint(tmp_path):
     config = transformers.Qwen2Config(vocab_size=151655, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
                                       num_attention_heads=4, num_key_value_heads=2, tie_word_embeddings=True)
     widen(transformers.Qwen2ForCausalLM(config)).save_pretrained(tmp_path / "hf")
@@ -133,7 +132,41 @@ def test_tokenizer_beside_the_weights_goes_into_checkpoint_and_bundle(tmp_path):
     result = import_weights(tmp_path / "hf", tmp_path / "s.pt", profile=str(profile))
     assert "tokenizer.json" in result.metadata["import"]["files"]
     loaded = load_checkpoint(tmp_path / "s.pt")
-    assert loaded.tokenizer_json == SHARED_TOKENIZER.read_text(encoding="utf-8")
-    bundle = export_bundle(tmp_path / "s.pt", tmp_path / "bundle", samples=1, parity_tokens=4).bundle
-    assert (bundle / "tokenizer.json").read_text(encoding="utf-8") == loaded.tokenizer_json
-    assert json.loads((bundle / "manifest.json").read_text())["tokenizer"] == "tokenizer.json"
+    assert loaded.tokenizer_json == SHARED_TOKENIZER.read_text(encoding="utf-8")  # the bundle: test_gguf.py
+
+
+def test_qwen2_folder_fills_the_teachers_llm(tmp_path):
+    t = load_profile("simlingo-tiny").config.llm.transformer
+    config = transformers.Qwen2Config(vocab_size=151655, hidden_size=t.hidden, intermediate_size=t.ffn,
+                                      num_hidden_layers=t.layers, num_attention_heads=t.heads,
+                                      num_key_value_heads=t.kv_heads, rope_theta=t.rope_theta, rms_norm_eps=t.norm_eps,
+                                      tie_word_embeddings=False)
+    model = widen(transformers.Qwen2ForCausalLM(config))
+    model.save_pretrained(tmp_path / "hf")
+    result = import_weights(tmp_path / "hf", tmp_path / "t.pt", profile="simlingo-tiny")
+    assert result.imported == ["decoder"] and result.seeded == ["vision", "projector", "adaptors"]
+    teacher = load_checkpoint(tmp_path / "t.pt").model
+    ids = torch.randint(0, 151655, (1, 6), generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        assert (teacher.llm(ids, last_only=False)[0] - model(ids).logits).abs().max() < 1e-5
+
+
+@pytest.mark.skipif(not SHARED_TOKENIZER.is_file(), reason="needs the shared Qwen2 tokenizer (shared/data)")
+def test_language_ids_derived_from_a_tokenizer_are_the_hard_coded_qwen2_ones():
+    """The derivation that gives SmolLM2 its prompt ids, checked where the answer is known."""
+    from rtvla_edge.config import LanguageConfig
+    from rtvla_edge.interchange.targets import language_from_tokenizer
+
+    assert language_from_tokenizer(SHARED_TOKENIZER.read_text(encoding="utf-8"), 100) == LanguageConfig()
+
+
+def test_info_shows_provenance(hf_model, tmp_path):
+    name, _, folder, profile = hf_model
+    import_weights(folder, tmp_path / "s.pt", profile=str(profile), seed=7)
+    result = CliRunner().invoke(main, ["info", str(tmp_path / "s.pt")])
+    assert result.exit_code == 0, result.output
+    config_hash = json.loads(CliRunner().invoke(main, ["info", str(tmp_path / "s.pt"), "--json"]).stdout)[
+        "metadata"]["import"]["files"]["config.json"]
+    assert f"import 1: decoder from hf-{name} {folder}" in result.output
+    assert f"sha256 {config_hash}  config.json" in result.output
+    assert "seeded (random, untrained): vision, driving, resampler (seed 7)" in result.output
