@@ -506,7 +506,7 @@ def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset
 
 
 # Commands of the subpackages: their click functions live beside their library code.
-from rtvla_edge.interchange.cli import import_cmd  # noqa: E402 (reads the shared options above)
+from rtvla_edge.interchange.cli import import_cmd  # noqa: E402
 
 main.add_command(import_cmd)
 

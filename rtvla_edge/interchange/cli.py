@@ -4,20 +4,22 @@ from __future__ import annotations
 
 import click
 
-from rtvla_edge.cli import emit, json_option, profile_option, progress
+# The options are spelled here rather than taken from rtvla_edge.cli, which imports this module to
+# register the command: importing either one first must work.
 
 
 @click.command("import")
 @click.argument("source", type=click.Path())
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Checkpoint file to write.")
-@profile_option(help="Architecture to fill (built-in name or .toml); its dims are checked against the source's.")
+@click.option("--profile", metavar="NAME_OR_TOML",
+              help="Architecture to fill (built-in name or .toml); its dims are checked against the source's.")
 @click.option("--into", type=click.Path(dir_okay=False),
               help="Checkpoint whose architecture to fill and whose other parts to keep.")
 @click.option("--part", type=click.Choice(["vision", "decoder", "teacher"]),
               help="Which part the source fills (default: what the format holds).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed for the parts neither source nor --into gives.")
 @click.option("--force", is_flag=True, help="Replace an existing output file.")
-@json_option
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
 def import_cmd(source, output, profile, into, part, seed, force, as_json) -> None:
     """Import published weights (GGUF, Hugging Face, timm EVA-02, InternVL2, SimLingo) as a checkpoint.
 
@@ -29,6 +31,7 @@ def import_cmd(source, output, profile, into, part, seed, force, as_json) -> Non
     rtvla-edge import Qwen2-0.5B/ -o teacher.pt --profile simlingo --part decoder
     rtvla-edge import eva02_small.safetensors -o student.pt --into smollm2-student.pt
     """
+    from rtvla_edge.cli import emit, progress
     from rtvla_edge.interchange import import_weights
 
     result = import_weights(source, output, profile=profile, into=into, part=part, seed=seed, force=force,
