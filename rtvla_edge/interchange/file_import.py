@@ -7,7 +7,7 @@ from pathlib import Path
 
 from rtvla_edge.config import ModelConfig, StudentConfig, TeacherConfig
 from rtvla_edge.errors import LoraMismatchError, SourceFormatError, WeightsImportError
-from rtvla_edge.interchange.source import Source
+from rtvla_edge.interchange.source import Source, require
 from rtvla_edge.interchange.targets import check_values
 from rtvla_edge.interchange.tensor_files import read_weights_file
 
@@ -104,8 +104,7 @@ def read_hydra_config(weights_path: Path) -> tuple[Path, dict]:
     if found is None:
         raise SourceFormatError(f"{weights_path}: SimLingo's Hydra config is not where its release puts it; "
                                 f"looked for {', '.join(map(str, candidates))}")
-    import yaml
-
+    yaml = require("yaml", "pyyaml")
     try:
         data = yaml.safe_load(found.read_text())
     except yaml.YAMLError as exc:

@@ -15,6 +15,7 @@ from pathlib import Path
 from rtvla_edge.config import DecoderConfig, TransformerConfig
 from rtvla_edge.errors import SourceFormatError, UnsupportedTensorTypeError
 from rtvla_edge.interchange.gguf_tokenizer import tokenizer_from_gguf
+from rtvla_edge.interchange.source import require
 
 ARCHITECTURES = ("llama",)
 # Per-token arrays (49k+ entries each): read by the tokenizer builder, not decoded here.
@@ -34,10 +35,9 @@ class GgufModel:
 
 
 def read_gguf(path: Path) -> GgufModel:
-    from gguf import GGUFReader
-
+    gguf = require("gguf", "gguf")
     try:
-        reader = GGUFReader(path)
+        reader = gguf.GGUFReader(path)
     except (ValueError, KeyError, IndexError) as exc:  # bad magic, an unknown type id, a short file
         raise SourceFormatError(f"GGUF {path}: could not read it with the gguf package ({exc})") from None
     fields = {key: field.contents() for key, field in reader.fields.items() if key not in _VOCAB_ARRAYS}

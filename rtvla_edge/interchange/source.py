@@ -33,6 +33,19 @@ class Source:
     notes: list[str] = field(default_factory=list)  # refusals and conversions worth printing
 
 
+def require(module: str, package: str):
+    """Import an optional dependency of `import`, or say which extra provides it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError:
+        from rtvla_edge.errors import WeightsImportError
+
+        raise WeightsImportError(f"import needs the `{package}` package for this source: "
+                                 f"pip install 'rtvla-edge[interchange]'") from None
+
+
 def sha256_file(path: Path) -> str:
     digest = hashlib.sha256()
     with path.open("rb") as f:

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rtvla_edge.errors import MissingShardError, SourceFormatError
-from rtvla_edge.interchange.source import sha256_file
+from rtvla_edge.interchange.source import require, sha256_file
 
 INDEX_NAME = "model.safetensors.index.json"
 TORCH_SUFFIXES = (".pth", ".pt", ".bin")
@@ -71,6 +71,7 @@ def read_hf_folder(folder: Path) -> TensorSet:
 
 
 def _add_safetensors(out: TensorSet, path: Path, name: str, expected: set[str] | None = None) -> None:
+    require("safetensors", "safetensors")
     from safetensors import SafetensorError, safe_open
 
     try:
