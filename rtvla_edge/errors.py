@@ -71,6 +71,17 @@ class OutputDirError(ExportError):
     """The output directory exists and is not empty, or cannot be written."""
 
 
+class PrecisionError(RtvlaError):
+    """A precision is unknown, or one the chosen target cannot run well (fp16 on a CPU provider)."""
+
+
+class CalibrationError(ExportError):
+    """A calibration folder holds no readable image, or fewer than the samples asked for.
+
+    Calibration never falls back to synthetic scenes on its own: the user chose a folder.
+    """
+
+
 class ImageFolderError(RtvlaError):
     """An `--images` folder holds no readable image."""
 
