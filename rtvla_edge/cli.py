@@ -19,6 +19,7 @@ import click
 
 import rtvla_edge
 from rtvla_edge.errors import ParityError, RtvlaError
+from rtvla_edge.quantize.cli import precision_option, quantize_cmd, quantize_options, run_quantized
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -161,21 +162,35 @@ def info_cmd(checkpoint: str, profile: str | None, as_json: bool) -> None:
 @click.option("--force", is_flag=True, help="Replace an existing, non-empty output directory.")
 @click.option("--fuse-rope", is_flag=True,
               help="Fuse the student's EVA-02 RoPE into onnxruntime's RotaryEmbedding (faster; onnxruntime-only graph).")
+@precision_option
+@quantize_options
 @json_option
-def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, as_json) -> None:
+def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, precision, as_json,
+               **quantize) -> None:
     """Export a checkpoint to a verified deployment bundle (ONNX graphs + manifest).
 
     The bundle appears only if every graph exported, passed onnx.checker and passed parity
-    against the checkpoint; otherwise nothing is written and the exit code says why
-    (1 error, 3 parity failure).
+    against the checkpoint (fp32: element tolerances; fp16/int8/int4: the task-level gates of
+    that precision); otherwise nothing is written and the exit code says why (1 error, 3 parity
+    or gate failure).
 
     \b
     rtvla-edge export ckpt.pt -o bundle
     rtvla-edge export ckpt.pt -o bundle --tokenizer tokenizer.json --images frames/ --force
+    rtvla-edge export ckpt.pt -o bundle-int8 --precision int8 --calibrate-images frames/
+    rtvla-edge export ckpt.pt -o bundle-auto --precision auto --max-path-error 0.1
     """
     from rtvla_edge.bundle import export_bundle
     from rtvla_edge.parity import format_report
 
+    if precision != "fp32":
+        return run_quantized(checkpoint=checkpoint, output=output, precision=precision, force=force, as_json=as_json,
+                             progress=progress, emit=emit, profile=profile, images=images, samples=samples,
+                             opset=opset, tokenizer=tokenizer, fuse_rope=fuse_rope, **quantize)
+    given = [f"--{k.replace('_', '-')}" for k, v in quantize.items()
+             if v is not None and k not in ("calibration_samples", "target", "trained_judge")]
+    if given:
+        raise click.UsageError(f"{', '.join(given)} apply to a reduced precision; this export is --precision fp32")
     result = export_bundle(checkpoint, output, profile=profile, opset=opset, images=images, tokenizer=tokenizer,
                            samples=samples, force=force, fuse_rope=fuse_rope, progress=progress)
     files = result.manifest["files"]
@@ -194,8 +209,10 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
 @profile_option(help="Architecture of a Lightning checkpoint or bare state dict (built-in name or .toml).")
 @click.option("--samples", default=4, show_default=True, type=click.IntRange(1, 256), help="Parity samples.")
 @click.option("--images", type=click.Path(file_okay=False), help="Folder of camera frames (default: synthetic scenes).")
+@click.option("--no-trained-judge", "trained_judge", is_flag=True, flag_value=False, default=True,
+              help="Reduced-precision bundles: skip the SmolLM2-135M trained-decoder judge (recorded as skipped).")
 @json_option
-def validate_cmd(bundle, checkpoint, profile, samples, images, as_json) -> None:
+def validate_cmd(bundle, checkpoint, profile, samples, images, trained_judge, as_json) -> None:
     """Prove a bundle computes what its checkpoint computes (tensors and greedy tokens).
 
     Exit 0 when parity holds, 3 when it ran and failed, 1 on an error (e.g. a tampered bundle).
@@ -207,7 +224,20 @@ def validate_cmd(bundle, checkpoint, profile, samples, images, as_json) -> None:
     """
     from rtvla_edge.bundle import validate_bundle
     from rtvla_edge.parity import format_report
+    from rtvla_edge.runtime.manifest import open_bundle
 
+    if open_bundle(bundle).manifest["precision"] != "fp32":  # reduced precision: the gates of its own precision
+        from rtvla_edge.quantize.bundle import validate_quantized
+        from rtvla_edge.quantize.gates import format_gates
+
+        result = validate_quantized(bundle, checkpoint, profile=profile, samples=samples, images=images,
+                                    trained_judge=trained_judge, progress=progress)
+        emit({**result.report.to_json(), "report_file": str(result.saved),
+              "checkpoint_matches_export": result.checkpoint_matches}, as_json,
+             format_gates(result.report) + f"\nreport saved to {result.saved}")
+        if not result.report.passed:
+            raise ParityError("validate: gate failed: " + "; ".join(result.report.failures()), result.report)
+        return
     result = validate_bundle(bundle, checkpoint, profile=profile, samples=samples, images=images, progress=progress)
     data = {**result.report.to_json(), "report_file": str(result.saved),
             "checkpoint_matches_export": result.checkpoint_matches}
@@ -325,7 +355,7 @@ def explain_cmd(log_dir, bundle, frames, max_tokens, providers, allow_downgrade,
 
 
 @main.command("profile")
-@click.argument("bundle", type=click.Path(file_okay=False))
+@click.argument("bundles", metavar="BUNDLE [BUNDLE...]", nargs=-1, required=True, type=click.Path(file_okay=False))
 @click.option("--teacher", type=click.Path(file_okay=False),
               help="A teacher bundle (exported from a simlingo or simlingo-tiny checkpoint), measured in the same run.")
 @click.option("--teacher-profile", metavar="NAME",
@@ -346,16 +376,19 @@ def explain_cmd(log_dir, bundle, frames, max_tokens, providers, allow_downgrade,
 @click.option("--trace", "trace_dir", type=click.Path(file_okay=False),
               help="Also write onnxruntime profiler traces per graph here, with a top-ops table.")
 @json_option
-def profile_cmd(bundle, teacher, teacher_profile, checkpoint, provider, warmup, iters, tokens, threads,
+def profile_cmd(bundles, teacher, teacher_profile, checkpoint, provider, warmup, iters, tokens, threads,
                 teacher_budget, markdown, plot, trace_dir, as_json) -> None:
     """Measure latency per mode against the teacher on the same runtime (the paper's Table 1).
 
     Student vision-only and vision+language, the teacher as shipped, KV-cached and vision-only,
     a PyTorch eager baseline, prefill and per-token decode times, and the fraction of this
-    machine's measured GEMM and memory-bandwidth limits each graph reaches.
+    machine's measured GEMM and memory-bandwidth limits each graph reaches. Several student
+    bundles (fp32, int8, int4 ...) get one row each, timed side by side in the same run; the
+    first is profiled in full.
 
     \b
     rtvla-edge profile bundle --teacher teacher_bundle --ckpt ckpt.pt
+    rtvla-edge profile bundle bundle-int8 bundle-int4 --teacher-profile simlingo --json
     rtvla-edge profile bundle --teacher-profile simlingo --tokens 16 --iters 10 --plot latency.png
     rtvla-edge profile bundle --provider cuda --json > profile.json
     """
@@ -372,10 +405,22 @@ def profile_cmd(bundle, teacher, teacher_profile, checkpoint, provider, warmup, 
         from rtvla_edge.profiling.cache import cached_artefacts
 
         teacher = cached_artefacts(teacher_profile, progress=progress).bundle
+    bundle = bundles[0]
     options = ProfileOptions(bundle=bundle, teacher=teacher, checkpoint=checkpoint, provider=provider, warmup=warmup,
                              iters=iters, tokens=tokens, threads=threads, teacher_budget_s=teacher_budget,
                              trace_dir=trace_dir)
     report = run_profile(options, progress=progress, bar=ProgressBar())
+    if len(bundles) > 1:
+        from rtvla_edge.profiling.students import student_rows
+        from rtvla_edge.profiling.targets import load_target
+        from rtvla_edge.profiling.timing import Timing
+
+        progress(f"time {len(bundles)} student bundles side by side")
+        teacher_timings = {m: Timing(v["samples_ms"], v["warmup"], v["iterations_requested"])
+                           for m, v in report["modes"].items() if m.startswith("teacher_")}
+        report["students"] = student_rows(list(bundles), load_target(provider), report["settings"]["threads"],
+                                          warmup=warmup, iters=iters, tokens=tokens, teacher_timings=teacher_timings,
+                                          bar=ProgressBar())
     if markdown:
         Path(markdown).write_text(render_markdown(report))
         progress(f"wrote {markdown}")
@@ -488,6 +533,9 @@ def distill_data_cmd(samples, output, student_profile, teacher_profile, seed, as
     result = {"data": str(path), "samples": samples, "student_hw": list(student.config.preprocess.resize_hw),
               "teacher_hw": list(teacher.config.preprocess.resize_hw)}
     emit(result, as_json, f"wrote {path}: {samples} synthetic samples for {student.name} / {teacher.name}")
+
+
+main.add_command(quantize_cmd)
 
 
 def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:

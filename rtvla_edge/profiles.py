@@ -7,14 +7,15 @@ file of the same layout, so users can describe their own student sizes.
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
 from rtvla_edge.config import ModelConfig, from_dict
 from rtvla_edge.errors import ProfileError, UnknownProfileError
 
-PRECISIONS = ("fp32", "fp16")
+PRECISIONS = ("fp32", "fp16")  # element tolerances ([tolerances.*]): fp32 parity, and fp16's tensor check
+GATE_PRECISIONS = ("fp16", "int8", "int4")  # task-level gates ([gates.*], rtvla_edge.quantize.gates)
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,7 @@ class ModelProfile:
     config: ModelConfig
     tolerances: dict[str, Tolerance]
     source: str  # "builtin" or the file path
+    gates: dict[str, dict[str, float]] = field(default_factory=dict)  # precision -> metric -> limit
 
     def tolerance(self, precision: str) -> Tolerance:
         if precision not in self.tolerances:
@@ -38,6 +40,12 @@ class ModelProfile:
                 f"it has {sorted(self.tolerances)}"
             )
         return self.tolerances[precision]
+
+    def gate_limits(self, precision: str) -> dict[str, float]:
+        if precision not in self.gates:
+            raise ProfileError(
+                f"profile {self.name!r}: no [gates.{precision}] limits; it has gates for {sorted(self.gates)}")
+        return self.gates[precision]
 
 
 def _builtin_dir():
@@ -76,7 +84,23 @@ def profile_from_dict(data: dict, source: str, default_name: str) -> ModelProfil
         config=from_dict(data["model"]),
         tolerances=tolerances,
         source=source,
+        gates=_gate_limits(name, data.get("gates", {})),
     )
+
+
+def _gate_limits(name: str, data: dict) -> dict[str, dict[str, float]]:
+    from rtvla_edge.quantize.gates import METRICS, SETTINGS
+
+    gates = {}
+    for precision, limits in data.items():
+        if precision not in GATE_PRECISIONS or not isinstance(limits, dict):
+            raise ProfileError(f"profile {name!r}: [gates.{precision}] must be one of {GATE_PRECISIONS}, found {limits!r}")
+        unknown = set(limits) - set(METRICS) - set(SETTINGS)
+        if unknown:
+            raise ProfileError(f"profile {name!r}: [gates.{precision}] has unknown metrics {sorted(unknown)}; "
+                               f"known: {sorted(METRICS) + list(SETTINGS)}")
+        gates[precision] = {k: float(v) for k, v in limits.items()}
+    return gates
 
 
 def _read_profile_text(name_or_path: str) -> tuple[str, str]:

@@ -125,6 +125,10 @@ def sections(report: dict) -> list[tuple[str, list[str], list[list[str]], set[in
          for r in report["table"]],
         {3, 4, 5, 6, 7, 8},
     ))
+    if report.get("students"):  # `profile A B C`: one row per student bundle, timed side by side
+        from rtvla_edge.profiling.students import student_section
+
+        out.append(student_section(report["students"], s["tokens"]))
     modes = report["modes"]
     parts = []
     for mode, part, label in (("student_vision_language", "prefill_ms", "student prefill (resampler + prompt + 1st token)"),

@@ -1,0 +1,295 @@
+"""Reduced-precision bundles: derive one from a verified fp32 bundle, gate it, write it atomically.
+
+    fp32 bundle --per graph: copy | convert_fp16 | quantize_driving_int8 | MatMulNBits 8/4-bit-->
+        staging --gates vs the fp32 checkpoint (+ the trained-decoder judge)--> renamed into place
+
+The manifest keeps the fp32 bundle's contract (same graph I/O, same runner) and adds, per graph,
+`precision`, `recipe` (and the driving graph's `calibration`) and the `gate` it passed; the top
+level gets the bundle's `precision` and `derived_from`. Each graph's ONNX metadata_props carries
+`rtvla_edge.precision` too. A failed gate leaves nothing at the output path.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import onnx
+
+from rtvla_edge.errors import BundleError, ExportError, OutputDirError, ParityError, PrecisionError
+from rtvla_edge.quantize.gates import GateReport, GateCheck, METRICS, judge
+from rtvla_edge.quantize.precision import GRAPH_PRECISION, GRAPHS, check_precision, check_target
+
+GATES_NAME = "gates.json"
+DEFAULT_CALIBRATION_SAMPLES = 32
+SWEEP_REFERENCE_SAMPLES = 8  # calibration frames the driving sweep measures on (the gates use others)
+
+
+@dataclass
+class QuantizeResult:
+    bundle: Path
+    manifest: dict
+    gates: GateReport
+    seconds: float
+
+
+def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, checkpoint: str | Path,
+                    profile: str | None = None, graph_precisions: dict[str, str] | None = None,
+                    calibrate_images: str | Path | None = None,
+                    calibration_samples: int = DEFAULT_CALIBRATION_SAMPLES, samples: int = 4,
+                    images: str | Path | None = None, tokens: int = 32, target: str = "cpu",
+                    trained_judge: bool = True, force: bool = False,
+                    progress=lambda message: None) -> QuantizeResult:
+    """Derive a `precision` bundle from the fp32 bundle `source`; gates judged against `checkpoint`.
+
+    graph_precisions: per-graph precisions (what `--precision auto` chose); default: the ladder's.
+    """
+    from rtvla_edge.bundle import check_output_dir, write_manifest
+    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.config import StudentConfig
+    from rtvla_edge.runtime.manifest import MANIFEST_NAME, open_bundle, sha256_file
+
+    start = time.perf_counter()
+    check_precision(precision)
+    per_graph = dict(graph_precisions or GRAPH_PRECISION.get(precision, {}))
+    if not per_graph:
+        raise PrecisionError(f"precision {precision!r} needs per-graph precisions (what --precision auto measures)")
+    _check_target_precisions(per_graph, target)
+    out = Path(out)
+    check_output_dir(out, force)
+    fp32 = open_bundle(source)
+    if fp32.manifest["precision"] != "fp32":
+        raise BundleError(f"bundle {source}: expected an fp32 bundle to derive from, found precision "
+                          f"{fp32.manifest['precision']!r}")
+    progress(f"load {checkpoint}")
+    loaded = load_checkpoint(checkpoint, profile)
+    if not isinstance(loaded.config, StudentConfig):
+        raise PrecisionError("reduced precision applies to student bundles; the teacher ships at fp32, as SimLingo does")
+    if sha256_file(Path(checkpoint)) != fp32.manifest["model"]["checkpoint"]["sha256"]:
+        raise BundleError(f"checkpoint {checkpoint} is not the one bundle {source} was exported from "
+                          f"(sha256 differs): the gates compare against the fp32 checkpoint of that bundle")
+    limits_profile = _limits_profile(loaded, profile)
+    staging = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
+    try:
+        staging.mkdir()
+    except OSError as exc:
+        raise OutputDirError(f"output {out}: cannot write in {out.parent} ({exc.strerror})") from None
+    try:
+        manifest = copy.deepcopy(fp32.manifest)
+        for name in fp32.manifest["files"]:
+            if name not in {g["file"] for g in fp32.manifest["graphs"].values()} and name != "parity.json" \
+                    and not name.startswith("reports/"):
+                (staging / name).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(fp32.root / name, staging / name)
+        calibration = _Calibration(fp32.manifest, calibrate_images, calibration_samples)
+        limits = {graph: limits_for(limits_profile, p) for graph, p in per_graph.items()}
+        for graph in GRAPHS:
+            entry = manifest["graphs"][graph]
+            if entry.get("external_data"):
+                raise ExportError(f"graph {graph}: external data is not supported by the precision passes")
+            graph_precision = per_graph[graph]
+            progress(f"{graph}: {graph_precision}")
+            recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], staging / entry["file"],
+                                   calibration, limits[graph])
+            set_precision_metadata(staging / entry["file"], graph_precision)
+            entry["precision"], entry["recipe"] = graph_precision, recipe
+            if graph == "driving" and graph_precision == "int8":
+                entry["calibration"] = calibration.source()
+        manifest["precision"] = precision
+        manifest["graph_precisions"] = per_graph
+        manifest["target"] = target
+        manifest["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        manifest["derived_from"] = {"precision": "fp32", "manifest_sha256": sha256_file(fp32.root / MANIFEST_NAME),
+                                    "created": fp32.manifest.get("created")}
+        manifest["files"], manifest["parity"] = {}, None
+        write_manifest(staging, manifest)
+        progress(f"gates: against {Path(checkpoint).name} on {samples} samples, {tokens} tokens")
+        report = run_gates(loaded.model, staging, per_graph, limits, samples=samples, images=images, tokens=tokens,
+                           trained_judge=trained_judge, source=limits_profile.name, progress=progress)
+        (staging / GATES_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
+        if not report.passed:
+            raise ParityError(f"{precision}: gate failed, no bundle written: " + "; ".join(report.failures()), report)
+        for graph in GRAPHS:
+            manifest["graphs"][graph]["gate"] = report.graph_gate(graph)
+        manifest["parity"] = {"passed": True, "precision": precision, "kind": "task-level gates",
+                              "samples": samples, "report": GATES_NAME}
+        write_manifest(staging, manifest)
+        progress(f"save {out}")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(staging, out)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging, ignore_errors=True)
+    return QuantizeResult(out, manifest, report, time.perf_counter() - start)
+
+
+def export_quantized(checkpoint: str | Path, out: str | Path, *, precision: str, force: bool = False,
+                     progress=lambda message: None, **options) -> QuantizeResult:
+    """`export --precision`: the fp32 bundle (exported and proven as always) into a hidden sibling,
+    then derived into `out`; the fp32 staging copy never outlives the call."""
+    from rtvla_edge.bundle import check_output_dir, export_bundle
+
+    check_precision(precision)
+    _check_target_precisions(GRAPH_PRECISION.get(precision, {}), options.get("target", "cpu"))
+    out = Path(out)
+    check_output_dir(out, force)
+    export_options = {k: options.pop(k) for k in ("opset", "tokenizer", "fuse_rope") if k in options}
+    fp32_dir = out.parent / f".{out.name}.fp32-{uuid.uuid4().hex[:8]}"
+    try:
+        export_bundle(checkpoint, fp32_dir, profile=options.get("profile"), images=options.get("images"),
+                      samples=options.get("samples", 4), progress=progress, **export_options)
+        return quantize_bundle(fp32_dir, out, precision=precision, checkpoint=checkpoint, force=force,
+                               progress=progress, **options)
+    finally:
+        shutil.rmtree(fp32_dir, ignore_errors=True)
+
+
+def limits_for(profile, precision: str) -> dict[str, float]:
+    """Gate limits of one graph precision; an fp32 graph inside a mixed bundle meets fp16's (tightest)."""
+    return profile.gate_limits("fp16" if precision == "fp32" else precision)
+
+
+def run_gates(model, bundle_dir: Path, per_graph: dict[str, str], limits: dict[str, dict], *, samples: int,
+              images, tokens: int, trained_judge: bool, source: str, progress=lambda m: None) -> GateReport:
+    from rtvla_edge.quantize.gate_runs import student_figures
+    from rtvla_edge.runtime.manifest import open_bundle
+
+    decoder_limits = limits["decoder"]
+    figures = student_figures(model, open_bundle(bundle_dir), samples, images, tokens,
+                              clear_margin=decoder_limits.get("clear_margin", 0.0))
+    notes = []
+    if trained_judge:
+        from rtvla_edge.quantize.judge import trained_decoder_figures
+
+        found, note = trained_decoder_figures(per_graph["decoder"], tokens=tokens,
+                                              clear_margin=decoder_limits.get("trained_clear_margin", 1.0),
+                                              progress=progress)
+        figures["decoder"].update(found)
+        notes += [note] if note else []
+    else:
+        notes.append("trained-decoder judge (SmolLM2-135M) not run: switched off by the caller")
+    checks: list[GateCheck] = []
+    for graph, precision in per_graph.items():
+        graph_limits = {m: v for m, v in limits[graph].items() if m in METRICS and METRICS[m][0] == graph}
+        if precision == "int4":  # SmolLM2 sits on a 4-bit grid already: its int4 agreement is reported, not gated
+            graph_limits = {m: v for m, v in graph_limits.items() if not m.startswith("trained_")}
+        checks += judge(precision, samples, {graph: figures.get(graph, {})}, graph_limits).checks
+    bundle_precision = "+".join(sorted(set(per_graph.values())))
+    return GateReport(bundle_precision, samples, checks, figures, source, notes)
+
+
+def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration: "_Calibration",
+                  limits: dict) -> dict:
+    """Write `dst` as `src` at `precision`; returns the recipe the manifest records."""
+    if precision == "fp32":
+        shutil.copyfile(src, dst)
+        return {"precision": "fp32"}
+    if precision == "fp16":
+        from rtvla_edge.quantize.fp16 import convert_fp16
+
+        return convert_fp16(src, dst)
+    if graph == "driving":
+        if precision != "int8":
+            raise PrecisionError(f"driving graph: {precision} is not on its ladder (fp32, fp16, int8)")
+        from rtvla_edge.quantize.driving import quantize_driving_int8
+
+        feeds = calibration.feeds()
+        return quantize_driving_int8(src, dst, feeds, reference_feeds=feeds[:SWEEP_REFERENCE_SAMPLES],
+                                     max_path_error_m=limits.get("path_max_m"))
+    from rtvla_edge.quantize.language import quantize_weights
+
+    bits = {"int8": 8, "int4": 4}[precision]
+    model = onnx.load(str(src))
+    recipe = quantize_weights(model, bits)
+    onnx.save_model(model, str(dst))
+    return {"precision": precision, **recipe}
+
+
+def set_precision_metadata(path: Path, precision: str) -> None:
+    model = onnx.load(str(path))
+    props = {p.key: p.value for p in model.metadata_props}
+    props["rtvla_edge.precision"] = precision
+    del model.metadata_props[:]
+    for key, value in props.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save_model(model, str(path))
+
+
+class _Calibration:
+    """Calibration feeds, made once and only when a graph needs them."""
+
+    def __init__(self, manifest: dict, images_dir, samples: int):
+        self.manifest, self.images_dir, self.samples = manifest, images_dir, samples
+        self._feeds = None
+        if images_dir is not None:  # a bad folder fails before minutes of work, not after
+            self.feeds()
+
+    def feeds(self) -> list:
+        from rtvla_edge.quantize.calibration import calibration_feeds
+
+        if self._feeds is None:
+            self._feeds = calibration_feeds(self.manifest, images_dir=self.images_dir, samples=self.samples)
+        return self._feeds
+
+    def source(self) -> dict:
+        from rtvla_edge.quantize.calibration import calibration_source
+
+        return calibration_source(self.feeds(), images_dir=self.images_dir)
+
+
+def _limits_profile(loaded, profile: str | None):
+    from rtvla_edge.bundle import tolerance_for
+    from rtvla_edge.profiles import load_profile
+
+    _, name = tolerance_for(loaded, profile, "fp32")
+    return load_profile(profile or name)
+
+
+def _check_target_precisions(per_graph: dict[str, str], target: str) -> None:
+    from rtvla_edge.profiling.targets import load_target
+
+    resolved = load_target(target)
+    for graph_precision in set(per_graph.values()):
+        check_target(graph_precision, resolved.name, resolved.providers)
+
+
+def validate_quantized(bundle_dir: str | Path, checkpoint: str | Path, *, profile: str | None = None,
+                       samples: int = 4, images=None, tokens: int = 32, trained_judge: bool = True,
+                       progress=lambda message: None):
+    """`validate` for a reduced-precision bundle: the gates of its own per-graph precisions, against
+    the fp32 checkpoint; the report is saved under BUNDLE/reports/ as for fp32 bundles."""
+    from rtvla_edge.bundle import ValidateResult
+    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.runtime.manifest import open_bundle, sha256_file
+    from rtvla_edge.scenes import read_image_folder
+
+    bundle_dir = Path(bundle_dir)
+    progress(f"verify {bundle_dir}")
+    bundle = open_bundle(bundle_dir)
+    if images is not None:
+        read_image_folder(images)
+    loaded = load_checkpoint(checkpoint, profile)
+    matches = sha256_file(Path(checkpoint)) == bundle.manifest["model"]["checkpoint"]["sha256"]
+    if not matches:
+        progress(f"warning: {checkpoint} is not the checkpoint this bundle was exported from")
+    per_graph = {g: bundle.manifest["graphs"][g].get("precision", "fp32") for g in GRAPHS}
+    limits_profile = _limits_profile(loaded, profile)
+    limits = {graph: limits_for(limits_profile, p) for graph, p in per_graph.items()}
+    progress(f"gates ({bundle.manifest['precision']}) on {samples} samples")
+    report = run_gates(loaded.model, bundle_dir, per_graph, limits, samples=samples, images=images, tokens=tokens,
+                       trained_judge=trained_judge, source=limits_profile.name, progress=progress)
+    reports = bundle_dir / "reports"
+    reports.mkdir(exist_ok=True)
+    saved = reports / f"validate-{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:4]}.json"
+    tmp = saved.with_suffix(".tmp")
+    tmp.write_text(json.dumps({**report.to_json(), "checkpoint": str(checkpoint),
+                               "checkpoint_matches_export": matches}, indent=2) + "\n")
+    os.replace(tmp, saved)
+    return ValidateResult(report, saved, matches)

@@ -1,0 +1,155 @@
+"""Weight-only quantization of the language graphs (decoder, resampler): onnx model -> onnx model.
+
+    int8: every constant-weight MatMul as MatMulNBits, 8-bit, block 32, accuracy_level 4
+    int4: the same at 4 bits
+    both: the decoder's LM head too, and the token-embedding lookup served from the LM head's
+          quantized table (GatherBlockQuantized): one table in the bundle, read by both ends
+
+Why MatMulNBits with accuracy_level 4: the kernel then quantizes the activations per block to
+int8 and runs an int8 dot product (VNNI/AMX where the CPU has them). Without it an 8-bit
+MatMulNBits dequantizes to fp32 on every call: 312 ms/token on rtvla-small against 5.3 with it.
+
+The LM head. The exporter writes it as Gemm(transB=1) over the tied (V, D) table (a MatMul would
+make onnxruntime fold a transposed 151,655-row copy at load). onnxruntime's 4/8-bit quantizer
+skips Gemm, so `lm_head_as_matmul` first rewrites it as MatMul(hidden, W^T) with a transposed
+initializer. That copy lives only inside this pass: MatMulNBits stores its weight as
+(N=V, blocks, bytes), i.e. row-major in the vocabulary again, and the Gather's fp32 table is then
+dropped for a GatherBlockQuantized over the same bytes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+
+from rtvla_edge.errors import ExportError
+
+BLOCK_SIZE = 32
+ACCURACY_LEVEL = 4  # int8 activations per block: the fast path; see the module docstring
+MS_DOMAIN = "com.microsoft"
+
+
+def lm_head_as_matmul(model: onnx.ModelProto) -> str | None:
+    """Rewrite the LM head Gemm(A, W, transB=1) as MatMul(A, W^T); returns the table's name.
+
+    The head is recognised by its weight, the initializer the token-embedding Gather reads (tied
+    embeddings), or the only Gemm without bias (untied); None when the graph has no such Gemm.
+    """
+    inits = {t.name: t for t in model.graph.initializer}
+    gathered = {n.input[0] for n in model.graph.node if n.op_type == "Gather" and n.input[0] in inits}
+    gemms = [n for n in model.graph.node if n.op_type == "Gemm" and n.input[1] in inits and len(n.input) < 3]
+    heads = [n for n in gemms if n.input[1] in gathered] or gemms
+    if not heads:
+        return None
+    if len(heads) > 1:
+        raise ExportError(f"decoder graph: {len(heads)} bias-free Gemm nodes; expected one LM head")
+    head = heads[0]
+    attrs = {a.name: helper.get_attribute_value(a) for a in head.attribute}
+    if attrs.get("transA", 0) or attrs.get("alpha", 1.0) not in (1.0,) and attrs.get("alpha") != 0:
+        raise ExportError(f"decoder graph: LM head {head.name} has transA/alpha the rewrite does not handle: {attrs}")
+    table = head.input[1]
+    weight = numpy_helper.to_array(inits[table])
+    if not attrs.get("transB", 0):
+        weight = weight.T  # already (D, V): nothing to transpose back
+    transposed = numpy_helper.from_array(np.ascontiguousarray(weight.T), table + ".lm_head_T")
+    model.graph.initializer.append(transposed)
+    matmul = helper.make_node("MatMul", [head.input[0], transposed.name], list(head.output), name=head.name + "_matmul")
+    _replace_node(model, head, [matmul])
+    return table
+
+
+def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLOCK_SIZE,
+                     accuracy_level: int = ACCURACY_LEVEL, symmetric: bool = False,
+                     share_embedding: bool = True) -> dict:
+    """Every constant-weight MatMul (and the LM head) as MatMulNBits; returns the recipe.
+
+    share_embedding: the embedding Gather reads the LM head's quantized table; otherwise it keeps
+    its own fp32 table (the bundle then carries both).
+    """
+    from onnxruntime.quantization.matmul_nbits_quantizer import DefaultWeightOnlyQuantConfig, MatMulNBitsQuantizer
+
+    if bits not in (4, 8):
+        raise ExportError(f"MatMulNBits weights: expected 4 or 8 bits, found {bits}")
+    table = lm_head_as_matmul(model)
+    head_weight = None if table is None else table + ".lm_head_T"
+    weights_before = _matmul_weights(model)
+    config = DefaultWeightOnlyQuantConfig(block_size=block_size, is_symmetric=symmetric, accuracy_level=accuracy_level,
+                                          bits=bits, op_types_to_quantize=("MatMul",))
+    quantizer = MatMulNBitsQuantizer(model, algo_config=config)
+    quantizer.process()
+    quantized = quantizer.model.model
+    model.CopyFrom(quantized)
+    nbits = [n for n in model.graph.node if n.op_type == "MatMulNBits"]
+    left = _matmul_weights(model)
+    if left:
+        raise ExportError(f"MatMulNBits quantizer left constant-weight MatMuls unquantized: {sorted(left)}")
+    embedding = "none"
+    if table is not None:
+        if share_embedding:
+            embedding = _share_embedding(model, table, head_weight, bits, block_size)
+        else:
+            embedding = "fp32 Gather (own table)"
+    _drop_unused_initializers(model)
+    return {
+        "op": "MatMulNBits", "bits": bits, "block_size": block_size, "accuracy_level": accuracy_level,
+        "symmetric": symmetric, "weights_quantized": len(weights_before), "nodes": len(nbits),
+        "lm_head": "MatMulNBits" if head_weight in weights_before else "none",
+        "embedding": embedding, "kept_fp32": [],
+    }
+
+
+def _share_embedding(model: onnx.ModelProto, table: str, head_weight: str, bits: int, block_size: int) -> str:
+    """Replace Gather(table, ids) with GatherBlockQuantized over the LM head's MatMulNBits inputs.
+
+    MatMulNBits holds B as (V, blocks, bytes) uint8, scales (V, blocks), zero points
+    (V, ceil(blocks * bits / 8)); GatherBlockQuantized wants the same bytes as (V, blocks * bytes)
+    with quantize_axis 1: one Reshape of the weight (a view: onnxruntime's CPU Reshape aliases its
+    input, checked by resident memory in benchmarks/precision.py), scales and zero points as they are.
+    """
+    head = next(n for n in model.graph.node if n.op_type == "MatMulNBits" and n.input[1].startswith(head_weight))
+    inits = {t.name: t for t in model.graph.initializer}
+    packed = inits[head.input[1]]
+    vocab, blocks, blob = packed.dims
+    gathers = [n for n in model.graph.node if n.op_type == "Gather" and n.input[0] == table]
+    shape = numpy_helper.from_array(np.array([vocab, blocks * blob], np.int64), head.input[1] + ".rows_shape")
+    model.graph.initializer.append(shape)
+    reshape = helper.make_node("Reshape", [head.input[1], shape.name], [head.input[1] + ".rows"],
+                               name=head.name + "_rows_for_embedding")
+    replaced = []
+    for gather in gathers:
+        axis = next((helper.get_attribute_value(a) for a in gather.attribute if a.name == "axis"), 0)
+        if axis != 0:
+            raise ExportError(f"embedding Gather {gather.name}: expected axis 0, found {axis}")
+        inputs = [reshape.output[0], gather.input[1], head.input[2]] + ([head.input[3]] if len(head.input) > 3 else [])
+        replaced.append((gather, helper.make_node(
+            "GatherBlockQuantized", inputs, list(gather.output), name=gather.name + f"_Q{bits}", domain=MS_DOMAIN,
+            bits=bits, block_size=block_size, gather_axis=0, quantize_axis=1)))
+    hidden = next(helper.get_attribute_value(a) for a in head.attribute if a.name == "K")
+    if blocks * block_size != hidden:
+        raise ExportError(f"embedding width {hidden} is not a multiple of block {block_size}: rows would need a Slice")
+    for i, (gather, node) in enumerate(replaced):
+        _replace_node(model, gather, ([reshape] if i == 0 else []) + [node])
+    return f"GatherBlockQuantized on the LM head's {bits}-bit table (shared)"
+
+
+def _matmul_weights(model: onnx.ModelProto) -> set[str]:
+    inits = {t.name for t in model.graph.initializer}
+    return {n.input[1] for n in model.graph.node if n.op_type == "MatMul" and n.input[1] in inits}
+
+
+def _replace_node(model: onnx.ModelProto, old: onnx.NodeProto, new: list[onnx.NodeProto]) -> None:
+    """Put `new` where `old` was, so the node list stays topologically sorted."""
+    nodes = list(model.graph.node)
+    i = next(j for j, n in enumerate(nodes) if n is old or n == old)
+    nodes[i:i + 1] = new
+    del model.graph.node[:]
+    model.graph.node.extend(nodes)
+
+
+def _drop_unused_initializers(model: onnx.ModelProto) -> None:
+    used = {name for n in model.graph.node for name in n.input}
+    used |= {o.name for o in model.graph.output}
+    keep = [t for t in model.graph.initializer if t.name in used]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(keep)
