@@ -1,0 +1,113 @@
+"""fp16 graphs for GPU targets, with the numerically fragile ops kept fp32.
+
+    graph (fp32) --onnxruntime.transformers.float16 (weights and activations to fp16, Casts at the
+        boundaries of what stays fp32; graph inputs and outputs keep their dtypes)--> graph (fp16)
+
+Kept fp32, because these are where fp16 breaks (onnxruntime's and TensorRT's most reported fp16
+bugs: LayerNorm overflow, softmax and norm outputs that come out all zero or NaN):
+- normalisations: LayerNormalization and its fused forms, and the RMSNorms the exporter writes op
+  by op (x * 1/sqrt(mean(x^2) + eps) * w): mean(x^2) of activations in the hundreds overflows
+  fp16's 65,504, and eps = 1e-6 is below its normal range;
+- Softmax: exp of large logits;
+- residual sums: the stream `x = x + f(x)` grows layer after layer, and adding a small update to
+  a large fp16 value rounds the update away. A residual Add is found structurally: an Add of two
+  computed tensors one of which also feeds a normalisation (pre-norm blocks read the stream twice:
+  the norm and the next residual Add).
+
+Graph inputs and outputs keep their dtypes, so runners, manifests and gates need no change.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import onnx
+
+from rtvla_edge.errors import ExportError
+
+NORM_OP_TYPES = ("LayerNormalization", "SimplifiedLayerNormalization", "SkipLayerNormalization",
+                 "SkipSimplifiedLayerNormalization", "GroupNormalization", "RMSNormalization")
+FP32_OP_TYPES = (*NORM_OP_TYPES, "Softmax")
+
+
+def convert_fp16(fp32_model: Path, out_model: Path, *, keep_fp32_op_types=FP32_OP_TYPES) -> dict:
+    """Write an fp16 copy of `fp32_model` to `out_model` (atomically) and return the recipe.
+
+    Raises ExportError when the converted graph does not load in onnxruntime (nothing is written).
+    """
+    import onnxruntime as ort
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    fp32_model, out_model = Path(fp32_model), Path(out_model)
+    model = onnx.load(fp32_model)
+    norms = rms_norm_nodes(model)
+    residuals = residual_adds(model, norms)
+    kept_nodes = sorted(norms | residuals)
+    converted = convert_float_to_float16(
+        model, keep_io_types=True, op_block_list=list(keep_fp32_op_types), node_block_list=kept_nodes,
+        disable_shape_infer=model.ByteSize() >= 2**31,
+    )
+    tmp = out_model.with_name(out_model.name + ".tmp")
+    try:
+        onnx.save(converted, tmp)
+        try:
+            ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
+            raise ExportError(f"{fp32_model.name}: the fp16 graph does not load in onnxruntime ({exc})") from None
+        os.replace(tmp, out_model)
+    finally:
+        tmp.unlink(missing_ok=True)
+    op_types = [n.op_type for n in model.graph.node]
+    return {
+        "precision": "fp16",
+        "converter": "onnxruntime.transformers.float16.convert_float_to_float16 (keep_io_types)",
+        "kept_fp32_op_types": sorted(set(keep_fp32_op_types) & set(op_types)),
+        "kept_fp32_nodes": {"rms_norm": len(norms), "residual_add": len(residuals),
+                            "by_op_type": sum(t in keep_fp32_op_types for t in op_types)},
+        "io_dtypes": "unchanged (Casts inside the graph)",
+        "why": "fp16 overflows in norms (mean of squares), softmax and the residual stream",
+    }
+
+
+def rms_norm_nodes(model: onnx.ModelProto) -> set[str]:
+    """Nodes of the RMSNorms the exporter spells out: Pow(x, 2) -> ReduceMean -> Add(eps) -> Sqrt ->
+    Reciprocal|Div -> Mul(x, .) -> Mul(., weight). Each match is the whole chain or nothing."""
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+
+    def only_reader(node, op_types):
+        readers = consumers.get(node.output[0], [])
+        return readers[0] if len(readers) == 1 and readers[0].op_type in op_types else None
+
+    found = set()
+    for node in model.graph.node:
+        if node.op_type != "Pow":
+            continue
+        chain, current = [node], node
+        for op_types in (("ReduceMean",), ("Add",), ("Sqrt",), ("Reciprocal", "Div")):
+            current = current and only_reader(current, op_types)
+            chain.append(current)
+        if current is None:
+            continue
+        scale = only_reader(current, ("Mul",))
+        if scale is None or node.input[0] not in scale.input:
+            continue
+        chain.append(scale)
+        weight = only_reader(scale, ("Mul",))
+        found.update(n.name for n in chain + ([weight] if weight is not None else []))
+    return found
+
+
+def residual_adds(model: onnx.ModelProto, rms_norms: set[str]) -> set[str]:
+    """Adds of two computed tensors where one of them also feeds a normalisation."""
+    computed = {out for node in model.graph.node for out in node.output}
+    constants = {n.output[0] for n in model.graph.node if n.op_type == "Constant"}
+    normalised = {node.input[0] for node in model.graph.node
+                  if node.op_type in NORM_OP_TYPES or (node.op_type == "Pow" and node.name in rms_norms)}
+    return {node.name for node in model.graph.node
+            if node.op_type == "Add" and len(node.input) == 2
+            and all(i in computed and i not in constants for i in node.input)
+            and any(i in normalised for i in node.input)}
