@@ -48,6 +48,7 @@ def convert_fp16(fp32_model: Path, out_model: Path, *, keep_fp32_op_types=FP32_O
         model, keep_io_types=True, op_block_list=list(keep_fp32_op_types), node_block_list=kept_nodes,
         disable_shape_infer=model.ByteSize() >= 2**31,
     )
+    drop_stale_initializer_types(converted)
     tmp = out_model.with_name(out_model.name + ".tmp")
     try:
         onnx.save(converted, tmp)
@@ -111,3 +112,20 @@ def residual_adds(model: onnx.ModelProto, rms_norms: set[str]) -> set[str]:
             if node.op_type == "Add" and len(node.input) == 2
             and all(i in computed and i not in constants for i in node.input)
             and any(i in normalised for i in node.input)}
+
+
+def drop_stale_initializer_types(model: onnx.ModelProto) -> None:
+    """Remove value_info entries that give an initializer another dtype than the initializer has.
+
+    The exporter stores identical constants once (the norms' all-ones weights, Pow's exponent 2,
+    the eps), so one initializer can feed a node that stays fp32 and one that turns fp16. The
+    converter keeps such a tensor fp32 (with a Cast for the fp16 reader) but still records it as
+    fp16 in value_info, and shape inference then rejects the graph ("Inferred elem type differs
+    from existing elem type"). An initializer carries its own type, so the entry is redundant.
+    """
+    dtypes = {t.name: t.data_type for t in model.graph.initializer}
+    stale = [v for v in model.graph.value_info
+             if v.name in dtypes and v.type.tensor_type.elem_type != dtypes[v.name]]
+    for value in stale:
+        model.graph.value_info.remove(value)
+
