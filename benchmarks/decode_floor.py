@@ -4,15 +4,15 @@
 
 1. Floor. A greedy decode step at batch 1 must read every decoder weight once (the LM head reads the
    whole tied 151,655-row table, the embedding lookup one row of it) plus the KV cache so far.
-   Those bytes over the memory bandwidth measured here, in the same run, are the step's floor:
-       bandwidth = the fastest of 5 timed `np.max` passes over a 1 GiB float32 array (32x a 32 MiB
-       L3), on one thread and split over `threads` Python threads (numpy releases the GIL in
-       reductions), probed before and after the timed generations (on a shared machine the
-       bandwidth left to us varies from minute to minute, and a floor takes the best of it), never
-       right before one: the first decode steps after a 1 GiB scan ran up to 25 % slower.
-   `np.max` because it is a SIMD compare per element, bound by memory; `np.sum` is no fair probe:
-   its pairwise summation is compute-bound on one core (on the 2-core EPYC this was written on:
-   sum 16.5 GB/s, max 34.3 GB/s, a BLAS GEMV 34.0 GB/s, in the same minute).
+   Those bytes over the read rate of the kernel the decoder reads them with are the step's floor:
+       bandwidth = the fastest of 5 timed batch-1 calls of onnxruntime's own weight kernel for the
+       decoder's precision (fp32 MatMul GEMV, or MatMulNBits 8/4-bit at accuracy_level 4) over a
+       weight of 2x the last-level cache (`_floor.GemvProbe`), probed before and after the timed
+       generations (on a shared machine the bandwidth left to us varies from minute to minute, and
+       a floor takes the best of it), never right before one.
+   The previous probe, `np.max` over a 1 GiB array, is still printed beside it: one thread of SIMD
+   compares read ~15 GB/s under load here while onnxruntime's GEMV read 32.7 GB/s, so a floor from
+   np.max was about twice too lenient.
 2. Flatness. 100 decode steps after the prefill, repeated; steps 1-10 against steps 91-100 must
    agree within 10 %. With the prefix never recomputed a step only adds one KV row to read, so time
    must not grow with position. Per step index two estimates over the repeats: the median (what a
@@ -37,6 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from _bundle import default_bundle
+from _floor import GemvProbe, decoder_weight_bytes, kind_of
 from _stamp import format_stamp, stamp
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import open_bundle
@@ -81,18 +82,6 @@ def matmul_flops(rows: int, hidden: int, repeats: int = 5) -> float:
     return 2 * rows * hidden * 16384 / best
 
 
-def weight_bytes(decoder_path) -> int:
-    """Bytes of every initializer of the decoder graph (inline or external), counted once."""
-    import onnx  # benchmarks run in the export environment; the runtime itself never imports onnx
-
-    model = onnx.load(str(decoder_path), load_external_data=False)
-    total = 0
-    for tensor in model.graph.initializer:
-        external = {e.key: e.value for e in tensor.external_data}
-        total += int(external["length"]) if "length" in external else len(tensor.raw_data)
-    return total
-
-
 def per_step_ms(runner: LanguageRunner, visual: np.ndarray, repeats: int) -> np.ndarray:
     """(repeats, DECODE_STEPS) ms of each decode step, after one untimed generation."""
     runner.generate(visual, DECODE_STEPS + 1, stop_ids=())
@@ -122,10 +111,13 @@ def main() -> None:
     runner = LanguageRunner(bundle, SessionConfig(threads=threads))
     visual = np.random.default_rng(0).standard_normal((1, *runner.visual_shape), np.float32)
 
-    probe = BandwidthProbe(threads)
-    probe.probe()
+    kind = kind_of(bundle.manifest)
+    gemv, numpy_max = GemvProbe(kind, threads), BandwidthProbe(threads)
+    gemv.probe()
+    numpy_max.probe()
     steps = per_step_ms(runner, visual, args.repeats)
-    probe.probe()
+    gemv.probe()
+    numpy_max.probe()
     typical, fastest = np.median(steps, axis=0), steps.min(axis=0)  # per step index, over repeats
     early, late = float(np.median(fastest[:10])), float(np.median(fastest[90:100]))
     typical_early, typical_late = float(np.median(typical[:10])), float(np.median(typical[90:100]))
@@ -135,16 +127,17 @@ def main() -> None:
     kv = runner.kv
     prefix = runner.latents(visual).shape[1] + len(runner.prompt_ids)
     kv_bytes = 2 * kv.layers * kv.kv_heads * kv.head_dim * 4 * (prefix + DECODE_STEPS // 2)  # mid-sequence
-    step_bytes = weight_bytes(bundle.path("decoder")) + kv_bytes
-    bandwidth = probe.best
+    step_bytes = decoder_weight_bytes(bundle.path("decoder")) + kv_bytes
+    bandwidth = gemv.best
     floor_ms = step_bytes / bandwidth * 1e3
+    numpy_floor_ms = step_bytes / numpy_max.best * 1e3
     vocab = bundle.manifest["graphs"]["decoder"]["vocab_size"]
     flops = matmul_flops(prefix, kv.hidden)
     full_head_ms = prefix * 2 * kv.hidden * vocab / flops * 1e3
     logits_shape = runner.decoder.get_outputs()[0].shape
 
     record = {
-        "stamp": stamp(threads=threads, providers=runner.status[1].in_use, bundle=str(bundle.root),
+        "stamp": stamp(threads=threads, providers=runner.status[1].in_use, precision=kind, bundle=str(bundle.root),
                        profile=bundle.manifest["model"]["profile"], repeats=args.repeats),
         "token_ms": token_ms,
         "floor_ms": floor_ms,
@@ -153,7 +146,11 @@ def main() -> None:
         "fastest_token_over_floor": fastest_token_ms / floor_ms,
         "step_bytes": step_bytes,
         "bandwidth_gb_s": bandwidth / 1e9,
-        "bandwidth_threads": probe.best_threads,
+        "bandwidth_probe": f"onnxruntime batch-1 {kind} weight kernel, {gemv.weight_bytes / 2**20:.0f} MiB weight",
+        "decoder_precision": kind,
+        "numpy_max_gb_s": numpy_max.best / 1e9,
+        "numpy_max_threads": numpy_max.best_threads,
+        "numpy_max_floor_ms": numpy_floor_ms,
         "steps_1_10_ms": early,
         "steps_91_100_ms": late,
         "flatness": late / early - 1,
@@ -176,9 +173,10 @@ def main() -> None:
     print(f"{r['stamp']['profile']} decoder, batch 1, {args.repeats} x {DECODE_STEPS} decode steps "
           f"(per step index: median / fastest over the repeats):")
     print(f"  per token                       {token_ms:8.2f} / {fastest_token_ms:.2f} ms")
-    print(f"  floor: {step_bytes / 1e6:.1f} MB / {r['bandwidth_gb_s']:.1f} GB/s read bandwidth "
-          f"({probe.best_threads} thread(s)) = {floor_ms:.2f} ms  -> {r['token_over_floor']:.2f}x / "
-          f"{r['fastest_token_over_floor']:.2f}x the floor")
+    print(f"  floor: {step_bytes / 1e6:.1f} MB / {r['bandwidth_gb_s']:.1f} GB/s ({r['bandwidth_probe']}) "
+          f"= {floor_ms:.2f} ms  -> {r['token_over_floor']:.2f}x / {r['fastest_token_over_floor']:.2f}x the floor")
+    print(f"  (np.max read {r['numpy_max_gb_s']:.1f} GB/s on {r['numpy_max_threads']} thread(s) would put the floor at "
+          f"{numpy_floor_ms:.2f} ms: the old, too lenient probe)")
     print(f"  steps 1-10 {typical_early:.2f} / {early:.2f} ms, steps 91-100 {typical_late:.2f} / {late:.2f} ms: "
           f"{100 * (typical_late / typical_early - 1):+.1f} % / {100 * r['flatness']:+.1f} % "
           f"({'flat' if r['flat'] else 'NOT flat'} by the fastest, limit {100 * FLATNESS_LIMIT:.0f} %)")

@@ -44,11 +44,14 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
                     calibrate_images: str | Path | None = None,
                     calibration_samples: int = DEFAULT_CALIBRATION_SAMPLES, samples: int = 4,
                     images: str | Path | None = None, tokens: int = 32, target: str = "cpu",
-                    trained_judge: bool = True, force: bool = False,
+                    trained_judge: bool = True, force: bool = False, limit_overrides: dict | None = None,
+                    calibration_feeds: "_Calibration | None" = None,
                     progress=lambda message: None) -> QuantizeResult:
     """Derive a `precision` bundle from the fp32 bundle `source`; gates judged against `checkpoint`.
 
     graph_precisions: per-graph precisions (what `--precision auto` chose); default: the ladder's.
+    limit_overrides: graph -> bounds the user set (auto's --max-path-error, --min-token-agreement),
+    applied on top of the profile's gates, the stricter of the two winning.
     """
     from rtvla_edge.bundle import check_output_dir, write_manifest
     from rtvla_edge.checkpoint import load_checkpoint
@@ -67,6 +70,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
     if fp32.manifest["precision"] != "fp32":
         raise BundleError(f"bundle {source}: expected an fp32 bundle to derive from, found precision "
                           f"{fp32.manifest['precision']!r}")
+    calibration = calibration_feeds or _Calibration(fp32.manifest, calibrate_images, calibration_samples)
     progress(f"load {checkpoint}")
     loaded = load_checkpoint(checkpoint, profile)
     if not isinstance(loaded.config, StudentConfig):
@@ -87,7 +91,6 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
                     and not name.startswith("reports/"):
                 (staging / name).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(fp32.root / name, staging / name)
-        calibration = _Calibration(fp32.manifest, calibrate_images, calibration_samples)
         limits = {graph: limits_for(limits_profile, p) for graph, p in per_graph.items()}
         for graph in GRAPHS:
             entry = manifest["graphs"][graph]
@@ -111,7 +114,8 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
         write_manifest(staging, manifest)
         progress(f"gates: against {Path(checkpoint).name} on {samples} samples, {tokens} tokens")
         report = run_gates(loaded.model, staging, per_graph, limits, samples=samples, images=images, tokens=tokens,
-                           trained_judge=trained_judge, source=limits_profile.name, progress=progress)
+                           trained_judge=trained_judge, source=limits_profile.name, overrides=limit_overrides,
+                           progress=progress)
         (staging / GATES_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
         if not report.passed:
             raise ParityError(f"{precision}: gate failed, no bundle written: " + "; ".join(report.failures()), report)
@@ -157,7 +161,8 @@ def limits_for(profile, precision: str) -> dict[str, float]:
 
 
 def run_gates(model, bundle_dir: Path, per_graph: dict[str, str], limits: dict[str, dict], *, samples: int,
-              images, tokens: int, trained_judge: bool, source: str, progress=lambda m: None) -> GateReport:
+              images, tokens: int, trained_judge: bool, source: str, overrides: dict | None = None,
+              progress=lambda m: None) -> GateReport:
     from rtvla_edge.quantize.gate_runs import student_figures
     from rtvla_edge.runtime.manifest import open_bundle
 
@@ -180,6 +185,13 @@ def run_gates(model, bundle_dir: Path, per_graph: dict[str, str], limits: dict[s
         graph_limits = {m: v for m, v in limits[graph].items() if m in METRICS and METRICS[m][0] == graph}
         if precision == "int4":  # SmolLM2 sits on a 4-bit grid already: its int4 agreement is reported, not gated
             graph_limits = {m: v for m, v in graph_limits.items() if not m.startswith("trained_")}
+        for metric, bound in (overrides or {}).get(graph, {}).items():
+            if metric == "greedy_agreement_for_auto":  # the trained judge's where it ran, else the bundle's own
+                metric = "trained_greedy_agreement" if "trained_greedy_agreement" in figures["decoder"] else "greedy_agreement"
+            stricter = min if METRICS[metric][1] == "max" else max
+            graph_limits[metric] = stricter(graph_limits.get(metric, bound), bound)
+        missing = sorted(m for m in graph_limits if m not in figures.get(graph, {}))
+        notes += [f"{graph}: {m} has a limit but was not measured (see the notes above)" for m in missing]
         checks += judge(precision, samples, {graph: figures.get(graph, {})}, graph_limits).checks
     bundle_precision = "+".join(sorted(set(per_graph.values())))
     return GateReport(bundle_precision, samples, checks, figures, source, notes)

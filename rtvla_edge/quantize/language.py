@@ -19,6 +19,8 @@ dropped for a GatherBlockQuantized over the same bytes.
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import onnx
 from onnx import helper, numpy_helper
@@ -77,7 +79,13 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     config = DefaultWeightOnlyQuantConfig(block_size=block_size, is_symmetric=symmetric, accuracy_level=accuracy_level,
                                           bits=bits, op_types_to_quantize=("MatMul",))
     quantizer = MatMulNBitsQuantizer(model, algo_config=config)
-    quantizer.process()
+    log = logging.getLogger("onnxruntime.quantization.matmul_nbits_quantizer")
+    level = log.level
+    log.setLevel(logging.WARNING)  # it logs every node it visits at INFO, on our stderr
+    try:
+        quantizer.process()
+    finally:
+        log.setLevel(level)
     quantized = quantizer.model.model
     model.CopyFrom(quantized)
     nbits = [n for n in model.graph.node if n.op_type == "MatMulNBits"]

@@ -1,0 +1,160 @@
+"""Reduced-precision bundles end to end on the tiny student: derive, manifest, metadata, validate,
+profile side by side, and every bad input as a typed error with nothing left behind.
+
+The tiny student's decoder is random (its gates are loose floors); the trained-decoder judge is
+switched off here (--no-trained-judge) and exercised by benchmarks/precision.py.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import onnx
+import pytest
+from click.testing import CliRunner
+
+from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, EXIT_PARITY, EXIT_USAGE, main
+
+CALIBRATION = ("--calibration-samples", "4")
+
+
+def run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def int4_bundle(tiny_bundle, tiny_ckpt, tmp_path_factory):
+    out = tmp_path_factory.mktemp("int4") / "tiny-int4"
+    result = run("quantize", tiny_bundle, "-o", out, "--precision", "int4", "--ckpt", tiny_ckpt, "--samples", 2,
+                 "--no-trained-judge", *CALIBRATION, "--json")
+    assert result.exit_code == EXIT_OK, result.output
+    return out, json.loads(result.stdout)
+
+
+def test_int4_bundle_manifest_records_precision_recipe_calibration_and_gates(int4_bundle, tiny_bundle):
+    out, data = int4_bundle
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["precision"] == "int4" and data["precision"] == "int4"
+    assert manifest["graph_precisions"] == {"driving": "int8", "resampler": "int8", "decoder": "int4"}
+    graphs = manifest["graphs"]
+    decoder = graphs["decoder"]["recipe"]
+    assert (decoder["op"], decoder["bits"], decoder["block_size"], decoder["accuracy_level"]) == ("MatMulNBits", 4, 32, 4)
+    assert decoder["lm_head"] == "MatMulNBits" and decoder["embedding"].startswith("GatherBlockQuantized")
+    assert graphs["resampler"]["recipe"]["bits"] == 8
+    assert graphs["driving"]["recipe"]["format"].startswith("QDQ")
+    calibration = graphs["driving"]["calibration"]
+    assert calibration["kind"] == "synthetic" and calibration["samples"] == 4 and len(calibration["sha256"]) == 64
+    for name in ("driving", "resampler", "decoder"):
+        assert graphs[name]["gate"]["passed"] is True and graphs[name]["gate"]["checks"]
+        props = {p.key: p.value for p in onnx.load(str(out / graphs[name]["file"])).metadata_props}
+        assert props["rtvla_edge.precision"] == graphs[name]["precision"]
+    assert manifest["derived_from"]["precision"] == "fp32"
+    assert (out / "gates.json").is_file() and "gates.json" in manifest["files"]
+    # graph I/O is the fp32 bundle's: the same runners drive it
+    fp32 = json.loads((tiny_bundle / "manifest.json").read_text())
+    for name in graphs:
+        assert graphs[name]["inputs"] == fp32["graphs"][name]["inputs"]
+        assert graphs[name]["outputs"] == fp32["graphs"][name]["outputs"]
+    assert (out / "decoder.onnx").stat().st_size < (tiny_bundle / "decoder.onnx").stat().st_size / 4
+
+
+def test_int4_bundle_runs_in_the_embedded_runtime(int4_bundle):
+    from rtvla_edge.runtime.language import LanguageRunner
+    from rtvla_edge.runtime.manifest import open_bundle
+
+    bundle = open_bundle(int4_bundle[0])  # hashes verified
+    runner = LanguageRunner(bundle)
+    visual = np.random.default_rng(0).standard_normal((1, *runner.visual_shape)).astype(np.float32)
+    commentary = runner.generate(visual, 5, stop_ids=())
+    assert commentary.tokens.shape == (1, 5)
+
+
+def test_validate_applies_the_bundles_own_gates(int4_bundle, tiny_ckpt):
+    result = run("validate", int4_bundle[0], "--ckpt", tiny_ckpt, "--samples", 2, "--no-trained-judge", "--json")
+    assert result.exit_code == EXIT_OK, result.output
+    data = json.loads(result.stdout)
+    assert data["passed"] and data["precision"] == "int4+int8"
+    assert {c["metric"] for c in data["checks"]} >= {"path_max_m", "visual_cosine_min", "forced_agreement"}
+
+
+def test_a_failed_gate_exits_3_names_graph_metric_margin_and_leaves_no_bundle(tiny_bundle, tiny_ckpt, tmp_path):
+    import tomllib
+    from importlib import resources
+
+    text = (resources.files("rtvla_edge") / "profiles" / "rtvla-tiny.toml").read_text()
+    strict = tmp_path / "strict.toml"
+    strict.write_text(text.replace("[gates.int8]\npath_max_m = 0.25", "[gates.int8]\npath_max_m = 1e-9"))
+    assert tomllib.loads(strict.read_text())["gates"]["int8"]["path_max_m"] == 1e-9
+    out = tmp_path / "int8"
+    result = run("quantize", tiny_bundle, "-o", out, "--precision", "int8", "--ckpt", tiny_ckpt, "--profile", strict,
+                 "--samples", 2, "--no-trained-judge", *CALIBRATION)
+    assert result.exit_code == EXIT_PARITY, result.output
+    assert "gate failed, no bundle written: driving: path_max_m = " in result.stderr
+    assert "needs <= 1e-09 (fails by " in result.stderr
+    assert not out.exists() and list(tmp_path.iterdir()) == [strict]  # no staging left either
+
+
+def test_profile_rows_time_several_bundles_side_by_side(int4_bundle, tiny_bundle):
+    from rtvla_edge.profiling.report import sections
+    from rtvla_edge.profiling.students import student_rows
+    from rtvla_edge.profiling.targets import load_target
+
+    rows = student_rows([tiny_bundle, int4_bundle[0]], load_target("cpu"), 1, warmup=1, iters=2, tokens=3,
+                        teacher_timings={})
+    assert [r["precision"] for r in rows] == ["fp32", "int4"]
+    assert rows[1]["graph_precisions"] == {"driving": "int8", "resampler": "int8", "decoder": "int4"}
+    assert rows[0]["vision_speedup_vs_first"] == 1.0 and rows[1]["token_ms"] > 0 and rows[1]["prefill_ms"] > 0
+    report = {"settings": {"provider": "cpu", "threads": 1, "tokens": 3}, "table": [], "students": rows,
+              "modes": {}, "eager": {}, "efficiency": {}}
+    titles = [title for title, *_ in sections(report)]
+    assert any(t.startswith("student bundles side by side") for t in titles)
+
+
+# --- bad input ------------------------------------------------------------------------------------
+def test_unknown_precision_is_a_usage_error(tiny_bundle, tiny_ckpt, tmp_path):
+    for args in (("export", tiny_ckpt), ("quantize", tiny_bundle, "--ckpt", tiny_ckpt)):
+        result = run(*args, "-o", tmp_path / "x", "--precision", "int3")
+        assert result.exit_code == EXIT_USAGE
+        assert "unknown precision 'int3': expected one of fp32, fp16, int8, int4, auto" in result.stderr
+
+
+def test_fp16_on_a_cpu_target_is_an_error_naming_the_target(tiny_bundle, tiny_ckpt, tmp_path):
+    result = run("quantize", tiny_bundle, "-o", tmp_path / "x", "--precision", "fp16", "--ckpt", tiny_ckpt)
+    assert result.exit_code == EXIT_ERROR
+    assert result.stderr.startswith("error: precision fp16 targets a GPU (cuda, tensorrt); target 'cpu' runs on ['cpu']")
+    assert not (tmp_path / "x").exists()
+
+
+def test_calibration_folder_without_images_is_a_typed_error_before_any_work(tiny_bundle, tiny_ckpt, tmp_path):
+    empty = tmp_path / "frames"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("no image here")
+    result = run("quantize", tiny_bundle, "-o", tmp_path / "x", "--precision", "int8", "--ckpt", tiny_ckpt,
+                 "--calibrate-images", empty, "--no-trained-judge")
+    assert result.exit_code == EXIT_ERROR
+    assert result.stderr == (f"error: --calibrate-images {empty}: expected readable images "
+                             f"(.png, .jpg, .jpeg, .bmp, .webp), found none\n")  # before the checkpoint loads
+    assert not (tmp_path / "x").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["frames"]
+
+
+def test_quantize_refuses_a_reduced_bundle_and_a_foreign_checkpoint(int4_bundle, tiny_bundle, tmp_path):
+    result = run("quantize", int4_bundle[0], "-o", tmp_path / "x", "--precision", "int8", "--ckpt", tmp_path / "c.pt")
+    assert result.exit_code == EXIT_ERROR and "expected an fp32 bundle to derive from, found precision 'int4'" in result.stderr
+    other = tmp_path / "other.pt"
+    assert run("init", "--profile", "rtvla-tiny", "-o", other, "--seed", 9).exit_code == EXIT_OK
+    result = run("quantize", tiny_bundle, "-o", tmp_path / "y", "--precision", "int8", "--ckpt", other)
+    assert result.exit_code == EXIT_ERROR and "is not the one bundle" in result.stderr
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_auto_bounds_belong_to_auto(tiny_bundle, tiny_ckpt, tmp_path):
+    result = run("quantize", tiny_bundle, "-o", tmp_path / "x", "--precision", "int8", "--ckpt", tiny_ckpt,
+                 "--max-path-error", 0.1)
+    assert result.exit_code == EXIT_USAGE and "apply to --precision auto" in result.stderr
+    result = run("quantize", tiny_bundle, "-o", tmp_path / "x", "--precision", "auto", "--ckpt", tiny_ckpt)
+    assert result.exit_code == EXIT_USAGE and "--precision auto needs --max-path-error METRES" in result.stderr
+    result = run("export", tiny_ckpt, "-o", tmp_path / "x", "--calibrate-images", tmp_path)
+    assert result.exit_code == EXIT_USAGE and "--calibrate-images apply to a reduced precision" in result.stderr
