@@ -1,7 +1,7 @@
 """int8 static QDQ of the driving graph, with the layers kept fp32 chosen by a sensitivity sweep.
 
     driving.onnx (fp32)
-      --prepare (onnxruntime's own fp32 fusions, saved)--> prepared.onnx
+      --prepare (RoPE and RMSNorm respelled for onnxruntime's fused kernels, constants folded)--> prepared
       --quantize_static: MinMax ranges on the calibration feeds, QDQ, activations uint8, weights
         int8 per output channel, MatMul/Gemm/Conv outputs left fp32 (see below)--> every node int8
       --sweep: for each quantized node, the prepared graph with ONLY that node int8, run on the
@@ -17,6 +17,13 @@ a column of small weights from being rounded to zero by a large neighbour.
 Why MatMul outputs stay fp32: onnxruntime then fuses DequantizeLinear -> MatMul -> (Add bias)
 into one MatMulIntegerToFloat that writes fp32, instead of QLinearMatMul followed by a
 DequantizeLinear pass over every output before the fp32 bias, norm or softmax that reads it.
+
+Why only MatMuls with constant weights: an activation x activation product (attention's q.k^T
+and softmax.v) has no U8S8 form, since both sides change every run: onnxruntime runs it as U8U8
+QLinearMatMul after quantizing the softmax output. Probed on rtvla-small (random init, 2 frames,
+a loaded machine): kernel time 264 ms with them int8 vs 257 ms without, and the path moved 0.79 m
+vs 0.053 m: uint8 per-tensor softmax probabilities (~1/500 each over 513 keys, one step 1/255)
+round to a few levels.
 
 Why a sweep and not a name list: which layers a random-init or a trained model cannot quantize is
 a property of its weights and activations, not of their names. Each node's figure is measured with
@@ -62,18 +69,20 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     with tempfile.TemporaryDirectory(dir=out_model.parent, prefix=f".{out_model.name}.") as tmp:
         tmp = Path(tmp)
         started = time.perf_counter()
-        prepared_path = prepare_fp32(fp32_model, tmp / "prepared.onnx")
+        prepared_path = tmp / "prepared.onnx"
+        prepared_with = prepare_fp32(fp32_model, prepared_path)
         all_int8_path = tmp / "all_int8.onnx"
         quantize_static(
             str(prepared_path), str(all_int8_path), _Feeds(calibration), quant_format=QuantFormat.QDQ,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
             op_types_to_quantize=list(QUANTIZED_OP_TYPES), calibrate_method=CalibrationMethod.MinMax,
             calibration_providers=["CPUExecutionProvider"],
+            nodes_to_exclude=activation_products(onnx.load(prepared_path)),
             extra_options={"OpTypesToExcludeOutputQuantization": list(QUANTIZED_OP_TYPES)},
         )
         prepared, all_int8 = onnx.load(prepared_path), onnx.load(all_int8_path)
         candidates = quantized_nodes(all_int8)
-        evaluate = _Evaluator(prepared, reference_feeds, threads)
+        evaluate = _Evaluator(onnx.load(fp32_model), reference_feeds, threads)  # against the graph as exported
 
         sweep_feeds = min(sweep_samples, len(reference_feeds))
         sensitivity = {name: evaluate(quantized_only(prepared, all_int8, {name}), sweep_feeds)
@@ -95,9 +104,10 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "per_channel": True,
         "op_types": sorted({op_types[name] for name in ranking[kept:]}),
         "outputs_quantized": False,
+        "not_quantized": "activation x activation MatMuls (attention): no U8S8 kernel, see module docstring",
         "calibration_method": "MinMax",
         "calibration_samples": len(calibration),
-        "prepared_with": "onnxruntime basic graph optimizations (constant folding, redundant node removal)",
+        "prepared_with": prepared_with,
         "nodes_int8": len(ranking) - kept,
         "kept_fp32": [{
             "node": name, "op_type": op_types[name],
@@ -118,19 +128,70 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     }
 
 
-def prepare_fp32(src: Path, dst: Path) -> Path:
-    """The fp32 graph after onnxruntime's basic (provider-independent) optimizations, saved.
+def prepare_fp32(src: Path, dst: Path) -> dict:
+    """The fp32 graph as the quantizer should see it, saved to `dst`; -> what was rewritten.
 
-    Constant folding turns the exporter's weight transposes and shape arithmetic into constants, so
-    the quantizer sees constant MatMul weights it can quantize per channel.
+    1. EVA-02's patch RoPE, spelled out by the exporter as 13 slice/concat/multiply passes per q and
+       k of every block, becomes onnxruntime's RotaryEmbedding (`exporters.passes.fuse_patch_rope`,
+       proven by `export --fuse-rope`'s parity); a graph exported with --fuse-rope has none left.
+    2. onnxruntime's basic (provider-independent) optimizations: constant folding turns the
+       exporter's weight transposes and shape arithmetic into constants, so MatMul weights are
+       initializers the quantizer can quantize per channel.
+    3. The RMSNorms' `x * (1 / sqrt(v))` is respelled `x / sqrt(v)`, the form onnxruntime's
+       SimplifiedLayerNormFusion matches: each norm then runs as one kernel instead of seven passes.
+    Each step is exact up to float rounding; the sweep's errors are measured against the original.
     """
     import onnxruntime as ort
 
+    from rtvla_edge.exporters.passes import fuse_patch_rope
+
+    model = onnx.load(src)
+    rope = fuse_patch_rope(model)
+    onnx.save(model, dst)
     options = ort.SessionOptions()
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
     options.optimized_model_filepath = str(dst)
-    ort.InferenceSession(str(src), options, providers=["CPUExecutionProvider"])
-    return dst
+    ort.InferenceSession(str(dst), options, providers=["CPUExecutionProvider"])
+    model = onnx.load(dst)
+    norms = reciprocal_sqrt_as_div(model)
+    onnx.save(model, dst)
+    return {"patch_rope_fused": rope, "rms_norms_respelled": norms,
+            "onnxruntime_level": "basic (constant folding, redundant-node elimination)"}
+
+
+def activation_products(model: onnx.ModelProto) -> list[str]:
+    """MatMuls whose both operands are computed (attention), which stay fp32 (see module docstring).
+
+    (The quantizer's own MatMulConstBOnly option is honoured by its QOperator mode only.)
+    """
+    constants = {t.name for t in model.graph.initializer}
+    return [n.name for n in model.graph.node if n.op_type == "MatMul" and n.input[1] not in constants]
+
+
+def reciprocal_sqrt_as_div(model: onnx.ModelProto) -> int:
+    """Rewrite Mul(x, Reciprocal(Sqrt(v))) as Div(x, Sqrt(v)) in place; -> how many."""
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    producer = {out: node for node in model.graph.node for out in node.output}
+    rewritten, dropped = 0, []
+    for node in model.graph.node:
+        if node.op_type != "Reciprocal" or getattr(producer.get(node.input[0]), "op_type", None) != "Sqrt":
+            continue
+        readers = consumers.get(node.output[0], [])
+        if len(readers) != 1 or readers[0].op_type != "Mul" or list(readers[0].input).count(node.output[0]) != 1:
+            continue
+        mul = readers[0]
+        x = mul.input[1] if mul.input[0] == node.output[0] else mul.input[0]
+        mul.op_type = "Div"
+        del mul.input[:]
+        mul.input.extend([x, node.input[0]])
+        dropped.append(node)
+        rewritten += 1
+    for node in dropped:
+        model.graph.node.remove(node)
+    return rewritten
 
 
 def _smallest_fp32_prefix(ranking: list[str], budget: float, errors_with_fp32_prefix) -> tuple[int, dict]:
