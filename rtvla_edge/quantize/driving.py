@@ -3,7 +3,7 @@
     driving.onnx (fp32)
       --prepare (RoPE and RMSNorm respelled for onnxruntime's fused kernels, constants folded)--> prepared
       --quantize_static: MinMax ranges on the calibration feeds, QDQ, activations uint8, weights
-        int8 per output channel, MatMul/Gemm/Conv outputs left fp32 (see below)--> every node int8
+        int8 per output channel, MatMul/Gemm outputs left fp32 (see below)--> every node int8
       --sweep: for each quantized node, the prepared graph with ONLY that node int8, run on the
         first reference feeds: its path error in metres against fp32 is its sensitivity
       --keep: nodes back to fp32, most sensitive first, until the whole graph's max path error on
@@ -44,7 +44,10 @@ import onnx
 
 from rtvla_edge.errors import ExportError, InputError
 
-QUANTIZED_OP_TYPES = ("MatMul", "Gemm", "Conv")
+# Not Conv: the one Conv is the patch embedding (~1% of the MACs), and onnxruntime's QLinearConv
+# needs a quantized output, which its reader (a Reshape into the fp32 token stream) would
+# dequantize at once; with an fp32 output it ran as DequantizeLinear + fp32 Conv, no gain.
+QUANTIZED_OP_TYPES = ("MatMul", "Gemm")
 DEFAULT_MAX_PATH_ERROR_M = 0.05
 SWEEP_SAMPLES = 2
 
@@ -91,6 +94,8 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         kept, errors = _smallest_fp32_prefix(ranking, budget,
                                              lambda k: evaluate(quantized_only(prepared, all_int8, set(ranking[k:]))))
         final = quantized_only(prepared, all_int8, set(ranking[kept:]))
+        biases_fused = fuse_bias_into_integer_matmul(final)
+        errors = evaluate(final)  # what the written file computes
         _save_atomically(final, out_model)
         seconds = time.perf_counter() - started
 
@@ -98,12 +103,13 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     kept_nodes = ranking[:kept]
     return {
         "precision": "int8",
-        "format": "QDQ (onnxruntime fuses it into MatMulIntegerToFloat / QLinearConv / QGemm)",
+        "format": "QDQ (onnxruntime fuses it into MatMulIntegerToFloat / QGemm); MatMul + bias as MatMulIntegerToFloat",
         "activations": "uint8 (asymmetric, per tensor)",
         "weights": "int8 (symmetric, per output channel)",
         "per_channel": True,
         "op_types": sorted({op_types[name] for name in ranking[kept:]}),
         "outputs_quantized": False,
+        "bias_fused_matmuls": biases_fused,
         "not_quantized": "activation x activation MatMuls (attention): no U8S8 kernel, see module docstring",
         "calibration_method": "MinMax",
         "calibration_samples": len(calibration),
@@ -314,6 +320,70 @@ def quantized_only(fp32: onnx.ModelProto, int8: onnx.ModelProto, names: set[str]
                 model.graph.initializer.append(tensor)
                 present.add(tensor.name)
     return model
+
+
+def fuse_bias_into_integer_matmul(model: onnx.ModelProto) -> int:
+    """Rewrite DequantizeLinear(x_q), DequantizeLinear(w_q) -> MatMul -> Add(bias) as one
+    com.microsoft MatMulIntegerToFloat(x_q, w_q, scales, zero points, bias), in place; -> how many.
+
+    onnxruntime makes a MatMulIntegerToFloat of the QDQ MatMul by itself when it loads the graph,
+    but leaves the bias Add as a separate pass over every output (55 of them in rtvla-small);
+    the op's own bias input adds it while the output is still in registers.
+    """
+    from onnx import helper
+
+    producer = {out: node for node in model.graph.node for out in node.output}
+    readers: dict[str, list[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    initializers = {t.name: t for t in model.graph.initializer}
+    outputs = {o.name for o in model.graph.output}
+
+    def made_by(name, op_type):
+        node = producer.get(name)
+        return node if node is not None and node.op_type == op_type else None
+
+    replace = {}
+    for matmul in model.graph.node:
+        if matmul.op_type != "MatMul" or matmul.output[0] in outputs or len(readers.get(matmul.output[0], [])) != 1:
+            continue
+        x, w, add = made_by(matmul.input[0], "DequantizeLinear"), made_by(matmul.input[1], "DequantizeLinear"), \
+            readers[matmul.output[0]][0]
+        if x is None or w is None or w.input[0] not in initializers or add.op_type != "Add":
+            continue
+        bias = add.input[1] if add.input[0] == matmul.output[0] else add.input[0]
+        columns = initializers[w.input[0]].dims[-1]
+        if bias not in initializers or list(initializers[bias].dims) != [columns] \
+                or initializers[bias].data_type != onnx.TensorProto.FLOAT:
+            continue
+        fused = helper.make_node(
+            "MatMulIntegerToFloat", [x.input[0], w.input[0], x.input[1], w.input[1], x.input[2], w.input[2], bias],
+            [add.output[0]], name=f"{matmul.name}/with_bias", domain="com.microsoft")
+        replace[matmul.name], replace[add.name] = fused, None
+    if not replace:
+        return 0
+    nodes = [replace.get(n.name, n) if n.name in replace else n for n in model.graph.node]
+    del model.graph.node[:]
+    model.graph.node.extend(_live(nodes, outputs))
+    used = {name for node in model.graph.node for name in node.input}
+    live_initializers = [t for t in model.graph.initializer if t.name in used]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(live_initializers)
+    if not any(o.domain == "com.microsoft" for o in model.opset_import):
+        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
+    return sum(node is not None for node in replace.values())
+
+
+def _live(nodes: list, outputs: set[str]) -> list[onnx.NodeProto]:
+    """`nodes` without the Nones and without nodes whose outputs nothing reads any more."""
+    nodes = [n for n in nodes if n is not None]
+    while True:
+        used = {name for node in nodes for name in node.input} | outputs
+        kept = [n for n in nodes if any(o in used for o in n.output)]
+        if len(kept) == len(nodes):
+            return kept
+        nodes = kept
 
 
 def _renamed(node: onnx.NodeProto, names: dict[str, str]) -> onnx.NodeProto:

@@ -79,7 +79,9 @@ def test_int8_graph_is_u8s8_qdq_that_onnxruntime_runs_as_integer_kernels(int8, t
     options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
     ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     fused = Counter(n.op_type for n in onnx.load(tmp_path / "optimized.onnx").graph.node)
-    assert fused["MatMulIntegerToFloat"] + fused["QLinearConv"] + fused["QGemm"] >= recipe["nodes_int8"] // 2, fused
+    assert fused["MatMulIntegerToFloat"] + fused["QGemm"] == recipe["nodes_int8"], fused  # each an integer kernel
+    with_bias = [n for n in model.graph.node if n.op_type == "MatMulIntegerToFloat" and len(n.input) == 7]
+    assert recipe["bias_fused_matmuls"] == len(with_bias) > 0
     assert recipe["per_channel"] and recipe["activations"].startswith("uint8") and recipe["weights"].startswith("int8")
 
 
