@@ -54,8 +54,14 @@ SWEEP_SAMPLES = 2
 
 def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterable[dict[str, np.ndarray]], *,
                           reference_feeds: list[dict], max_path_error_m: float | None = None,
-                          threads: int = 2, sweep_samples: int = SWEEP_SAMPLES) -> dict:
-    """Quantize `fp32_model` to `out_model` (written atomically) and return the recipe."""
+                          threads: int = 2, sweep_samples: int = SWEEP_SAMPLES,
+                          reduce_range: bool | None = None) -> dict:
+    """Quantize `fp32_model` to `out_model` (written atomically) and return the recipe.
+
+    reduce_range: 7-bit weights (-64..63). None: chosen for the CPU this runs on, True where it
+    has no VNNI/AMX (see `weight_range_for`). A graph made for a VNNI machine and run on an AVX2
+    one can saturate there; the recipe records which it was made for.
+    """
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
@@ -68,6 +74,9 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     calibration = list(calibration)
     if not calibration:
         raise InputError("calibration: expected at least one feed, found none")
+    cpu = cpu_int8_support()
+    if reduce_range is None:
+        reduce_range = weight_range_for(cpu)
     out_model.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out_model.parent, prefix=f".{out_model.name}.") as tmp:
         tmp = Path(tmp)
@@ -78,6 +87,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         quantize_static(
             str(prepared_path), str(all_int8_path), _Feeds(calibration), quant_format=QuantFormat.QDQ,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+            reduce_range=reduce_range,
             op_types_to_quantize=list(QUANTIZED_OP_TYPES), calibrate_method=CalibrationMethod.MinMax,
             calibration_providers=["CPUExecutionProvider"],
             nodes_to_exclude=activation_products(onnx.load(prepared_path)),
@@ -105,7 +115,8 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "precision": "int8",
         "format": "QDQ (onnxruntime fuses it into MatMulIntegerToFloat / QGemm); MatMul + bias as MatMulIntegerToFloat",
         "activations": "uint8 (asymmetric, per tensor)",
-        "weights": "int8 (symmetric, per output channel)",
+        "weights": f"int8 (symmetric, per output channel{', 7-bit range' if reduce_range else ''})",
+        "reduce_range": reduce_range,
         "per_channel": True,
         "op_types": sorted({op_types[name] for name in ranking[kept:]}),
         "outputs_quantized": False,
@@ -128,7 +139,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "max_path_error_m": budget,
         "errors": errors,
         "reference_samples": len(reference_feeds),
-        "cpu": cpu_int8_support(),
+        "cpu": cpu,
         "onnxruntime": ort.__version__,
         "seconds": round(seconds, 1),
     }
@@ -409,6 +420,9 @@ def driving_errors(expected: list[dict[str, np.ndarray]], found: list[dict[str, 
     a = np.concatenate([e["visual_tokens"].reshape(-1, e["visual_tokens"].shape[-1]) for e in expected])
     b = np.concatenate([f["visual_tokens"].reshape(-1, f["visual_tokens"].shape[-1]) for f in found])
     cosine = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-30)
+    # The scale errors are read against: the farthest fp32 path waypoint (a random init plans
+    # paths well under a metre; a trained model's reach tens of metres).
+    errors["path_extent_m"] = float(max(np.hypot(*np.moveaxis(e["path"], -1, 0)).max() for e in expected))
     errors["visual_tokens_cosine_min"] = float(cosine.min())
     errors["visual_tokens_cosine_mean"] = float(cosine.mean())
     return errors
@@ -446,6 +460,17 @@ def cpu_int8_support(flags: set[str] | None = None) -> dict:
         path = "none"
     support["int8_fast_path"] = path
     return support
+
+
+def weight_range_for(cpu: dict) -> bool:
+    """Whether int8 weights should use a 7-bit range on this CPU (onnxruntime's reduce_range).
+
+    Without VNNI, onnxruntime's x86 U8S8 kernels multiply with AVX2's vpmaddubsw, which sums two
+    u8 x s8 products into a saturating int16: 255 * 127 * 2 overflows it. 7-bit weights keep the
+    pair sum in range (onnxruntime's own advice for per-channel models on non-VNNI machines).
+    VNNI and AMX accumulate in int32 and need no such headroom.
+    """
+    return cpu["int8_fast_path"] in ("avx2", "none")
 
 
 def _cpu_flags() -> set[str]:

@@ -19,7 +19,7 @@ import pytest
 
 from rtvla_edge.errors import CalibrationError, InputError
 from rtvla_edge.quantize.calibration import CALIBRATION_SEED, calibration_feeds, calibration_source
-from rtvla_edge.quantize.driving import cpu_int8_support, driving_errors, quantize_driving_int8
+from rtvla_edge.quantize.driving import cpu_int8_support, driving_errors, quantize_driving_int8, weight_range_for
 from rtvla_edge.quantize.fp16 import convert_fp16
 from rtvla_edge.runtime.preprocess import Preprocessor
 from rtvla_edge.scenes import ego_state, synthetic_frame
@@ -140,6 +140,18 @@ def test_cpu_detection_names_the_int8_path_each_cpu_kind_gets():
     amx = cpu_int8_support(sapphire)
     assert amx["int8_fast_path"] == "amx" and amx["amx_bf16"] and amx["avx512_vnni"]
     assert cpu_int8_support(set())["int8_fast_path"] == "none"
+    assert weight_range_for(cpu_int8_support(epyc_avx2)) and not weight_range_for(amx)
+
+
+def test_reduce_range_keeps_int8_weights_in_7_bits_for_cpus_without_vnni(tiny_bundle, manifest, reference, tmp_path):
+    out = tmp_path / "driving.onnx"
+    calibration = calibration_feeds(manifest, images_dir=None, samples=4)
+    recipe = quantize_driving_int8(tiny_bundle / "driving.onnx", out, calibration, reference_feeds=reference[:2],
+                                   reduce_range=True)
+    weights = [onnx.numpy_helper.to_array(t) for t in onnx.load(out).graph.initializer
+               if t.data_type == onnx.TensorProto.INT8]
+    assert weights and max(int(np.abs(w).max()) for w in weights) <= 64
+    assert recipe["reduce_range"] and "7-bit" in recipe["weights"]
 
 
 # --- fp16 ---------------------------------------------------------------------------------------
