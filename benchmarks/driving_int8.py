@@ -166,12 +166,16 @@ def report(record: dict, args) -> None:
               f"(torch {peer['torch']}, compiled in {peer['compile_s']} s, timed after the onnxruntime runs)")
     print(f"int8 vs fp32 on {recipe['reference_samples']} reference frames: path max {errors['path_max_m']:.4f} m, "
           f"p99 {errors['path_p99_m']:.4f} m; speed waypoints max {errors['speed_waypoints_max_m']:.4f} m, "
-          f"p99 {errors['speed_waypoints_p99_m']:.4f} m; visual-token cosine min {errors['visual_tokens_cosine_min']:.5f}")
+          f"p99 {errors['speed_waypoints_p99_m']:.4f} m; visual-token cosine min {errors['visual_tokens_cosine_min']:.5f} "
+          f"(the fp32 paths reach {errors['path_extent_m']:.2f} m)")
+    print(f"recipe: {recipe['weights']}, {recipe['bias_fused_matmuls']} MatMuls with their bias fused; "
+          f"prepared: {recipe['prepared_with']}")
     print(f"recipe: {recipe['nodes_int8']} nodes int8 ({', '.join(recipe['op_types'])}), "
           f"{len(recipe['kept_fp32'])} kept fp32 for a {recipe['max_path_error_m']:g} m budget "
           f"(quantized in {recipe['seconds']} s):")
     for kept in recipe["kept_fp32"]:
-        print(f"  {kept['node']:36s} {kept['op_type']:8s} alone at int8: {kept['path_error_m']:.4f} m")
+        print(f"  {kept['node']:36s} {kept['op_type']:8s} weight {kept['weight_shape']}  alone at int8: "
+              f"{kept['path_error_m']:.4f} m")
 
 
 if __name__ == "__main__":

@@ -110,6 +110,8 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         seconds = time.perf_counter() - started
 
     op_types = {node.name: node.op_type for node in prepared.graph.node}
+    shapes = {t.name: list(t.dims) for t in prepared.graph.initializer}
+    weight_shape = {node.name: shapes.get(node.input[1]) for node in prepared.graph.node if len(node.input) > 1}
     kept_nodes = ranking[:kept]
     return {
         "precision": "int8",
@@ -127,7 +129,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "prepared_with": prepared_with,
         "nodes_int8": len(ranking) - kept,
         "kept_fp32": [{
-            "node": name, "op_type": op_types[name],
+            "node": name, "op_type": op_types[name], "weight_shape": weight_shape[name],
             "why": (f"alone at int8 it moves the path by {sensitivity[name]['path_max_m']:.4g} m (max over "
                     f"{sweep_feeds} reference frames); keeping the {kept} most sensitive nodes fp32 is the "
                     f"smallest such set that meets the {budget:g} m budget"),
