@@ -49,36 +49,41 @@ def build(transformer: dict, vocab: int, directory: Path, progress=print) -> Pat
 
     builder = Path(onnxruntime_genai.__file__).parent / "models" / "builder.py"
     progress(f"genai peer: building int4 model with {builder.name}")
-    subprocess.run([sys.executable, str(builder), "-i", str(hf), "-o", str(out), "-p", "int4", "-e", "cpu",
-                    "-c", str(directory / "genai-cache")], check=True, stdout=subprocess.DEVNULL,
-                   cwd=builder.parent)
+    with open(directory / "genai-build.log", "w") as log:  # the builder narrates every node
+        subprocess.run([sys.executable, str(builder), "-i", str(hf), "-o", str(out), "-p", "int4", "-e", "cpu",
+                        "-c", str(directory / "genai-cache")], check=True, stdout=log, stderr=log, cwd=builder.parent)
     return out
 
 
-def time_generation(model_dir: Path, prompt: np.ndarray, new_tokens: int, threads: int, repeats: int) -> dict:
-    """Median prefill ms, ms/token and total of `prompt` + `new_tokens` greedy tokens."""
-    import onnxruntime  # noqa: F401
-    import onnxruntime_genai as og
+class GenaiPeer:
+    """The built model, loaded once; `run()` times one greedy generation of prompt + new_tokens."""
 
-    config = og.Config(str(model_dir))
-    config.clear_providers()
-    model = og.Model(config)
-    runs = []
-    for _ in range(repeats + 1):  # the first is warm-up
-        params = og.GeneratorParams(model)
-        params.set_search_options(max_length=len(prompt) + new_tokens, do_sample=False, min_length=0)
-        generator = og.Generator(model, params)
+    def __init__(self, model_dir: Path, prompt: np.ndarray, new_tokens: int, threads: int):
+        import json
+
+        import onnxruntime  # noqa: F401
+        import onnxruntime_genai as og
+
+        config_path = model_dir / "genai_config.json"
+        config = json.loads(config_path.read_text())
+        options = config["model"]["decoder"].setdefault("session_options", {})
+        if options.get("intra_op_num_threads") != threads:  # the same thread count as ours
+            options["intra_op_num_threads"] = threads
+            config_path.write_text(json.dumps(config, indent=4))
+        self.og, self.model = og, og.Model(str(model_dir))
+        self.prompt, self.new_tokens = prompt.astype(np.int32), new_tokens
+
+    def run(self) -> dict:
+        params = self.og.GeneratorParams(self.model)
+        params.set_search_options(max_length=len(self.prompt) + self.new_tokens, do_sample=False)
+        generator = self.og.Generator(self.model, params)
         t0 = time.perf_counter()
-        generator.append_tokens(prompt.astype(np.int32))
+        generator.append_tokens(self.prompt)  # the prefill: its logits give token 1
         t1 = time.perf_counter()
         steps = []
-        for _ in range(new_tokens):
+        for _ in range(self.new_tokens - 1):
             s0 = time.perf_counter()
             generator.generate_next_token()
             steps.append(time.perf_counter() - s0)
-        runs.append({"prefill_ms": (t1 - t0) * 1e3, "token_ms": float(np.median(steps[1:])) * 1e3,
-                     "total_ms": (time.perf_counter() - t0) * 1e3})
-        del generator
-    runs = runs[1:]
-    return {k: float(np.median([r[k] for r in runs])) for k in runs[0]} | {
-        "threads": threads, "note": "intra-op threads: onnxruntime-genai's default session options"}
+        total = time.perf_counter() - t0
+        return {"prefill96_ms": (t1 - t0) * 1e3, "token64_ms": float(np.median(steps)) * 1e3, "total_ms": total * 1e3}

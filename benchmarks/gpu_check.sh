@@ -12,7 +12,7 @@
 #   ITERS=20 TOKENS=16   profile settings
 #
 # Steps: install; export the tiny and the default student; validate the default one; the GPU
-# tests; profile with cuda and tensorrt (the TensorRT run builds engines into the cache on first
+# tests; derive fp16 (cuda target), int8 and int4 bundles; profile all four side by side with cuda and tensorrt (the TensorRT run builds engines into the cache on first
 # use, inside its warm-up); print the Table-1 rows of each. Each step prints what it runs.
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
@@ -46,10 +46,23 @@ tail -n 1 "$out/validate.txt"
 
 (cd "$root" && run "$venv/bin/pytest" -q -rs -m gpu tests/test_profiling.py) | tee "$out/pytest-gpu.txt"
 
+# The precision ladder on the GPU: fp16 (the GPU rung: CPU targets refuse it), int8 and int4 derived from
+# the fp32 bundle through the gated path, then profiled side by side with fp32 (one row each).
+# The gates themselves run on the CPU provider (the accuracy of the graph, not of a GPU kernel); the
+# profile rows are the GPU's. TensorRT runs the contrib ops (MatMulNBits, GatherBlockQuantized, the
+# int8 driving graph's MatMulIntegerToFloat) on the CUDA/CPU fallback: the profile lists what ran where.
+precision_bundles=("$out/rtvla-small")
+for precision in fp16 int8 int4; do
+  target=cpu; [ "$precision" = fp16 ] && target=cuda
+  [ -f "$out/rtvla-small-$precision/manifest.json" ] || run "$cli" quantize "$out/rtvla-small" -o "$out/rtvla-small-$precision" \
+      --precision "$precision" --target "$target" --ckpt "$out/rtvla-small.pt" --samples 2 --force
+  precision_bundles+=("$out/rtvla-small-$precision")
+done
+
 teacher_args=()
 [ -n "$teacher" ] && teacher_args=(--teacher-profile "$teacher")
 for provider in cuda tensorrt; do
-  run "$cli" profile "$out/rtvla-small" "${teacher_args[@]}" --ckpt "$out/rtvla-small.pt" --provider "$provider" \
+  run "$cli" profile "${precision_bundles[@]}" "${teacher_args[@]}" --ckpt "$out/rtvla-small.pt" --provider "$provider" \
       --iters "$iters" --tokens "$tokens" --json --markdown "$out/profile-$provider.md" \
       --plot "$out/profile-$provider.png" > "$out/profile-$provider.json"
 done

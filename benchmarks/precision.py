@@ -1,0 +1,264 @@
+"""The precision table: fp32, int8 and int4 bundles of one checkpoint, timed side by side, with
+their gates' figures, their memory and size, the decode floors, and onnxruntime-genai int4 as a peer.
+
+    flock /work/coord/heavy.lock python benchmarks/precision.py [--bundle DIR --ckpt CKPT]
+        [--threads 2] [--repeats 5] [--no-genai] [--json]
+
+1. Bundles: int8 and int4 are derived from the fp32 bundle by `quantize_bundle` (the gated path a
+   user runs, the SmolLM2 judge included), once, next to the fp32 bundle; their gate reports are
+   the accuracy figures (the fp32 checkpoint as reference; rtvla-small is a random init, so the
+   driving errors measure what quantization changes, not driving quality).
+2. Speed, interleaved round by round across precisions (and genai): the driving graph alone per
+   frame; the decoder as deployed (prefill of the latents + the commentary prompt, then ms/token);
+   and the speed goal's shape: a 96-id prompt + 64 greedy tokens through the runtime's KVDecoder.
+3. Floors per precision: the decoder's weight bytes over the read rate of the kernel that reads
+   them (`_floor.GemvProbe`), probed before and after the timing.
+4. Resident memory: a fresh process per bundle opens its runners, drives a frame and 4 tokens,
+   and reports VmRSS / VmHWM.
+5. Where the CPU has AMX-BF16: the torch.compile + bf16 peer of the driving graph
+   (benchmarks/driving_int8.py's), after the onnxruntime runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from _bundle import bench_dir, default_bundle, progress
+from _floor import GemvProbe, decoder_weight_bytes, kind_of
+from _stamp import format_stamp, stamp
+from rtvla_edge.profiling.stamp import CpuContention
+from rtvla_edge.runtime.driving import DrivingRunner
+from rtvla_edge.runtime.language import LanguageRunner
+from rtvla_edge.runtime.manifest import open_bundle
+from rtvla_edge.runtime.session import SessionConfig
+
+PRECISIONS = ("fp32", "int8", "int4")
+PROMPT, NEW_TOKENS = 96, 64  # the speed goal's generation: prompt + 64 greedy tokens
+
+
+def derived_bundles(fp32: Path, checkpoint: Path, rebuild: bool) -> dict[str, Path]:
+    from rtvla_edge.quantize.bundle import quantize_bundle
+
+    bundles = {"fp32": fp32}
+    for precision in PRECISIONS[1:]:
+        out = fp32.parent / f"{fp32.name}-{precision}"
+        if rebuild or not (out / "manifest.json").is_file():
+            progress(f"derive {out} ({precision})")
+            quantize_bundle(fp32, out, precision=precision, checkpoint=checkpoint, force=True, progress=progress)
+        bundles[precision] = out
+    return bundles
+
+
+class Decoding:
+    """One bundle's language branch: the deployed prefill + per-token, and the 96 + 64 generation."""
+
+    def __init__(self, bundle, threads: int):
+        self.runner = LanguageRunner(bundle, SessionConfig(threads=threads, spin=False))
+        self.visual = np.random.default_rng(0).standard_normal((1, *self.runner.visual_shape)).astype(np.float32)
+        self.prompt = np.random.default_rng(1).integers(0, 151655, (1, PROMPT), dtype=np.int64)
+
+    def deployed(self) -> dict:
+        c = self.runner.generate(self.visual, 33, stop_ids=())
+        return {"prefill_ms": c.prefill_ms, "token_ms": statistics.median(c.token_ms)}
+
+    def goal(self) -> dict:
+        kv = self.runner.kv
+        kv.reserve(1, PROMPT + NEW_TOKENS)
+        t0 = time.perf_counter()
+        outputs, cache = kv.step(self.prompt, kv.no_embeds(1), kv.empty_cache(1))
+        t1 = time.perf_counter()
+        steps = []
+        for _ in range(NEW_TOKENS - 1):  # the prefill produced token 1
+            s0 = time.perf_counter()
+            ids = outputs["logits"].argmax(-1)[:, None]
+            outputs, cache = kv.step(ids, kv.no_embeds(1), cache)
+            steps.append(time.perf_counter() - s0)
+        return {"prefill96_ms": (t1 - t0) * 1e3, "token64_ms": float(np.median(steps)) * 1e3,
+                "total_ms": (time.perf_counter() - t0) * 1e3}
+
+
+def time_all(bundles: dict, threads: int, repeats: int, genai) -> dict:
+    drivers = {p: DrivingRunner(b.root, threads=threads, warmup=1, session_config=SessionConfig(spin=False))
+               for p, b in bundles.items()}
+    decoders = {p: Decoding(b, threads) for p, b in bundles.items()}
+    frame = np.random.default_rng(2).integers(0, 256, (bundles["fp32"].manifest["camera"]["height"],
+                                                      bundles["fp32"].manifest["camera"]["width"], 3), dtype=np.uint8)
+    samples = {p: {"frame_ms": [], "graph_ms": [], "prefill_ms": [], "token_ms": [], "prefill96_ms": [],
+                   "token64_ms": [], "total_ms": []} for p in bundles}
+    if genai is not None:
+        samples["genai-int4"] = {"prefill96_ms": [], "token64_ms": [], "total_ms": []}
+    for round_ in range(repeats + 1):  # round 0 is warm-up
+        for p in bundles:
+            for _ in range(5):
+                plan = drivers[p].step(frame, 5.0, np.array([[10.0, 0.0], [30.0, 0.0]], np.float32))
+                if round_:
+                    samples[p]["frame_ms"].append(plan.latency_ms)
+                    samples[p]["graph_ms"].append(plan.inference_ms)
+            deployed, goal = decoders[p].deployed(), decoders[p].goal()
+            if round_:
+                for k, v in {**deployed, **goal}.items():
+                    samples[p][k].append(v)
+        if genai is not None:
+            run = genai()
+            if round_:
+                for k in ("prefill96_ms", "token64_ms", "total_ms"):
+                    samples["genai-int4"][k].append(run[k])
+    return {p: {k: float(np.median(v)) for k, v in s.items() if v} for p, s in samples.items()}
+
+
+RSS_SCRIPT = """
+import sys, numpy as np
+from rtvla_edge.runtime.driving import DrivingRunner
+from rtvla_edge.runtime.language import LanguageRunner
+from rtvla_edge.runtime.session import SessionConfig
+d = DrivingRunner(sys.argv[1], threads=int(sys.argv[2]), warmup=1)
+m = d.bundle.manifest["camera"]
+plan = d.step(np.zeros((m["height"], m["width"], 3), np.uint8), 5.0, np.array([[10., 0.], [30., 0.]], np.float32),
+              keep_visual_tokens=True)
+LanguageRunner(d.bundle, SessionConfig(threads=int(sys.argv[2]))).generate(plan.visual_tokens[None], 4, stop_ids=())
+status = dict(line.split(":", 1) for line in open("/proc/self/status") if ":" in line)
+print(int(status["VmRSS"].split()[0]) * 1024, int(status["VmHWM"].split()[0]) * 1024)
+"""
+
+
+def resident(bundle: Path, threads: int) -> dict:
+    out = subprocess.run([sys.executable, "-c", RSS_SCRIPT, str(bundle), str(threads)], check=True,
+                         capture_output=True, text=True).stdout.split()
+    return {"rss_mb": int(out[0]) / 1e6, "peak_rss_mb": int(out[1]) / 1e6}
+
+
+def gate_figures(bundle: Path) -> dict:
+    path = bundle / "gates.json"
+    return json.loads(path.read_text())["figures"] if path.is_file() else {}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bundle", help="fp32 bundle (default: the cached rtvla-small bundle)")
+    parser.add_argument("--ckpt", help="its checkpoint (default: the cached rtvla-small.pt)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--rebuild", action="store_true", help="re-derive the int8 and int4 bundles")
+    parser.add_argument("--no-genai", action="store_true", help="skip the onnxruntime-genai int4 peer")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    fp32 = Path(args.bundle or default_bundle())
+    checkpoint = Path(args.ckpt or bench_dir() / "rtvla-small.pt")
+    paths = derived_bundles(fp32, checkpoint, args.rebuild)
+    bundles = {p: open_bundle(path) for p, path in paths.items()}
+
+    genai_reason, genai, genai_dims = None, None, None
+    if args.no_genai:
+        genai_reason = "skipped: --no-genai"
+    else:
+        import _genai_peer
+
+        genai_reason = _genai_peer.unavailable_reason()
+        if genai_reason is None:
+            t = bundles["fp32"].config["decoder"]["transformer"]
+            genai_dims = {**t, "vocab": bundles["fp32"].config["decoder"]["vocab_size"]}
+            model_dir = _genai_peer.build(t, genai_dims["vocab"], fp32.parent / "genai-peer", progress)
+            prompt = np.random.default_rng(1).integers(0, 151655, PROMPT)
+            genai = _genai_peer.GenaiPeer(model_dir, prompt, NEW_TOKENS, args.threads).run
+
+    contention = CpuContention().start()
+    probes = {kind: GemvProbe(kind, args.threads) for kind in ("fp32", "int8", "int4")}
+    for probe in probes.values():
+        probe.probe()
+    timings = time_all(bundles, args.threads, args.repeats, genai)
+    for probe in probes.values():
+        probe.probe()
+    load = contention.stop()
+    rows = {}
+    for p, bundle in bundles.items():
+        kind = kind_of(bundle.manifest)
+        weights = decoder_weight_bytes(bundle.path("decoder"))
+        floor_ms = weights / probes[kind].best * 1e3
+        rows[p] = {**timings[p], **resident(paths[p], args.threads),
+                   "bundle_mb": sum(f.stat().st_size for f in paths[p].iterdir() if f.is_file()) / 1e6,
+                   "decoder_weight_mb": weights / 1e6, "gemv_gb_s": probes[kind].best / 1e9, "floor_ms": floor_ms,
+                   "token_over_floor": timings[p]["token_ms"] / floor_ms, "gates": gate_figures(paths[p]),
+                   "graph_precisions": {g: bundle.manifest["graphs"][g].get("precision", "fp32") for g in bundle.graphs}}
+    peer = None
+    if genai is not None:
+        peer = {**timings["genai-int4"], "dims": genai_dims}
+    bf16 = bf16_peer(checkpoint, bundles["fp32"], args.threads)
+    from rtvla_edge.quantize.driving import cpu_int8_support
+
+    record = {"stamp": stamp(threads=args.threads, providers=["CPUExecutionProvider"], precision="fp32/int8/int4",
+                             repeats=args.repeats, machine_load=load, bundle=str(fp32)),
+              "cpu_int8": cpu_int8_support(), "rows": rows, "genai_int4": peer, "genai_reason": genai_reason,
+              "torch_bf16": bf16}
+    print(json.dumps(record, indent=2) if args.json else render(record))
+
+
+def bf16_peer(checkpoint: Path, bundle, threads: int) -> dict:
+    from driving_int8 import torch_bf16_peer
+    from rtvla_edge.parity_runs import driving_feed
+    from rtvla_edge.config import from_dict
+    from rtvla_edge.quantize.driving import cpu_int8_support
+
+    feed = driving_feed(from_dict(bundle.config), 1, None)
+    return torch_bf16_peer(checkpoint, feed, threads, 20, cpu_int8_support())
+
+
+def render(r: dict) -> str:
+    rows, fp32 = r["rows"], r["rows"]["fp32"]
+    out = [format_stamp(r["stamp"]), f"CPU int8: {r['cpu_int8'].get('int8_fast_path')} ({r['cpu_int8'].get('note', '')})",
+           "", f"{'':<22}" + "".join(X]
+    g = r["genai_int4"] or {}
+
+    def line(label, key, fmt="{:.2f}", ratio=False, peer=None):
+        cells = []
+        for p, row in rows.items():
+            v = row.get(key)
+            text = "-" if v is None else fmt.format(v)
+            if ratio and v:
+                text += f" ({fp32[key] / v:.2f}x)"
+            cells.append(f"{text:>16}")
+        pv = g.get(peer or key) if g else None
+        cells.append(f"{'-' if pv is None else fmt.format(pv):>16}")
+        out.append(f"{label:<22}" + "".join(cells))
+
+    line("driving graph ms", "graph_ms", ratio=True)
+    line("driving step ms", "frame_ms", ratio=True)
+    line("prefill ms (deployed)", "prefill_ms", ratio=True)
+    line("ms/token (deployed)", "token_ms", ratio=True)
+    line("floor ms/token", "floor_ms")
+    line("token / floor", "token_over_floor")
+    line("prompt96 prefill ms", "prefill96_ms", ratio=True)
+    line("ms/token (96+64)", "token64_ms", ratio=True)
+    line("96 + 64 total ms", "total_ms", ratio=True)
+    line("resident MB", "rss_mb", "{:.0f}")
+    line("bundle MB", "bundle_mb", "{:.1f}")
+    for label, graph, key in (("path max m", "driving", "path_max_m"), ("path p99 m", "driving", "path_p99_m"),
+                              ("speed wp max m", "driving", "speed_max_m"), ("visual cosine min", "driving", "visual_cosine_min"),
+                              ("random dec greedy", "decoder", "greedy_agreement"),
+                              ("random dec forced", "decoder", "forced_agreement"),
+                              ("SmolLM2 greedy", "decoder", "trained_greedy_agreement"),
+                              ("SmolLM2 forced", "decoder", "trained_forced_agreement")):
+        cells = [f"{'-' if row['gates'].get(graph, {}).get(key) is None else format(row['gates'][graph][key], '.4g'):>16}"
+                 for row in rows.values()]
+        out.append(f"{label:<22}" + "".join(cells))
+    if g:
+        ours = rows["int4"]
+        out.append(f"\nint4 vs genai int4 (same dims): per token {g['token64_ms'] / ours['token64_ms']:.2f}x, "
+                   f"96 + 64 total {g['total_ms'] / ours['total_ms']:.2f}x (goals: >= 1.00x, >= 1.25x)")
+    else:
+        out.append(f"\ngenai int4 peer: {r['genai_reason']}")
+    b = r["torch_bf16"]
+    out.append("torch.compile + bf16 driving: " + (f"{b['p50_ms']:.1f} ms p50 ({fp32['graph_ms'] / b['p50_ms']:.2f}x "
+                                                      f"vs our fp32 graph)" if "p50_ms" in b else b["skipped"]))
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
