@@ -65,14 +65,17 @@ def torch_bf16_peer(checkpoint: Path, feed: dict, threads: int, runs: int, cpu: 
     compiled = torch.compile(model)
     started = time.perf_counter()
     times = []
-    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-        for i in range(3 + runs):
-            start = time.perf_counter()
-            compiled(*inputs)
-            if i >= 3:
-                times.append((time.perf_counter() - start) * 1e3)
-            elif i == 0:
-                compile_s = time.perf_counter() - started
+    try:
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+            for i in range(3 + runs):
+                start = time.perf_counter()
+                compiled(*inputs)
+                if i >= 3:
+                    times.append((time.perf_counter() - start) * 1e3)
+                elif i == 0:
+                    compile_s = time.perf_counter() - started
+    except Exception as exc:  # inductor needs a C++ toolchain; a peer that cannot run is reported, not fatal
+        return {"skipped": f"torch.compile failed: {type(exc).__name__}: {str(exc)[:300]}"}
     return {"p50_ms": float(np.median(times)), "min_ms": float(np.min(times)), "compile_s": round(compile_s, 1),
             "torch": torch.__version__}
 
