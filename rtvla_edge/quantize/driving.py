@@ -97,13 +97,14 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         candidates = quantized_nodes(all_int8)
         evaluate = _Evaluator(onnx.load(fp32_model), reference_feeds, threads)  # against the graph as exported
 
+        def int8_nodes(names) -> onnx.ModelProto:
+            return quantized_only(prepared, all_int8, set(names))
+
         sweep_feeds = min(sweep_samples, len(reference_feeds))
-        sensitivity = {name: evaluate(quantized_only(prepared, all_int8, {name}), sweep_feeds)
-                       for name in candidates}
+        sensitivity = {name: evaluate(int8_nodes([name]), sweep_feeds) for name in candidates}
         ranking = sorted(candidates, key=lambda name: -sensitivity[name]["path_max_m"])
-        kept, errors = _smallest_fp32_prefix(ranking, budget,
-                                             lambda k: evaluate(quantized_only(prepared, all_int8, set(ranking[k:]))))
-        final = quantized_only(prepared, all_int8, set(ranking[kept:]))
+        kept = _smallest_fp32_prefix(len(ranking), budget, lambda k: evaluate(int8_nodes(ranking[k:])))
+        final = int8_nodes(ranking[kept:])
         biases_fused = fuse_bias_into_integer_matmul(final)
         errors = evaluate(final)  # what the written file computes
         _save_atomically(final, out_model)
@@ -213,23 +214,19 @@ def reciprocal_sqrt_as_div(model: onnx.ModelProto) -> int:
     return rewritten
 
 
-def _smallest_fp32_prefix(ranking: list[str], budget: float, errors_with_fp32_prefix) -> tuple[int, dict]:
-    """Smallest k such that keeping ranking[:k] fp32 meets the budget (binary search: errors shrink
-    as more nodes stay fp32); -> (k, the errors at k). k = len(ranking) is fp32 and always passes."""
-    errors = errors_with_fp32_prefix(0)
-    if errors["path_max_m"] <= budget:
-        return 0, errors
-    low, high, best = 1, len(ranking), None  # invariant: prefix `low - 1` fails
+def _smallest_fp32_prefix(candidates: int, budget: float, errors_with_fp32_prefix) -> int:
+    """Smallest k such that keeping the k most sensitive nodes fp32 meets the budget, by binary
+    search (errors shrink as more nodes stay fp32); k = candidates is all fp32 and always passes."""
+    if errors_with_fp32_prefix(0)["path_max_m"] <= budget:
+        return 0
+    low, high = 1, candidates  # invariant: prefix low - 1 fails, prefix high passes
     while low < high:
         middle = (low + high) // 2
-        found = errors_with_fp32_prefix(middle)
-        if found["path_max_m"] <= budget:
-            high, best = middle, found
+        if errors_with_fp32_prefix(middle)["path_max_m"] <= budget:
+            high = middle
         else:
             low = middle + 1
-    if best is None or high != low:
-        best = errors_with_fp32_prefix(low)
-    return low, best
+    return low
 
 
 class _Evaluator:
