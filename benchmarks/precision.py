@@ -61,7 +61,7 @@ class Decoding:
     """One bundle's language branch: the deployed prefill + per-token, and the 96 + 64 generation."""
 
     def __init__(self, bundle, threads: int):
-        self.runner = LanguageRunner(bundle, SessionConfig(threads=threads, spin=False))
+        self.runner = LanguageRunner(bundle, SessionConfig(threads=threads))  # as deployed: spinning decoder
         self.visual = np.random.default_rng(0).standard_normal((1, *self.runner.visual_shape)).astype(np.float32)
         self.prompt = np.random.default_rng(1).integers(0, 151655, (1, PROMPT), dtype=np.int64)
 

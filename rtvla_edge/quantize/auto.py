@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtvla_edge.quantize.bundle import GRAPHS, _Calibration, _limits_profile, convert_graph, limits_for
+from rtvla_edge.quantize.bundle import GRAPHS, _Calibration, _limits_profile, convert_graph, copy_extras, limits_for
 from rtvla_edge.quantize.gates import METRICS, judge
 
 DECODE_TOKENS = 64  # the decoder's figure of merit: prefill + 64 tokens, as the speed goals count it
@@ -66,12 +66,13 @@ def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_
         profile = _limits_profile(loaded, options.get("profile"))
         calibration = _Calibration(_manifest(source), options.get("calibrate_images"),
                                    options.get("calibration_samples", 32))
-        table = []
+        table, converted = [], {}
         for precision in candidates(target.providers):
             progress(f"auto: measure {precision}")
             table += measure_candidate(source, scratch / precision, precision, loaded.model, profile, calibration,
-                                       target, samples=options.get("samples", 4), images=options.get("images"),
-                                       trained_judge=options.get("trained_judge", True), progress=progress)
+                                       target, converted, samples=options.get("samples", 4),
+                                       images=options.get("images"), trained_judge=options.get("trained_judge", True),
+                                       progress=progress)
         overrides = user_bounds(max_path_error, min_token_agreement)
         choice = decide(table, overrides)
         progress("auto: chose " + ", ".join(f"{g} {p}" for g, p in choice.items()))
@@ -90,23 +91,31 @@ def user_bounds(max_path_error: float, min_token_agreement: float | None) -> dic
     return bounds
 
 
-def measure_candidate(source: Path, directory: Path, precision: str, model, profile, calibration, target, *,
-                      samples: int, images, trained_judge: bool, progress) -> list[dict]:
-    """One row per graph that `precision` changes: its figures, whether they pass, its speed."""
+def measure_candidate(source: Path, directory: Path, precision: str, model, profile, calibration, target,
+                      converted: dict, *, samples: int, images, trained_judge: bool, progress) -> list[dict]:
+    """One row per graph that `precision` changes: its figures, whether they pass, its speed.
+
+    `converted` maps (graph, graph precision) to a file already made for an earlier candidate
+    (int4 reuses int8's driving graph and resampler instead of converting them again)."""
     from rtvla_edge.bundle import write_manifest
     from rtvla_edge.quantize.gate_runs import student_figures
+    from rtvla_edge.quantize.precision import GRAPH_PRECISION
     from rtvla_edge.runtime.manifest import open_bundle
 
     fp32 = open_bundle(source)
     directory.mkdir()
+    copy_extras(fp32, directory)
     limits = limits_for(profile, precision)
     manifest = dict(fp32.manifest, files={})
     graphs = {}
     for graph in GRAPHS:
         entry = fp32.manifest["graphs"][graph]
-        own = graph_precision_for(precision, graph) or "fp32"
-        convert_graph(graph, own if precision != "fp32" else "fp32", fp32.root / entry["file"],
-                      directory / entry["file"], calibration, limits)
+        own = GRAPH_PRECISION[precision][graph]  # int4 bundles carry an int8 driving graph and resampler
+        if (graph, own) in converted:
+            shutil.copyfile(converted[graph, own], directory / entry["file"])
+        else:
+            convert_graph(graph, own, fp32.root / entry["file"], directory / entry["file"], calibration, limits)
+            converted[graph, own] = directory / entry["file"]
         graphs[graph] = own
     write_manifest(directory, manifest)
     bundle = open_bundle(directory)

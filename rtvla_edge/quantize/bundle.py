@@ -86,11 +86,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
         raise OutputDirError(f"output {out}: cannot write in {out.parent} ({exc.strerror})") from None
     try:
         manifest = copy.deepcopy(fp32.manifest)
-        for name in fp32.manifest["files"]:
-            if name not in {g["file"] for g in fp32.manifest["graphs"].values()} and name != "parity.json" \
-                    and not name.startswith("reports/"):
-                (staging / name).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(fp32.root / name, staging / name)
+        copy_extras(fp32, staging)
         limits = {graph: limits_for(limits_profile, p) for graph, p in per_graph.items()}
         for graph in GRAPHS:
             entry = manifest["graphs"][graph]
@@ -153,6 +149,15 @@ def export_quantized(checkpoint: str | Path, out: str | Path, *, precision: str,
                                progress=progress, **options)
     finally:
         shutil.rmtree(fp32_dir, ignore_errors=True)
+
+
+def copy_extras(fp32, directory: Path) -> None:
+    """The fp32 bundle's files other than its graphs and fp32 reports (the tokenizer) into `directory`."""
+    graphs = {g["file"] for g in fp32.manifest["graphs"].values()}
+    for name in fp32.manifest["files"]:
+        if name not in graphs and name != "parity.json" and not name.startswith("reports/"):
+            (directory / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(fp32.root / name, directory / name)
 
 
 def limits_for(profile, precision: str) -> dict[str, float]:

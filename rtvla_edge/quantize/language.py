@@ -61,18 +61,24 @@ def lm_head_as_matmul(model: onnx.ModelProto) -> str | None:
     return table
 
 
+EMBEDDINGS = ("shared", "fp16", "fp32")
+
+
 def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLOCK_SIZE,
                      accuracy_level: int = ACCURACY_LEVEL, symmetric: bool = False,
-                     share_embedding: bool = True) -> dict:
+                     embedding: str = "shared") -> dict:
     """Every constant-weight MatMul (and the LM head) as MatMulNBits; returns the recipe.
 
-    share_embedding: the embedding Gather reads the LM head's quantized table; otherwise it keeps
-    its own fp32 table (the bundle then carries both).
+    embedding: "shared" (the default): the lookup reads the LM head's quantized table
+    (GatherBlockQuantized); "fp16": its own fp16 copy of the table (Gather + Cast); "fp32": its own
+    fp32 table as exported. benchmarks/embedding_table.py measures what each costs.
     """
     from onnxruntime.quantization.matmul_nbits_quantizer import DefaultWeightOnlyQuantConfig, MatMulNBitsQuantizer
 
     if bits not in (4, 8):
         raise ExportError(f"MatMulNBits weights: expected 4 or 8 bits, found {bits}")
+    if embedding not in EMBEDDINGS:
+        raise ExportError(f"embedding lookup: expected one of {EMBEDDINGS}, found {embedding!r}")
     table = lm_head_as_matmul(model)
     head_weight = None if table is None else table + ".lm_head_T"
     weights_before = _matmul_weights(model)
@@ -92,18 +98,20 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     left = _matmul_weights(model)
     if left:
         raise ExportError(f"MatMulNBits quantizer left constant-weight MatMuls unquantized: {sorted(left)}")
-    embedding = "none"
+    lookup = "none"
     if table is not None:
-        if share_embedding:
-            embedding = _share_embedding(model, table, head_weight, bits, block_size)
+        if embedding == "shared":
+            lookup = _share_embedding(model, table, head_weight, bits, block_size)
+        elif embedding == "fp16":
+            lookup = _fp16_embedding(model, table)
         else:
-            embedding = "fp32 Gather (own table)"
+            lookup = "fp32 Gather (its own table)"
     _drop_unused_initializers(model)
     return {
         "op": "MatMulNBits", "bits": bits, "block_size": block_size, "accuracy_level": accuracy_level,
         "symmetric": symmetric, "weights_quantized": len(weights_before), "nodes": len(nbits),
         "lm_head": "MatMulNBits" if head_weight in weights_before else "none",
-        "embedding": embedding, "kept_fp32": [],
+        "embedding": lookup, "kept_fp32": [],
     }
 
 
@@ -139,6 +147,20 @@ def _share_embedding(model: onnx.ModelProto, table: str, head_weight: str, bits:
     for i, (gather, node) in enumerate(replaced):
         _replace_node(model, gather, ([reshape] if i == 0 else []) + [node])
     return f"GatherBlockQuantized on the LM head's {bits}-bit table (shared)"
+
+
+def _fp16_embedding(model: onnx.ModelProto, table: str) -> str:
+    """Gather(table) -> Gather(table as fp16) + Cast to fp32: the alternative to sharing, measured."""
+    inits = {t.name: t for t in model.graph.initializer}
+    half = numpy_helper.from_array(numpy_helper.to_array(inits[table]).astype(np.float16), table + ".fp16")
+    model.graph.initializer.append(half)
+    for gather in [n for n in model.graph.node if n.op_type == "Gather" and n.input[0] == table]:
+        rows = gather.output[0] + ".fp16"
+        cast = helper.make_node("Cast", [rows], [gather.output[0]], to=onnx.TensorProto.FLOAT, name=gather.name + "_to_fp32")
+        lookup = helper.make_node("Gather", [half.name, gather.input[1]], [rows], name=gather.name + "_fp16",
+                                  **{a.name: helper.get_attribute_value(a) for a in gather.attribute})
+        _replace_node(model, gather, [lookup, cast])
+    return "fp16 Gather (its own fp16 copy of the table) + Cast"
 
 
 def _matmul_weights(model: onnx.ModelProto) -> set[str]:

@@ -158,3 +158,22 @@ def test_auto_bounds_belong_to_auto(tiny_bundle, tiny_ckpt, tmp_path):
     assert result.exit_code == EXIT_USAGE and "--precision auto needs --max-path-error METRES" in result.stderr
     result = run("export", tiny_ckpt, "-o", tmp_path / "x", "--calibrate-images", tmp_path)
     assert result.exit_code == EXIT_USAGE and "--calibrate-images apply to a reduced precision" in result.stderr
+
+
+def test_auto_keeps_per_graph_the_fastest_precision_that_passes_and_prints_its_table(tiny_bundle, tiny_ckpt, tmp_path):
+    out = tmp_path / "auto"
+    result = run("quantize", tiny_bundle, "-o", out, "--precision", "auto", "--max-path-error", 0.05, "--ckpt", tiny_ckpt,
+                 "--samples", 2, "--no-trained-judge", *CALIBRATION, "--json")
+    assert result.exit_code == EXIT_OK, result.output
+    data = json.loads(result.stdout)
+    table = data["auto"]
+    assert "precision auto: per graph, the fastest that passes (driving: path_max_m 0.05)" in result.stderr
+    for graph, chosen in table["choice"].items():
+        rows = [r for r in table["rows"] if r["graph"] == graph]
+        assert {r["precision"] for r in rows} >= {"fp32", "int8"}
+        passing = [r for r in rows if r["passes"]]
+        assert chosen == min(passing, key=lambda r: r["ms"])["precision"]
+        assert [r["precision"] for r in rows if r["chosen"]] == [chosen]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["precision"] == "auto" and manifest["graph_precisions"] == table["choice"]
+    assert manifest["graphs"]["driving"]["gate"]["checks"]["path_max_m"]["limit"] <= 0.05  # the user's bound applied
