@@ -96,7 +96,7 @@ def build_manifest(loaded: LoadedCheckpoint, specs, opset: int, precision: str, 
         "preprocess": describe_preprocess(to_dict(config.preprocess)),
         "camera": to_dict(config.camera),
         "coordinate_frame": "ego: x forward, y right, metres; origin at the ego vehicle",
-        "graphs": {spec.name: spec.to_json() for spec in specs},
+        "graphs": {spec.name: {**spec.to_json(), "precision": precision} for spec in specs},
         "language": {
             "prompt_ids": list(config.language.prompt_ids),
             "stop_ids": list(config.language.stop_ids),

@@ -175,7 +175,9 @@ def run_gates(model, bundle_dir: Path, per_graph: dict[str, str], limits: dict[s
     figures = student_figures(model, open_bundle(bundle_dir), samples, images, tokens,
                               clear_margin=decoder_limits.get("clear_margin", 0.0))
     notes = []
-    if trained_judge:
+    if per_graph["decoder"] == "fp32":
+        notes.append("trained-decoder judge not needed: the decoder is fp32 (held to fp32 parity at export)")
+    elif trained_judge:
         from rtvla_edge.quantize.judge import trained_decoder_figures
 
         found, note = trained_decoder_figures(per_graph["decoder"], tokens=tokens,
@@ -188,7 +190,9 @@ def run_gates(model, bundle_dir: Path, per_graph: dict[str, str], limits: dict[s
     checks: list[GateCheck] = []
     for graph, precision in per_graph.items():
         graph_limits = {m: v for m, v in limits[graph].items() if m in METRICS and METRICS[m][0] == graph}
-        if precision == "int4":  # SmolLM2 sits on a 4-bit grid already: its int4 agreement is reported, not gated
+        # SmolLM2 sits on a 4-bit grid already: its int4 agreement is reported, not gated; an fp32
+        # decoder (auto may keep one) was proven by fp32 parity and is not re-judged.
+        if precision in ("int4", "fp32"):
             graph_limits = {m: v for m, v in graph_limits.items() if not m.startswith("trained_")}
         for metric, bound in (overrides or {}).get(graph, {}).items():
             if metric == "greedy_agreement_for_auto":  # the trained judge's where it ran, else the bundle's own

@@ -25,11 +25,14 @@ def run(*args):
 
 
 @pytest.fixture(scope="module")
-def int4_bundle(tiny_bundle, tiny_ckpt, tmp_path_factory):
-    out = tmp_path_factory.mktemp("int4") / "tiny-int4"
-    result = run("quantize", tiny_bundle, "-o", out, "--precision", "int4", "--ckpt", tiny_ckpt, "--samples", 2,
-                 "--no-trained-judge", *CALIBRATION, "--json")
+def int4_bundle(tiny_ckpt, tmp_path_factory):
+    """`export --precision int4` straight from the checkpoint (the fp32 bundle is made and proven on the way)."""
+    parent = tmp_path_factory.mktemp("int4")
+    out = parent / "tiny-int4"
+    result = run("export", tiny_ckpt, "-o", out, "--precision", "int4", "--samples", 2, "--no-trained-judge",
+                 *CALIBRATION, "--json")
     assert result.exit_code == EXIT_OK, result.output
+    assert [p.name for p in parent.iterdir()] == ["tiny-int4"]  # the fp32 staging bundle is gone
     return out, json.loads(result.stdout)
 
 
@@ -52,9 +55,11 @@ def test_int4_bundle_manifest_records_precision_recipe_calibration_and_gates(int
         assert props["rtvla_edge.precision"] == graphs[name]["precision"]
     assert manifest["derived_from"]["precision"] == "fp32"
     assert (out / "gates.json").is_file() and "gates.json" in manifest["files"]
-    # graph I/O is the fp32 bundle's: the same runners drive it
+    # graph I/O is the fp32 bundle's: the same runners drive it; an fp32 bundle records fp32 per graph
     fp32 = json.loads((tiny_bundle / "manifest.json").read_text())
+    assert fp32["precision"] == "fp32" and "derived_from" not in fp32
     for name in graphs:
+        assert fp32["graphs"][name]["precision"] == "fp32"
         assert graphs[name]["inputs"] == fp32["graphs"][name]["inputs"]
         assert graphs[name]["outputs"] == fp32["graphs"][name]["outputs"]
     assert (out / "decoder.onnx").stat().st_size < (tiny_bundle / "decoder.onnx").stat().st_size / 4
