@@ -64,14 +64,48 @@ def lm_head_as_matmul(model: onnx.ModelProto) -> str | None:
 EMBEDDINGS = ("shared", "fp16", "fp32")
 
 
+def pack_sibling_matmuls(model: onnx.ModelProto) -> int:
+    """MatMuls that read the same activation with constant 2-D weights (q/k/v; gate/up) become one
+    MatMul over the weights concatenated along N, then a Split; returns how many MatMuls went away.
+
+    Why: at accuracy_level 4 every MatMulNBits quantizes its input to int8 blocks before the dot
+    products, so three siblings quantize the same row three times, and each call is a dispatch
+    over the thread pool. Blocks run along K within one output column, so the packed weight
+    quantizes to exactly the bytes the siblings would have had: same numbers, fewer nodes.
+    """
+    inits = {t.name: t for t in model.graph.initializer}
+    groups: dict[str, list] = {}
+    for node in model.graph.node:
+        if node.op_type == "MatMul" and node.input[1] in inits and len(inits[node.input[1]].dims) == 2:
+            groups.setdefault(node.input[0], []).append(node)
+    removed = 0
+    for activation, nodes in groups.items():
+        if len(nodes) < 2 or len({inits[n.input[1]].dims[0] for n in nodes}) != 1:
+            continue
+        weights = [numpy_helper.to_array(inits[n.input[1]]) for n in nodes]
+        name = nodes[0].name + "_packed"
+        packed = numpy_helper.from_array(np.concatenate(weights, axis=1), name + ".weight")
+        sizes = numpy_helper.from_array(np.array([w.shape[1] for w in weights], np.int64), name + ".split")
+        model.graph.initializer.extend([packed, sizes])
+        matmul = helper.make_node("MatMul", [activation, packed.name], [name + ".out"], name=name)
+        split = helper.make_node("Split", [matmul.output[0], sizes.name], [n.output[0] for n in nodes], axis=-1,
+                                 name=name + "_split")
+        _replace_node(model, nodes[0], [matmul, split])
+        for node in nodes[1:]:
+            model.graph.node.remove(node)
+        removed += len(nodes) - 1
+    return removed
+
+
 def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLOCK_SIZE,
                      accuracy_level: int = ACCURACY_LEVEL, symmetric: bool = False,
-                     embedding: str = "shared") -> dict:
+                     embedding: str = "shared", pack_siblings: bool = True) -> dict:
     """Every constant-weight MatMul (and the LM head) as MatMulNBits; returns the recipe.
 
     embedding: "shared" (the default): the lookup reads the LM head's quantized table
     (GatherBlockQuantized); "fp16": its own fp16 copy of the table (Gather + Cast); "fp32": its own
     fp32 table as exported. benchmarks/embedding_table.py measures what each costs.
+    pack_siblings: `pack_sibling_matmuls` first (same numbers, fewer nodes).
     """
     from onnxruntime.quantization.matmul_nbits_quantizer import DefaultWeightOnlyQuantConfig, MatMulNBitsQuantizer
 
@@ -82,6 +116,7 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     table = lm_head_as_matmul(model)
     head_weight = None if table is None else table + ".lm_head_T"
     weights_before = _matmul_weights(model)
+    packed = pack_sibling_matmuls(model) if pack_siblings else 0
     config = DefaultWeightOnlyQuantConfig(block_size=block_size, is_symmetric=symmetric, accuracy_level=accuracy_level,
                                           bits=bits, op_types_to_quantize=("MatMul",))
     quantizer = MatMulNBitsQuantizer(model, algo_config=config)
@@ -110,6 +145,7 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     return {
         "op": "MatMulNBits", "bits": bits, "block_size": block_size, "accuracy_level": accuracy_level,
         "symmetric": symmetric, "weights_quantized": len(weights_before), "nodes": len(nbits),
+        "packed_siblings": packed,
         "lm_head": "MatMulNBits" if head_weight in weights_before else "none",
         "embedding": lookup, "kept_fp32": [],
     }

@@ -92,3 +92,26 @@ def test_lm_head_rewrite_keeps_the_logits():
 def test_unsupported_bit_width_is_an_export_error():
     with pytest.raises(ExportError, match="expected 4 or 8 bits, found 3"):
         quantize_weights(tied_head_graph(), 3)
+
+
+def sibling_graph() -> onnx.ModelProto:
+    """q/k/v-like siblings: three MatMuls of one activation, widths 64, 32, 32."""
+    rng = np.random.default_rng(2)
+    names = {"q": 64, "k": 32, "v": 32}
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["x", f"w_{n}"], [n], name=f"proj_{n}") for n in names],
+        "siblings", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, HIDDEN])],
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, [None, w]) for n, w in names.items()],
+        [numpy_helper.from_array(rng.standard_normal((HIDDEN, w)).astype(np.float32), f"w_{n}") for n, w in names.items()])
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18), helper.make_opsetid("com.microsoft", 1)])
+
+
+def test_packing_siblings_gives_the_same_numbers_with_fewer_matmuls():
+    x = np.random.default_rng(3).standard_normal((5, HIDDEN)).astype(np.float32)
+    separate, packed = sibling_graph(), sibling_graph()
+    assert quantize_weights(separate, 4, pack_siblings=False)["nodes"] == 3
+    recipe = quantize_weights(packed, 4)
+    assert recipe["nodes"] == 1 and recipe["packed_siblings"] == 2
+    assert [n.op_type for n in packed.graph.node] == ["MatMulNBits", "Split"]
+    for a, b in zip(run(separate, {"x": x}), run(packed, {"x": x})):
+        np.testing.assert_array_equal(a, b)  # blocks run along K per column: the same bytes, the same products
