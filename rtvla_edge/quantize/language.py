@@ -117,6 +117,11 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     head_weight = None if table is None else table + ".lm_head_T"
     weights_before = _matmul_weights(model)
     packed = pack_sibling_matmuls(model) if pack_siblings else 0
+    # x * (1 / sqrt(v)) -> x / sqrt(v): the spelling onnxruntime's SimplifiedLayerNormFusion matches,
+    # so each RMSNorm runs as one kernel instead of seven (the driving pass's own rewrite, reused).
+    from rtvla_edge.quantize.driving import reciprocal_sqrt_as_div
+
+    norms = reciprocal_sqrt_as_div(model)
     config = DefaultWeightOnlyQuantConfig(block_size=block_size, is_symmetric=symmetric, accuracy_level=accuracy_level,
                                           bits=bits, op_types_to_quantize=("MatMul",))
     quantizer = MatMulNBitsQuantizer(model, algo_config=config)
@@ -145,7 +150,7 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     return {
         "op": "MatMulNBits", "bits": bits, "block_size": block_size, "accuracy_level": accuracy_level,
         "symmetric": symmetric, "weights_quantized": len(weights_before), "nodes": len(nbits),
-        "packed_siblings": packed,
+        "packed_siblings": packed, "rms_norms_respelled": norms,
         "lm_head": "MatMulNBits" if head_weight in weights_before else "none",
         "embedding": lookup, "kept_fp32": [],
     }
