@@ -44,17 +44,49 @@ PRECISIONS = ("fp32", "int8", "int4")
 PROMPT, NEW_TOKENS = 96, 64  # the speed goal's generation: prompt + 64 greedy tokens
 
 
-def derived_bundles(fp32: Path, checkpoint: Path, rebuild: bool) -> dict[str, Path]:
+def derived_bundles(fp32: Path, checkpoint: Path, rebuild: bool) -> tuple[dict[str, Path], dict[str, str]]:
+    """The int8 and int4 bundles through the gated path; a precision whose gate fails is still timed,
+    from an ungated copy of the same graphs, and its row says the gate failed and why."""
+    from rtvla_edge.errors import ParityError
     from rtvla_edge.quantize.bundle import quantize_bundle
 
-    bundles = {"fp32": fp32}
+    bundles, failed = {"fp32": fp32}, {}
     for precision in PRECISIONS[1:]:
         out = fp32.parent / f"{fp32.name}-{precision}"
         if rebuild or not (out / "manifest.json").is_file():
             progress(f"derive {out} ({precision})")
-            quantize_bundle(fp32, out, precision=precision, checkpoint=checkpoint, force=True, progress=progress)
+            try:
+                quantize_bundle(fp32, out, precision=precision, checkpoint=checkpoint, force=True, progress=progress)
+            except ParityError as exc:
+                failed[precision] = str(exc)
+                progress(f"{precision}: {exc}; timing an ungated copy of its graphs")
+                ungated_copy(fp32, out, precision, exc.report)
         bundles[precision] = out
-    return bundles
+    return bundles, failed
+
+
+def ungated_copy(fp32_dir: Path, out: Path, precision: str, report) -> None:
+    """The precision's graphs and a manifest, for timing only; gates.json holds the failed report."""
+    import shutil
+
+    from rtvla_edge.bundle import write_manifest
+    from rtvla_edge.quantize.bundle import _Calibration, convert_graph, copy_extras
+    from rtvla_edge.quantize.precision import GRAPH_PRECISION
+
+    fp32 = open_bundle(fp32_dir)
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir()
+    copy_extras(fp32, out)
+    calibration = _Calibration(fp32.manifest, None, 32)
+    manifest = json.loads(json.dumps(fp32.manifest))
+    for graph, graph_precision in GRAPH_PRECISION[precision].items():
+        entry = manifest["graphs"][graph]
+        entry["recipe"] = convert_graph(graph, graph_precision, fp32.root / entry["file"], out / entry["file"],
+                                        calibration, {})
+        entry["precision"] = graph_precision
+    manifest.update(precision=precision, files={}, parity={"passed": False, "kind": "ungated copy for timing"})
+    (out / "gates.json").write_text(json.dumps(report.to_json(), indent=2))
+    write_manifest(out, manifest)
 
 
 class Decoding:
@@ -152,7 +184,7 @@ def main() -> None:
     args = parser.parse_args()
     fp32 = Path(args.bundle or default_bundle())
     checkpoint = Path(args.ckpt or bench_dir() / "rtvla-small.pt")
-    paths = derived_bundles(fp32, checkpoint, args.rebuild)
+    paths, failed = derived_bundles(fp32, checkpoint, args.rebuild)
     bundles = {p: open_bundle(path) for p, path in paths.items()}
 
     genai_reason, genai, genai_dims = None, None, None
@@ -186,6 +218,7 @@ def main() -> None:
                    "bundle_mb": sum(f.stat().st_size for f in paths[p].iterdir() if f.is_file()) / 1e6,
                    "decoder_weight_mb": weights / 1e6, "gemv_gb_s": probes[kind].best / 1e9, "floor_ms": floor_ms,
                    "token_over_floor": timings[p]["token_ms"] / floor_ms, "gates": gate_figures(paths[p]),
+                   "gate_failed": failed.get(p),
                    "graph_precisions": {g: bundle.manifest["graphs"][g].get("precision", "fp32") for g in bundle.graphs}}
     peer = None
     if genai is not None:
@@ -248,6 +281,9 @@ def render(r: dict) -> str:
         cells = [f"{'-' if row['gates'].get(graph, {}).get(key) is None else format(row['gates'][graph][key], '.4g'):>16}"
                  for row in rows.values()]
         out.append(f"{label:<22}" + "".join(cells))
+    for p, row in rows.items():
+        if row.get("gate_failed"):
+            out.append(f"{p}: GATE FAILED (timed from an ungated copy): {row['gate_failed']}")
     if g:
         ours = rows["int4"]
         out.append(f"\nint4 vs genai int4 (same dims): per token {g['token64_ms'] / ours['token64_ms']:.2f}x, "
