@@ -246,7 +246,7 @@ def bf16_peer(checkpoint: Path, bundle, threads: int) -> dict:
 def render(r: dict) -> str:
     rows, fp32 = r["rows"], r["rows"]["fp32"]
     out = [format_stamp(r["stamp"]), f"CPU int8: {r['cpu_int8'].get('int8_fast_path')} ({r['cpu_int8'].get('note', '')})",
-           "", f"{'':<22}" + "".join(X]
+           "", f"{'':<22}" + "".join(f"{p:>16}" for p in rows) + f"{'genai int4':>16}"]
     g = r["genai_int4"] or {}
 
     def line(label, key, fmt="{:.2f}", ratio=False, peer=None):
