@@ -152,7 +152,12 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
         "symmetric": symmetric, "weights_quantized": len(weights_before), "nodes": len(nbits),
         "packed_siblings": packed, "rms_norms_respelled": norms,
         "lm_head": "MatMulNBits" if head_weight in weights_before else "none",
-        "embedding": lookup, "kept_fp32": [],
+        "embedding": lookup,
+        # Weight-only: nothing with a constant weight is left unquantized (checked above); these run
+        # in fp32 because they have no weight to quantize, and the activations between ops stay fp32.
+        "kept_fp32": ["RMSNorm (SimplifiedLayerNormalization)", "rotary embedding",
+                      "attention scores and weighted values (activation x activation MatMuls)", "softmax",
+                      "residual sums", "KV cache"],
     }
 
 
