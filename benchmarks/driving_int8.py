@@ -7,6 +7,8 @@ One process: the bundle's fp32 driving graph is quantized by `quantize_driving_i
 on seeded scenes at CALIBRATION_SEED, judged on parity's seeds 0..N-1), then fp32 and int8 are
 timed interleaved (run fp32, run int8, repeat; spinning off, so neither pool steals the other's
 cores), each the graph run alone on one preprocessed frame. The figure: fp32 median / int8 median.
+fp32 and int8 are timed again with denormals flushed to zero (onnxruntime's session.set_denormal_as_zero,
+a runtime setting, not part of the graph): the driving LM's causal softmax produces denormals.
 Then, where the CPU has AMX-BF16, the same checkpoint under `torch.compile` + bf16 autocast, timed
 after the onnxruntime runs (interleaved, torch's OpenMP pool and onnxruntime's threads compete).
 Path errors are the int8 graph's against the fp32 graph in metres, on the reference frames.
@@ -116,21 +118,28 @@ def main() -> None:
         # fp32 with the recipe's fp32 rewrites alone (fused RoPE and RMSNorm): how much of the
         # speedup is the rewrites and how much is int8.
         prepared_with = prepare_fp32(bundle.path("driving"), Path(tmp) / "prepared.onnx")
-        sessions = {"fp32": session_from_model(onnx.load(bundle.path("driving")), args.threads),
-                    "fp32_prepared": session_from_model(onnx.load(Path(tmp) / "prepared.onnx"), args.threads),
-                    "int8": session_from_model(onnx.load(int8_path), args.threads)}
-    progress(f"timing fp32, fused fp32 and int8 interleaved, {args.runs} runs each")
+        graphs = {"fp32": onnx.load(bundle.path("driving")), "fp32_prepared": onnx.load(Path(tmp) / "prepared.onnx"),
+                  "int8": onnx.load(int8_path)}
+        sessions = {name: session_from_model(graph, args.threads) for name, graph in graphs.items()}
+        # The same graphs with denormals flushed to zero (see session_from_model): a runtime setting.
+        sessions.update({f"{name}_ftz": session_from_model(graphs[name], args.threads, flush_denormals=True)
+                         for name in ("fp32", "int8")})
+        del graphs
+    progress(f"timing fp32, fused fp32, int8 and both with denormals flushed, interleaved, {args.runs} runs each")
     times = interleaved_ms(sessions, reference[0], args.runs)
     del sessions
     peer = {"skipped": "--no-torch"} if args.no_torch else torch_bf16_peer(checkpoint, reference[0], args.threads,
                                                                          args.runs, cpu)
     fp32_ms, prepared_ms, int8_ms = (float(np.median(times[name])) for name in ("fp32", "fp32_prepared", "int8"))
+    fp32_ftz_ms, int8_ftz_ms = (float(np.median(times[name])) for name in ("fp32_ftz", "int8_ftz"))
     record = {
         "stamp": stamp(threads=args.threads, providers=["CPUExecutionProvider"], precision="fp32 vs int8",
                        cpu_int8=cpu, bundle=str(bundle.root), profile=bundle.manifest["model"]["profile"],
                        trained=bundle.manifest["model"]["trained"], machine_load=contention.stop()),
         "fp32_p50_ms": fp32_ms, "fp32_prepared_p50_ms": prepared_ms, "int8_p50_ms": int8_ms,
         "speedup_int8_over_fp32": fp32_ms / int8_ms, "speedup_int8_over_fp32_prepared": prepared_ms / int8_ms,
+        "fp32_ftz_p50_ms": fp32_ftz_ms, "int8_ftz_p50_ms": int8_ftz_ms, "speedup_int8_over_fp32_ftz": fp32_ftz_ms / int8_ftz_ms,
+        "speedup_int8_ftz_over_fp32": fp32_ms / int8_ftz_ms,
         "fp32_prepared_with": prepared_with,
         "ms": times,
         "torch_compile_bf16": peer,
@@ -161,6 +170,10 @@ def report(record: dict, args) -> None:
           f"RoPE, RMSNorm)")
     print(f"  onnxruntime int8 (QDQ)  {record['int8_p50_ms']:8.1f} ms/frame   {record['speedup_int8_over_fp32']:.2f}x fp32, "
           f"{record['speedup_int8_over_fp32_prepared']:.2f}x fused fp32")
+    print("  with denormals flushed to zero (session.set_denormal_as_zero):")
+    print(f"  onnxruntime fp32 + FTZ  {record['fp32_ftz_p50_ms']:8.1f} ms/frame   {record['fp32_p50_ms'] / record['fp32_ftz_p50_ms']:.2f}x fp32")
+    print(f"  onnxruntime int8 + FTZ  {record['int8_ftz_p50_ms']:8.1f} ms/frame   {record['speedup_int8_ftz_over_fp32']:.2f}x fp32, "
+          f"{record['speedup_int8_over_fp32_ftz']:.2f}x fp32 + FTZ")
     peer = record["torch_compile_bf16"]
     if "skipped" in peer:
         print(f"  torch.compile bf16      not timed: {peer['skipped']}")

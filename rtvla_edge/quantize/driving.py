@@ -427,14 +427,22 @@ def driving_errors(expected: list[dict[str, np.ndarray]], found: list[dict[str, 
     return errors
 
 
-def session_from_model(model: onnx.ModelProto, threads: int):
-    """A CPU session on an in-memory graph; idle threads do not spin (sessions here run in turns)."""
+def session_from_model(model: onnx.ModelProto, threads: int, *, flush_denormals: bool = False):
+    """A CPU session on an in-memory graph; idle threads do not spin (sessions here run in turns).
+
+    flush_denormals: onnxruntime's session.set_denormal_as_zero (FTZ/DAZ on its threads). The
+    driving LM's causal mask makes half of each softmax row exp(-3.4e38 - max), which MLAS's exp
+    returns as a denormal; summing and multiplying denormals is slow on x86 (measured on one
+    (1, 8, 553, 553) masked Softmax here: 7.9 ms, 3.1 ms with this flag, identical output).
+    """
     import onnxruntime as ort
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if flush_denormals:
+        options.add_session_config_entry("session.set_denormal_as_zero", "1")
     return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
 
 
