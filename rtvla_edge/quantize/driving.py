@@ -195,7 +195,7 @@ def reciprocal_sqrt_as_div(model: onnx.ModelProto) -> int:
         for name in node.input:
             consumers.setdefault(name, []).append(node)
     producer = {out: node for node in model.graph.node for out in node.output}
-    rewritten, dropped = 0, []
+    dropped = []
     for node in model.graph.node:
         if node.op_type != "Reciprocal" or getattr(producer.get(node.input[0]), "op_type", None) != "Sqrt":
             continue
@@ -208,10 +208,9 @@ def reciprocal_sqrt_as_div(model: onnx.ModelProto) -> int:
         del mul.input[:]
         mul.input.extend([x, node.input[0]])
         dropped.append(node)
-        rewritten += 1
     for node in dropped:
         model.graph.node.remove(node)
-    return rewritten
+    return len(dropped)
 
 
 def _smallest_fp32_prefix(candidates: int, budget: float, errors_with_fp32_prefix) -> int:
