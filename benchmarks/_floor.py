@@ -70,12 +70,17 @@ def probe_model(kind: str, k: int = 2048, nbytes: int | None = None):
 
 
 class GemvProbe:
-    """Best read rate (bytes/s) of one kind's batch-1 weight kernel, probed whenever `probe()` is called."""
+    """Best read rate (bytes/s) of one kind's batch-1 weight kernel, probed whenever `probe()` is called.
 
-    def __init__(self, kind: str, threads: int):
+    nbytes None: 2x the last-level cache (a DRAM-streaming rate). Given the decoder's own weight
+    bytes, the probe reads exactly as much as a decode step does, so it meets the same cache: on a
+    machine whose L3 holds an int4 decoder (this VM reports 480 MiB), only that rate is a floor.
+    """
+
+    def __init__(self, kind: str, threads: int, nbytes: int | None = None):
         import onnxruntime as ort
 
-        model, self.weight_bytes = probe_model(kind)
+        model, self.weight_bytes = probe_model(kind, nbytes=nbytes)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1

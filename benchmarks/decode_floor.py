@@ -7,7 +7,7 @@
    Those bytes over the read rate of the kernel the decoder reads them with are the step's floor:
        bandwidth = the fastest of 5 timed batch-1 calls of onnxruntime's own weight kernel for the
        decoder's precision (fp32 MatMul GEMV, or MatMulNBits 8/4-bit at accuracy_level 4) over a
-       weight of 2x the last-level cache (`_floor.GemvProbe`), probed before and after the timed
+       weight of the decoder's own size (`_floor.GemvProbe`), probed before and after the timed
        generations (on a shared machine the bandwidth left to us varies from minute to minute, and
        a floor takes the best of it), never right before one.
    The previous probe, `np.max` over a 1 GiB array, is still printed beside it: one thread of SIMD
@@ -112,7 +112,9 @@ def main() -> None:
     visual = np.random.default_rng(0).standard_normal((1, *runner.visual_shape), np.float32)
 
     kind = kind_of(bundle.manifest)
-    gemv, numpy_max = GemvProbe(kind, threads), BandwidthProbe(threads)
+    # The same bytes as a decode step reads, so the probe meets the same cache (see _floor.GemvProbe).
+    gemv = GemvProbe(kind, threads, nbytes=decoder_weight_bytes(bundle.path("decoder")))
+    numpy_max = BandwidthProbe(threads)
     gemv.probe()
     numpy_max.probe()
     steps = per_step_ms(runner, visual, args.repeats)
@@ -146,7 +148,8 @@ def main() -> None:
         "fastest_token_over_floor": fastest_token_ms / floor_ms,
         "step_bytes": step_bytes,
         "bandwidth_gb_s": bandwidth / 1e9,
-        "bandwidth_probe": f"onnxruntime batch-1 {kind} weight kernel, {gemv.weight_bytes / 2**20:.0f} MiB weight",
+        "bandwidth_probe": f"onnxruntime batch-1 {kind} weight kernel, {gemv.weight_bytes / 2**20:.0f} MiB weight "
+                           f"(the decoder's own size)",
         "decoder_precision": kind,
         "numpy_max_gb_s": numpy_max.best / 1e9,
         "numpy_max_threads": numpy_max.best_threads,

@@ -12,7 +12,8 @@ their gates' figures, their memory and size, the decode floors, and onnxruntime-
    frame; the decoder as deployed (prefill of the latents + the commentary prompt, then ms/token);
    and the speed goal's shape: a 96-id prompt + 64 greedy tokens through the runtime's KVDecoder.
 3. Floors per precision: the decoder's weight bytes over the read rate of the kernel that reads
-   them (`_floor.GemvProbe`), probed before and after the timing.
+   them (`_floor.GemvProbe`) on exactly that many bytes (the same cache behaviour as a decode
+   step), probed before and after the timing; beside it the rate on 2x the last-level cache.
 4. Resident memory: a fresh process per bundle opens its runners, drives a frame and 4 tokens,
    and reports VmRSS / VmHWM.
 5. Where the CPU has AMX-BF16: the torch.compile + bf16 peer of the driving graph
@@ -202,21 +203,26 @@ def main() -> None:
             genai = _genai_peer.GenaiPeer(model_dir, prompt, NEW_TOKENS, args.threads).run
 
     contention = CpuContention().start()
-    probes = {kind: GemvProbe(kind, args.threads) for kind in ("fp32", "int8", "int4")}
-    for probe in probes.values():
+    # Per precision, two probes of its kernel: the decoder's own weight bytes (the floor: the same
+    # read, the same cache) and 2x the last-level cache (the DRAM-streaming rate, for comparison).
+    sizes = {p: decoder_weight_bytes(b.path("decoder")) for p, b in bundles.items()}
+    probes = {p: GemvProbe(kind_of(b.manifest), args.threads, nbytes=sizes[p]) for p, b in bundles.items()}
+    dram = {kind: GemvProbe(kind, args.threads) for kind in ("fp32", "int8", "int4")}
+    for probe in [*probes.values(), *dram.values()]:
         probe.probe()
     timings = time_all(bundles, args.threads, args.repeats, genai)
-    for probe in probes.values():
+    for probe in [*probes.values(), *dram.values()]:
         probe.probe()
     load = contention.stop()
     rows = {}
     for p, bundle in bundles.items():
         kind = kind_of(bundle.manifest)
-        weights = decoder_weight_bytes(bundle.path("decoder"))
-        floor_ms = weights / probes[kind].best * 1e3
+        weights = sizes[p]
+        floor_ms = weights / probes[p].best * 1e3
         rows[p] = {**timings[p], **resident(paths[p], args.threads),
                    "bundle_mb": sum(f.stat().st_size for f in paths[p].iterdir() if f.is_file()) / 1e6,
-                   "decoder_weight_mb": weights / 1e6, "gemv_gb_s": probes[kind].best / 1e9, "floor_ms": floor_ms,
+                   "decoder_weight_mb": weights / 1e6, "gemv_gb_s": probes[p].best / 1e9, "floor_ms": floor_ms,
+                   "dram_gemv_gb_s": dram[kind].best / 1e9, "dram_floor_ms": weights / dram[kind].best * 1e3,
                    "token_over_floor": timings[p]["token_ms"] / floor_ms, "gates": gate_figures(paths[p]),
                    "gate_failed": failed.get(p),
                    "graph_precisions": {g: bundle.manifest["graphs"][g].get("precision", "fp32") for g in bundle.graphs}}
@@ -265,7 +271,10 @@ def render(r: dict) -> str:
     line("driving step ms", "frame_ms", ratio=True)
     line("prefill ms (deployed)", "prefill_ms", ratio=True)
     line("ms/token (deployed)", "token_ms", ratio=True)
+    line("decoder weights MB", "decoder_weight_mb", "{:.1f}")
+    line("kernel read GB/s", "gemv_gb_s", "{:.1f}")
     line("floor ms/token", "floor_ms")
+    line("DRAM-rate floor ms", "dram_floor_ms")
     line("token / floor", "token_over_floor")
     line("prompt96 prefill ms", "prefill96_ms", ratio=True)
     line("ms/token (96+64)", "token64_ms", ratio=True)
