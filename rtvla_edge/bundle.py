@@ -109,7 +109,7 @@ def build_manifest(loaded: LoadedCheckpoint, specs, opset: int, precision: str, 
         "preprocess": describe_preprocess(to_dict(config.preprocess)),
         "camera": to_dict(config.camera),
         "coordinate_frame": "ego: x forward, y right, metres; origin at the ego vehicle",
-        "graphs": {spec.name: spec.to_json() for spec in specs},
+        "graphs": {spec.name: {**spec.to_json(), "precision": precision} for spec in specs},
         "language": {
             "prompt_ids": list(config.language.prompt_ids),
             "stop_ids": list(config.language.stop_ids),
@@ -275,10 +275,7 @@ def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: 
     from rtvla_edge.runtime.manifest import open_bundle
 
     bundle_dir = Path(bundle_dir)
-    if report_path is not None:
-        report_path = Path(report_path)
-        if report_path.is_dir() or not report_path.parent.is_dir():
-            raise OutputDirError(f"--report {report_path}: expected a file path in an existing directory")
+    report_path = check_report_path(report_path)
     progress(f"verify {bundle_dir}")
     bundle = open_bundle(bundle_dir, trusted_keys)  # hashes first: a tampered file is named before any inference
     if images is not None:
@@ -293,13 +290,28 @@ def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: 
     report = run_parity(loaded, bundle_dir, tolerance, samples, images)
     report.tolerance_source = source
     report.manifest_mismatches = manifest_mismatches(loaded.config, bundle)
-    if report_path is not None:
-        data = {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches}
-        tmp = report_path.with_name(f".{report_path.name}.tmp")
-        try:
-            tmp.write_text(json.dumps(data, indent=2) + "\n")
-            os.replace(tmp, report_path)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            raise OutputDirError(f"--report {report_path}: could not be written ({exc.strerror})") from None
+    write_report(report_path, {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches})
     return ValidateResult(report, report_path, matches)
+
+
+def check_report_path(report_path: str | Path | None) -> Path | None:
+    """Where `validate --report` will write, checked before any inference."""
+    if report_path is None:
+        return None
+    report_path = Path(report_path)
+    if report_path.is_dir() or not report_path.parent.is_dir():
+        raise OutputDirError(f"--report {report_path}: expected a file path in an existing directory")
+    return report_path
+
+
+def write_report(report_path: Path | None, data: dict) -> None:
+    """The JSON report, atomically, where the user asked (never into the bundle: it may be read-only)."""
+    if report_path is None:
+        return
+    tmp = report_path.with_name(f".{report_path.name}.tmp")
+    try:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        os.replace(tmp, report_path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise OutputDirError(f"--report {report_path}: could not be written ({exc.strerror})") from None

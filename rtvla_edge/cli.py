@@ -19,6 +19,7 @@ import click
 
 import rtvla_edge
 from rtvla_edge.errors import ParityError, RtvlaError
+from rtvla_edge.quantize.cli import precision_option, quantize_cmd, quantize_options, run_quantized
 
 # Kept in step with rtvla_edge.bundle.OPSETS (a test checks), without importing the torch side here.
 EXPORT_OPSETS = (18, 19, 20, 21, 22, 23)
@@ -189,23 +190,36 @@ def info_cmd(checkpoint: str, profile: str | None, as_json: bool) -> None:
               help="Fuse the student's EVA-02 RoPE into onnxruntime's RotaryEmbedding (faster; onnxruntime-only graph).")
 @click.option("--sign", "sign_key", type=click.Path(dir_okay=False),
               help="Sign the bundle with this Ed25519 private key (rtvla-edge keygen); writes manifest.sig.")
+@precision_option
+@quantize_options
 @json_option
-def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, sign_key,
-               as_json) -> None:
+def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, sign_key, precision,
+               as_json, **quantize) -> None:
     """Export a checkpoint to a verified deployment bundle (ONNX graphs + manifest).
 
     The bundle appears only if every graph exported, passed onnx.checker and passed parity
-    against the checkpoint; otherwise nothing is written and the exit code says why
-    (1 error, 3 parity failure).
+    against the checkpoint (fp32: element tolerances; fp16/int8/int4: the task-level gates of
+    that precision); otherwise nothing is written and the exit code says why (1 error, 3 parity
+    or gate failure).
 
     \b
     rtvla-edge export ckpt.pt -o bundle
     rtvla-edge export ckpt.pt -o bundle --tokenizer tokenizer.json --images frames/ --force
     rtvla-edge export ckpt.pt -o bundle --sign signing.key
+    rtvla-edge export ckpt.pt -o bundle-int8 --precision int8 --calibrate-images frames/
+    rtvla-edge export ckpt.pt -o bundle-auto --precision auto --max-path-error 0.1
     """
     from rtvla_edge.bundle import export_bundle
     from rtvla_edge.parity import format_report
 
+    if precision != "fp32":
+        return run_quantized(checkpoint=checkpoint, output=output, precision=precision, force=force, as_json=as_json,
+                             progress=progress, emit=emit, profile=profile, images=images, samples=samples,
+                             opset=opset, tokenizer=tokenizer, fuse_rope=fuse_rope, sign=sign_key, **quantize)
+    given = [f"--{k.replace('_', '-')}" for k, v in quantize.items()
+             if v is not None and k not in ("calibration_samples", "target", "trained_judge")]
+    if given:
+        raise click.UsageError(f"{', '.join(given)} apply to a reduced precision; this export is --precision fp32")
     result = export_bundle(checkpoint, output, profile=profile, opset=opset, images=images, tokenizer=tokenizer,
                            samples=samples, force=force, fuse_rope=fuse_rope, sign=sign_key, progress=progress)
     files = result.manifest["files"]
@@ -227,8 +241,11 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
 @click.option("--report", "report_path", type=click.Path(dir_okay=False), help="Also write the JSON report to this file.")
 @click.option("--trusted-key", "trusted_keys", multiple=True, type=click.Path(dir_okay=False),
               help="Require a signature by this Ed25519 public key (repeatable).")
+@click.option("--no-trained-judge", "trained_judge", is_flag=True, flag_value=False, default=True,
+              help="Reduced-precision bundles: skip the SmolLM2-135M trained-decoder judge (recorded as skipped).")
 @json_option
-def validate_cmd(bundle, checkpoint, profile, samples, images, report_path, trusted_keys, as_json) -> None:
+def validate_cmd(bundle, checkpoint, profile, samples, images, report_path, trusted_keys, trained_judge,
+                 as_json) -> None:
     """Prove a bundle computes what its checkpoint computes (tensors and greedy tokens).
 
     Exit 0 when parity holds, 3 when it ran and failed, 1 on an error (e.g. a tampered bundle).
@@ -241,9 +258,24 @@ def validate_cmd(bundle, checkpoint, profile, samples, images, report_path, trus
     """
     from rtvla_edge.bundle import validate_bundle
     from rtvla_edge.parity import format_report
+    from rtvla_edge.runtime.manifest import open_bundle
 
+    trusted_keys = list(trusted_keys) or None
+    if open_bundle(bundle, trusted_keys).manifest["precision"] != "fp32":  # the gates of its own precision
+        from rtvla_edge.quantize.bundle import validate_quantized
+        from rtvla_edge.quantize.gates import format_gates
+
+        result = validate_quantized(bundle, checkpoint, profile=profile, samples=samples, images=images,
+                                    report_path=report_path, trusted_keys=trusted_keys,
+                                    trained_judge=trained_judge, progress=progress)
+        saved = f"\nreport saved to {result.saved}" if result.saved else ""
+        emit({**result.report.to_json(), "report_file": str(result.saved) if result.saved else None,
+              "checkpoint_matches_export": result.checkpoint_matches}, as_json, format_gates(result.report) + saved)
+        if not result.report.passed:
+            raise ParityError("validate: gate failed: " + "; ".join(result.report.failures()), result.report)
+        return
     result = validate_bundle(bundle, checkpoint, profile=profile, samples=samples, images=images,
-                             report_path=report_path, trusted_keys=list(trusted_keys) or None, progress=progress)
+                             report_path=report_path, trusted_keys=trusted_keys, progress=progress)
     data = {**result.report.to_json(), "report_file": str(result.saved) if result.saved else None,
             "checkpoint_matches_export": result.checkpoint_matches}
     saved = f"\nreport saved to {result.saved}" if result.saved else ""
@@ -361,7 +393,7 @@ def explain_cmd(log_dir, bundle, frames, max_tokens, providers, allow_downgrade,
 
 
 @main.command("profile")
-@click.argument("bundle", type=click.Path(file_okay=False))
+@click.argument("bundles", metavar="BUNDLE [BUNDLE...]", nargs=-1, required=True, type=click.Path(file_okay=False))
 @click.option("--teacher", type=click.Path(file_okay=False),
               help="A teacher bundle (exported from a simlingo or simlingo-tiny checkpoint), measured in the same run.")
 @click.option("--teacher-profile", metavar="NAME",
@@ -382,16 +414,19 @@ def explain_cmd(log_dir, bundle, frames, max_tokens, providers, allow_downgrade,
 @click.option("--trace", "trace_dir", type=click.Path(file_okay=False),
               help="Also write onnxruntime profiler traces per graph here, with a top-ops table.")
 @json_option
-def profile_cmd(bundle, teacher, teacher_profile, checkpoint, provider, warmup, iters, tokens, threads,
+def profile_cmd(bundles, teacher, teacher_profile, checkpoint, provider, warmup, iters, tokens, threads,
                 teacher_budget, markdown, plot, trace_dir, as_json) -> None:
     """Measure latency per mode against the teacher on the same runtime (the paper's Table 1).
 
     Student vision-only and vision+language, the teacher as shipped, KV-cached and vision-only,
     a PyTorch eager baseline, prefill and per-token decode times, and the fraction of this
-    machine's measured GEMM and memory-bandwidth limits each graph reaches.
+    machine's measured GEMM and memory-bandwidth limits each graph reaches. Several student
+    bundles (fp32, int8, int4 ...) get one row each, timed side by side in the same run; the
+    first is profiled in full.
 
     \b
     rtvla-edge profile bundle --teacher teacher_bundle --ckpt ckpt.pt
+    rtvla-edge profile bundle bundle-int8 bundle-int4 --teacher-profile simlingo --json
     rtvla-edge profile bundle --teacher-profile simlingo --tokens 16 --iters 10 --plot latency.png
     rtvla-edge profile bundle --provider cuda --json > profile.json
     """
@@ -408,10 +443,22 @@ def profile_cmd(bundle, teacher, teacher_profile, checkpoint, provider, warmup, 
         from rtvla_edge.profiling.cache import cached_artefacts
 
         teacher = cached_artefacts(teacher_profile, progress=progress).bundle
+    bundle = bundles[0]
     options = ProfileOptions(bundle=bundle, teacher=teacher, checkpoint=checkpoint, provider=provider, warmup=warmup,
                              iters=iters, tokens=tokens, threads=threads, teacher_budget_s=teacher_budget,
                              trace_dir=trace_dir)
     report = run_profile(options, progress=progress, bar=ProgressBar())
+    if len(bundles) > 1:
+        from rtvla_edge.profiling.students import student_rows
+        from rtvla_edge.profiling.targets import load_target
+        from rtvla_edge.profiling.timing import Timing
+
+        progress(f"time {len(bundles)} student bundles side by side")
+        teacher_timings = {m: Timing(v["samples_ms"], v["warmup"], v["iterations_requested"])
+                           for m, v in report["modes"].items() if m.startswith("teacher_")}
+        report["students"] = student_rows(list(bundles), load_target(provider), report["settings"]["threads"],
+                                          warmup=warmup, iters=iters, tokens=tokens, teacher_timings=teacher_timings,
+                                          bar=ProgressBar())
     if markdown:
         Path(markdown).write_text(render_markdown(report))
         progress(f"wrote {markdown}")
@@ -530,6 +577,7 @@ from rtvla_edge.signing.cli import keygen_cmd, sign_cmd  # noqa: E402 (registere
 
 main.add_command(keygen_cmd)
 main.add_command(sign_cmd)
+main.add_command(quantize_cmd)
 
 
 def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:

@@ -1,0 +1,490 @@
+"""int8 static QDQ of the driving graph, with the layers kept fp32 chosen by a sensitivity sweep.
+
+    driving.onnx (fp32)
+      --prepare (RoPE and RMSNorm respelled for onnxruntime's fused kernels, constants folded)--> prepared
+      --quantize_static: MinMax ranges on the calibration feeds, QDQ, activations uint8, weights
+        int8 per output channel, MatMul/Gemm outputs left fp32 (see below)--> every node int8
+      --sweep: for each quantized node, the prepared graph with ONLY that node int8, run on the
+        first reference feeds: its path error in metres against fp32 is its sensitivity
+      --keep: nodes back to fp32, most sensitive first, until the whole graph's max path error on
+        the reference feeds is within the budget--> out_model
+
+Why U8S8: onnxruntime's fast x86 int8 GEMMs (AVX2, AVX-512 VNNI, AMX) multiply uint8 activations
+by int8 weights; S8S8 falls back to a slow path (63 vs 3,000 GOP/s measured on this project's
+AMX Xeon). Per-channel weights: one scale per output column costs nothing in the kernel and keeps
+a column of small weights from being rounded to zero by a large neighbour.
+
+Why MatMul outputs stay fp32: onnxruntime then fuses DequantizeLinear -> MatMul -> (Add bias)
+into one MatMulIntegerToFloat that writes fp32, instead of QLinearMatMul followed by a
+DequantizeLinear pass over every output before the fp32 bias, norm or softmax that reads it.
+
+Why only MatMuls with constant weights: an activation x activation product (attention's q.k^T
+and softmax.v) has no U8S8 form, since both sides change every run: onnxruntime runs it as U8U8
+QLinearMatMul after quantizing the softmax output. Probed on rtvla-small (random init, 2 frames,
+a loaded machine): kernel time 264 ms with them int8 vs 257 ms without, and the path moved 0.79 m
+vs 0.053 m: uint8 per-tensor softmax probabilities (~1/500 each over 513 keys, one step 1/255)
+round to a few levels.
+
+Why a sweep and not a name list: which layers a random-init or a trained model cannot quantize is
+a property of its weights and activations, not of their names. Each node's figure is measured with
+all other nodes fp32, so figures do not mask each other; keeping nodes back stops at the smallest
+prefix of that ranking that meets the budget (checked on the whole graph, since errors add up).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import onnx
+
+from rtvla_edge.errors import ExportError, InputError
+
+# Not Conv: the one Conv is the patch embedding (~1% of the MACs), and onnxruntime's QLinearConv
+# needs a quantized output, which its reader (a Reshape into the fp32 token stream) would
+# dequantize at once; with an fp32 output it ran as DequantizeLinear + fp32 Conv, no gain.
+QUANTIZED_OP_TYPES = ("MatMul", "Gemm")
+DEFAULT_MAX_PATH_ERROR_M = 0.05
+SWEEP_SAMPLES = 2
+
+
+def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterable[dict[str, np.ndarray]], *,
+                          reference_feeds: list[dict], max_path_error_m: float | None = None,
+                          threads: int = 2, sweep_samples: int = SWEEP_SAMPLES,
+                          reduce_range: bool | None = None) -> dict:
+    """Quantize `fp32_model` to `out_model` (written atomically) and return the recipe.
+
+    reduce_range: 7-bit weights (-64..63). None: chosen for the CPU this runs on, True where it
+    has no VNNI/AMX (see `weight_range_for`). A graph made for a VNNI machine and run on an AVX2
+    one can saturate there; the recipe records which it was made for.
+    """
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    fp32_model, out_model = Path(fp32_model), Path(out_model)
+    budget = DEFAULT_MAX_PATH_ERROR_M if max_path_error_m is None else float(max_path_error_m)
+    if not budget > 0:
+        raise InputError(f"max_path_error_m: expected a positive number of metres, found {max_path_error_m!r}")
+    if not reference_feeds:
+        raise InputError("reference_feeds: expected at least one feed to measure the int8 graph on, found none")
+    calibration = list(calibration)
+    if not calibration:
+        raise InputError("calibration: expected at least one feed, found none")
+    cpu = cpu_int8_support()
+    if reduce_range is None:
+        reduce_range = weight_range_for(cpu)
+    out_model.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out_model.parent, prefix=f".{out_model.name}.") as tmp:
+        tmp = Path(tmp)
+        started = time.perf_counter()
+        prepared_path = tmp / "prepared.onnx"
+        prepared_with = prepare_fp32(fp32_model, prepared_path)
+        all_int8_path = tmp / "all_int8.onnx"
+        quantize_static(
+            str(prepared_path), str(all_int8_path), _Feeds(calibration), quant_format=QuantFormat.QDQ,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+            reduce_range=reduce_range,
+            op_types_to_quantize=list(QUANTIZED_OP_TYPES), calibrate_method=CalibrationMethod.MinMax,
+            calibration_providers=["CPUExecutionProvider"],
+            nodes_to_exclude=activation_products(onnx.load(prepared_path)),
+            extra_options={"OpTypesToExcludeOutputQuantization": list(QUANTIZED_OP_TYPES)},
+        )
+        prepared, all_int8 = onnx.load(prepared_path), onnx.load(all_int8_path)
+        candidates = quantized_nodes(all_int8)
+        evaluate = _Evaluator(onnx.load(fp32_model), reference_feeds, threads)  # against the graph as exported
+
+        def int8_nodes(names) -> onnx.ModelProto:
+            return quantized_only(prepared, all_int8, set(names))
+
+        sweep_feeds = min(sweep_samples, len(reference_feeds))
+        sensitivity = {name: evaluate(int8_nodes([name]), sweep_feeds) for name in candidates}
+        ranking = sorted(candidates, key=lambda name: -sensitivity[name]["path_max_m"])
+        kept = _smallest_fp32_prefix(len(ranking), budget, lambda k: evaluate(int8_nodes(ranking[k:])))
+        final = int8_nodes(ranking[kept:])
+        biases_fused = fuse_bias_into_integer_matmul(final)
+        errors = evaluate(final)  # what the written file computes
+        _save_atomically(final, out_model)
+        seconds = time.perf_counter() - started
+
+    op_types = {node.name: node.op_type for node in prepared.graph.node}
+    shapes = {t.name: list(t.dims) for t in prepared.graph.initializer}
+    weight_shape = {node.name: shapes.get(node.input[1]) for node in prepared.graph.node if len(node.input) > 1}
+    kept_nodes = ranking[:kept]
+    return {
+        "precision": "int8",
+        "format": "QDQ (onnxruntime fuses it into MatMulIntegerToFloat / QGemm); MatMul + bias as MatMulIntegerToFloat",
+        "activations": "uint8 (asymmetric, per tensor)",
+        "weights": f"int8 (symmetric, per output channel{', 7-bit range' if reduce_range else ''})",
+        "reduce_range": reduce_range,
+        "per_channel": True,
+        "op_types": sorted({op_types[name] for name in ranking[kept:]}),
+        "outputs_quantized": False,
+        "bias_fused_matmuls": biases_fused,
+        "not_quantized": "activation x activation MatMuls (attention): no U8S8 kernel, see module docstring",
+        "calibration_method": "MinMax",
+        "calibration_samples": len(calibration),
+        "prepared_with": prepared_with,
+        "nodes_int8": len(ranking) - kept,
+        "kept_fp32": [{
+            "node": name, "op_type": op_types[name], "weight_shape": weight_shape[name],
+            "why": (f"alone at int8 it moves the path by {sensitivity[name]['path_max_m']:.4g} m (max over "
+                    f"{sweep_feeds} reference frames); keeping the {kept} most sensitive nodes fp32 is the "
+                    f"smallest such set that meets the {budget:g} m budget"),
+            "path_error_m": sensitivity[name]["path_max_m"],
+        } for name in kept_nodes],
+        "sensitivity": {"measure": "path max error (m) with only this node int8, others fp32",
+                        "reference_samples": sweep_feeds,
+                        "nodes": {name: round(sensitivity[name]["path_max_m"], 6) for name in ranking}},
+        "max_path_error_m": budget,
+        "errors": errors,
+        "reference_samples": len(reference_feeds),
+        "cpu": cpu,
+        "onnxruntime": ort.__version__,
+        "seconds": round(seconds, 1),
+    }
+
+
+def prepare_fp32(src: Path, dst: Path) -> dict:
+    """The fp32 graph as the quantizer should see it, saved to `dst`; -> what was rewritten.
+
+    1. EVA-02's patch RoPE, spelled out by the exporter as 13 slice/concat/multiply passes per q and
+       k of every block, becomes onnxruntime's RotaryEmbedding (`exporters.passes.fuse_patch_rope`,
+       proven by `export --fuse-rope`'s parity); a graph exported with --fuse-rope has none left.
+    2. onnxruntime's basic (provider-independent) optimizations: constant folding turns the
+       exporter's weight transposes and shape arithmetic into constants, so MatMul weights are
+       initializers the quantizer can quantize per channel.
+    3. The RMSNorms' `x * (1 / sqrt(v))` is respelled `x / sqrt(v)`, the form onnxruntime's
+       SimplifiedLayerNormFusion matches: each norm then runs as one kernel instead of seven passes.
+    Each step is exact up to float rounding; the sweep's errors are measured against the original.
+    """
+    import onnxruntime as ort
+
+    from rtvla_edge.exporters.passes import fuse_patch_rope
+
+    model = onnx.load(src)
+    rope = fuse_patch_rope(model)
+    onnx.save(model, dst)
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    options.optimized_model_filepath = str(dst)
+    ort.InferenceSession(str(dst), options, providers=["CPUExecutionProvider"])
+    model = onnx.load(dst)
+    norms = reciprocal_sqrt_as_div(model)
+    onnx.save(model, dst)
+    return {"patch_rope_fused": rope, "rms_norms_respelled": norms,
+            "onnxruntime_level": "basic (constant folding, redundant-node elimination)"}
+
+
+def activation_products(model: onnx.ModelProto) -> list[str]:
+    """MatMuls whose both operands are computed (attention), which stay fp32 (see module docstring).
+
+    (The quantizer's own MatMulConstBOnly option is honoured by its QOperator mode only.)
+    """
+    constants = {t.name for t in model.graph.initializer}
+    return [n.name for n in model.graph.node if n.op_type == "MatMul" and n.input[1] not in constants]
+
+
+def reciprocal_sqrt_as_div(model: onnx.ModelProto) -> int:
+    """Rewrite Mul(x, Reciprocal(Sqrt(v))) as Div(x, Sqrt(v)) in place; -> how many."""
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    producer = {out: node for node in model.graph.node for out in node.output}
+    dropped = []
+    for node in model.graph.node:
+        if node.op_type != "Reciprocal" or getattr(producer.get(node.input[0]), "op_type", None) != "Sqrt":
+            continue
+        readers = consumers.get(node.output[0], [])
+        if len(readers) != 1 or readers[0].op_type != "Mul" or list(readers[0].input).count(node.output[0]) != 1:
+            continue
+        mul = readers[0]
+        x = mul.input[1] if mul.input[0] == node.output[0] else mul.input[0]
+        mul.op_type = "Div"
+        del mul.input[:]
+        mul.input.extend([x, node.input[0]])
+        dropped.append(node)
+    for node in dropped:
+        model.graph.node.remove(node)
+    return len(dropped)
+
+
+def _smallest_fp32_prefix(candidates: int, budget: float, errors_with_fp32_prefix) -> int:
+    """Smallest k such that keeping the k most sensitive nodes fp32 meets the budget, by binary
+    search (errors shrink as more nodes stay fp32); k = candidates is all fp32 and always passes."""
+    if errors_with_fp32_prefix(0)["path_max_m"] <= budget:
+        return 0
+    low, high = 1, candidates  # invariant: prefix low - 1 fails, prefix high passes
+    while low < high:
+        middle = (low + high) // 2
+        if errors_with_fp32_prefix(middle)["path_max_m"] <= budget:
+            high = middle
+        else:
+            low = middle + 1
+    return low
+
+
+class _Evaluator:
+    """Runs a candidate graph on the reference feeds and compares it with the fp32 graph."""
+
+    def __init__(self, fp32: onnx.ModelProto, feeds: list[dict], threads: int):
+        self.feeds, self.threads = feeds, threads
+        self.expected = self._run(fp32, len(feeds))
+
+    def __call__(self, model: onnx.ModelProto, samples: int | None = None) -> dict:
+        samples = len(self.feeds) if samples is None else samples
+        return driving_errors(self.expected[:samples], self._run(model, samples))
+
+    def _run(self, model: onnx.ModelProto, samples: int) -> list[dict[str, np.ndarray]]:
+        session = session_from_model(model, self.threads)
+        names = [o.name for o in session.get_outputs()]
+        return [dict(zip(names, session.run(names, feed))) for feed in self.feeds[:samples]]
+
+
+class _Feeds:
+    """onnxruntime's CalibrationDataReader protocol over a list of feeds."""
+
+    def __init__(self, feeds: list[dict]):
+        self._feeds = iter(feeds)
+
+    def get_next(self):
+        return next(self._feeds, None)
+
+
+def _save_atomically(model: onnx.ModelProto, path: Path) -> None:
+    if model.ByteSize() >= 2**31:
+        raise ExportError(f"{path}: the int8 driving graph is over protobuf's 2 GB limit ({model.ByteSize()} bytes)")
+    tmp = path.with_name(path.name + ".tmp")
+    onnx.save(model, tmp)
+    os.replace(tmp, path)
+
+
+# --- graph editing: the all-int8 graph's node units, put into the fp32 graph one by one ------------
+def quantized_nodes(int8: onnx.ModelProto) -> list[str]:
+    """Names of the nodes the quantizer turned int8: those reading a DequantizeLinear output."""
+    dequantized = {n.output[0] for n in int8.graph.node if n.op_type == "DequantizeLinear"}
+    return [n.name for n in int8.graph.node
+            if n.op_type in QUANTIZED_OP_TYPES and any(i in dequantized for i in n.input)]
+
+
+def quantized_only(fp32: onnx.ModelProto, int8: onnx.ModelProto, names: set[str]) -> onnx.ModelProto:
+    """The fp32 graph with exactly the nodes `names` as the all-int8 graph has them.
+
+    A quantized node's unit is its QuantizeLinear -> DequantizeLinear inputs (activations) and
+    DequantizeLinear inputs (weights, biases). The quantizer keeps node names and nearly all tensor
+    names, so a unit drops into the fp32 graph in place of its node; an activation's Q/DQ pair
+    shared by several quantized readers (q, k, v of one norm output) is inserted once and shared.
+    The exception is a graph output that is also read by a quantized node (`visual_tokens`): the
+    quantizer gives the DequantizeLinear its name and renames the producer's output, so that pair
+    is renamed back here.
+    """
+    fp32_tensors = ({i.name for i in fp32.graph.input} | {t.name for t in fp32.graph.initializer}
+                    | {out for node in fp32.graph.node for out in node.output})
+    fp32_nodes = {node.name: node for node in fp32.graph.node}
+    producer = {out: node for node in int8.graph.node for out in node.output}
+    int8_nodes = {node.name: node for node in int8.graph.node}
+
+    def fp32_name(tensor: str) -> str:
+        """The fp32 graph's name for an int8-graph tensor (renamed producer outputs mapped back)."""
+        if tensor in fp32_tensors:
+            return tensor
+        made_by = producer[tensor]
+        return fp32_nodes[made_by.name].output[list(made_by.output).index(tensor)]
+
+    nodes, inserted = [], {}  # inserted: int8-graph DequantizeLinear output -> name used here
+    for node in fp32.graph.node:
+        if node.name not in names:
+            nodes.append(node)
+            continue
+        unit = onnx.NodeProto()
+        unit.CopyFrom(int8_nodes[node.name])
+        for index, tensor in enumerate(unit.input):
+            dequantize = producer.get(tensor)
+            if dequantize is None or dequantize.op_type != "DequantizeLinear":
+                continue
+            if tensor not in inserted:
+                inserted[tensor] = tensor if tensor not in fp32_tensors else f"{tensor}_int8_dequantized"
+                quantize = producer.get(dequantize.input[0])
+                if quantize is not None and quantize.op_type == "QuantizeLinear":
+                    nodes.append(_renamed(quantize, {quantize.input[0]: fp32_name(quantize.input[0])}))
+                nodes.append(_renamed(dequantize, {tensor: inserted[tensor]}))
+            unit.input[index] = inserted[tensor]
+        nodes.append(unit)
+    used = {name for node in nodes for name in node.input} | {o.name for o in fp32.graph.output}
+    model = onnx.ModelProto()
+    model.CopyFrom(fp32)  # a memory copy, ~0.1 s for rtvla-small's 140 MB; the caller's graph stays intact
+    for field in (model.graph.node, model.graph.initializer, model.graph.value_info):
+        del field[:]
+    del model.opset_import[:]
+    model.opset_import.extend(int8.opset_import)  # per-channel DequantizeLinear needs the int8 graph's opsets
+    model.graph.node.extend(nodes)
+    present = set()
+    for initializers in (fp32.graph.initializer, int8.graph.initializer):
+        for tensor in initializers:
+            if tensor.name in used and tensor.name not in present:
+                model.graph.initializer.append(tensor)
+                present.add(tensor.name)
+    return model
+
+
+def fuse_bias_into_integer_matmul(model: onnx.ModelProto) -> int:
+    """Rewrite DequantizeLinear(x_q), DequantizeLinear(w_q) -> MatMul -> Add(bias) as one
+    com.microsoft MatMulIntegerToFloat(x_q, w_q, scales, zero points, bias), in place; -> how many.
+
+    onnxruntime makes a MatMulIntegerToFloat of the QDQ MatMul by itself when it loads the graph,
+    but leaves the bias Add as a separate pass over every output (55 of them in rtvla-small);
+    the op's own bias input adds it while the output is still in registers.
+    """
+    from onnx import helper
+
+    producer = {out: node for node in model.graph.node for out in node.output}
+    readers: dict[str, list[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    initializers = {t.name: t for t in model.graph.initializer}
+    outputs = {o.name for o in model.graph.output}
+
+    def made_by(name, op_type):
+        node = producer.get(name)
+        return node if node is not None and node.op_type == op_type else None
+
+    replace = {}
+    for matmul in model.graph.node:
+        if matmul.op_type != "MatMul" or matmul.output[0] in outputs or len(readers.get(matmul.output[0], [])) != 1:
+            continue
+        x, w, add = made_by(matmul.input[0], "DequantizeLinear"), made_by(matmul.input[1], "DequantizeLinear"), \
+            readers[matmul.output[0]][0]
+        if x is None or w is None or w.input[0] not in initializers or add.op_type != "Add":
+            continue
+        bias = add.input[1] if add.input[0] == matmul.output[0] else add.input[0]
+        columns = initializers[w.input[0]].dims[-1]
+        if bias not in initializers or list(initializers[bias].dims) != [columns] \
+                or initializers[bias].data_type != onnx.TensorProto.FLOAT:
+            continue
+        fused = helper.make_node(
+            "MatMulIntegerToFloat", [x.input[0], w.input[0], x.input[1], w.input[1], x.input[2], w.input[2], bias],
+            [add.output[0]], name=f"{matmul.name}/with_bias", domain="com.microsoft")
+        replace[matmul.name], replace[add.name] = fused, None
+    if not replace:
+        return 0
+    nodes = [replace.get(n.name, n) if n.name in replace else n for n in model.graph.node]
+    del model.graph.node[:]
+    model.graph.node.extend(_live(nodes, outputs))
+    used = {name for node in model.graph.node for name in node.input}
+    live_initializers = [t for t in model.graph.initializer if t.name in used]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(live_initializers)
+    if not any(o.domain == "com.microsoft" for o in model.opset_import):
+        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
+    return sum(node is not None for node in replace.values())
+
+
+def _live(nodes: list, outputs: set[str]) -> list[onnx.NodeProto]:
+    """`nodes` without the Nones and without nodes whose outputs nothing reads any more."""
+    nodes = [n for n in nodes if n is not None]
+    while True:
+        used = {name for node in nodes for name in node.input} | outputs
+        kept = [n for n in nodes if any(o in used for o in n.output)]
+        if len(kept) == len(nodes):
+            return kept
+        nodes = kept
+
+
+def _renamed(node: onnx.NodeProto, names: dict[str, str]) -> onnx.NodeProto:
+    """A copy of `node` with the tensors in `names` (inputs or outputs) renamed."""
+    copy = onnx.NodeProto()
+    copy.CopyFrom(node)
+    for field in (copy.input, copy.output):
+        for i, tensor in enumerate(field):
+            field[i] = names.get(tensor, tensor)
+    return copy
+
+
+# --- measuring: task-level errors against the fp32 graph ------------------------------------------
+def driving_errors(expected: list[dict[str, np.ndarray]], found: list[dict[str, np.ndarray]]) -> dict:
+    """Waypoint errors in metres (Euclidean, per waypoint: max and p99 over all waypoints of all
+    frames) and the visual tokens' cosine to fp32 (per token: min and mean)."""
+    errors = {}
+    for name in ("path", "speed_waypoints"):
+        distance = np.concatenate([np.hypot(*np.moveaxis(f[name] - e[name], -1, 0)).ravel()
+                                   for e, f in zip(expected, found)])
+        errors[f"{name}_max_m"] = float(distance.max())
+        errors[f"{name}_p99_m"] = float(np.percentile(distance, 99))
+    a = np.concatenate([e["visual_tokens"].reshape(-1, e["visual_tokens"].shape[-1]) for e in expected])
+    b = np.concatenate([f["visual_tokens"].reshape(-1, f["visual_tokens"].shape[-1]) for f in found])
+    cosine = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-30)
+    # The scale errors are read against: the farthest fp32 path waypoint (a random init plans
+    # paths well under a metre; a trained model's reach tens of metres).
+    errors["path_extent_m"] = float(max(np.hypot(*np.moveaxis(e["path"], -1, 0)).max() for e in expected))
+    errors["visual_tokens_cosine_min"] = float(cosine.min())
+    errors["visual_tokens_cosine_mean"] = float(cosine.mean())
+    return errors
+
+
+def session_from_model(model: onnx.ModelProto, threads: int, *, flush_denormals: bool = False):
+    """A CPU session on an in-memory graph; idle threads do not spin (sessions here run in turns).
+
+    flush_denormals: onnxruntime's session.set_denormal_as_zero (FTZ/DAZ on its threads). The
+    driving LM's causal mask makes half of each softmax row exp(-3.4e38 - max), which MLAS's exp
+    returns as a denormal; summing and multiplying denormals is slow on x86 (measured on one
+    (1, 8, 553, 553) masked Softmax here: 7.9 ms, 3.1 ms with this flag, identical output).
+    """
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if flush_denormals:
+        options.add_session_config_entry("session.set_denormal_as_zero", "1")
+    return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+
+# --- the CPU: which int8 kernels onnxruntime can use here ------------------------------------------
+def cpu_int8_support(flags: set[str] | None = None) -> dict:
+    """The x86 features onnxruntime's int8 (U8S8) and bf16 kernels dispatch on, from /proc/cpuinfo.
+
+    amx: AMX-INT8 tiles (Sapphire Rapids and later), the fastest int8 path; vnni: AVX-512 VNNI or
+    AVX-VNNI 8-bit dot products; avx2: no 8-bit dot product, MLAS multiplies u8 x s8 through 16-bit
+    pmaddubsw (int8 there is a smaller gain, not measured by this project); none: no int8 path.
+    """
+    if flags is None:
+        flags = _cpu_flags()
+    support = {name: name in flags for name in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8", "amx_bf16")}
+    if support["amx_int8"]:
+        path = "amx"
+    elif support["avx512_vnni"] or support["avx_vnni"]:
+        path = "vnni"
+    elif support["avx2"]:
+        path = "avx2"
+    else:
+        path = "none"
+    support["int8_fast_path"] = path
+    return support
+
+
+def weight_range_for(cpu: dict) -> bool:
+    """Whether int8 weights should use a 7-bit range on this CPU (onnxruntime's reduce_range).
+
+    Without VNNI, onnxruntime's x86 U8S8 kernels multiply with AVX2's vpmaddubsw, which sums two
+    u8 x s8 products into a saturating int16: 255 * 127 * 2 overflows it. 7-bit weights keep the
+    pair sum in range (onnxruntime's own advice for per-channel models on non-VNNI machines).
+    VNNI and AMX accumulate in int32 and need no such headroom.
+    """
+    return cpu["int8_fast_path"] in ("avx2", "none")
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
