@@ -242,10 +242,9 @@ def main() -> None:
 def bf16_peer(checkpoint: Path, bundle, threads: int) -> dict:
     from driving_int8 import torch_bf16_peer
     from rtvla_edge.parity_runs import driving_feed
-    from rtvla_edge.config import from_dict
     from rtvla_edge.quantize.driving import cpu_int8_support
 
-    feed = driving_feed(from_dict(bundle.config), 1, None)
+    feed = driving_feed(bundle, 1, None)
     return torch_bf16_peer(checkpoint, feed, threads, 20, cpu_int8_support())
 
 

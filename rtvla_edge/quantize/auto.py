@@ -177,9 +177,7 @@ def graph_speeds(bundle, target, warmup: int = 3, iters: int = 10) -> dict[str, 
     from rtvla_edge.runtime.session import open_session
 
     config = target.session_config()
-    from rtvla_edge.config import from_dict
-
-    feed = driving_feed(from_dict(bundle.config), 1, None)
+    feed = driving_feed(bundle, 1, None)
     driving, _ = open_session(bundle.path("driving"), config)
     driving_ms = _median_ms(lambda: driving.run(None, feed), warmup, iters)
     language = LanguageRunner(bundle, config)

@@ -52,7 +52,7 @@ def language_figures(reference_tokens: np.ndarray, reference_logits: np.ndarray,
 def student_figures(model, bundle: Bundle, samples: int, images=None, tokens: int = PARITY_TOKENS,
                     clear_margin: float = 0.0, session_config: SessionConfig = SessionConfig()) -> dict:
     """graph -> figures: driving (metres, cosine), resampler (cosine), decoder (token agreement)."""
-    feed = driving_feed(model.cfg, samples, images)
+    feed = driving_feed(bundle, samples, images)  # preprocessed as the manifest says, as the runtime does
     with torch.no_grad():
         expected = {k: v.numpy() for k, v in model(**{k: torch.from_numpy(v) for k, v in feed.items()}).items()}
     driving, _ = open_session(bundle.path("driving"), session_config)
