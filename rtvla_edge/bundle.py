@@ -76,9 +76,10 @@ def versions() -> dict[str, str]:
             "onnxruntime": onnxruntime.__version__, "onnxscript": onnxscript.__version__}
 
 
-def build_manifest(loaded: LoadedCheckpoint, specs, opset: int, precision: str, tokenizer: str | None) -> dict:
+def build_manifest(loaded: LoadedCheckpoint, specs, opset: int, precision: str, tokenizer: str | None,
+                   vocab=None) -> dict:
     config = loaded.config
-    return {
+    manifest = {
         "format": BUNDLE_FORMAT,
         "schema_version": SCHEMA_VERSION,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -106,6 +107,11 @@ def build_manifest(loaded: LoadedCheckpoint, specs, opset: int, precision: str, 
         "files": {},
         "parity": None,
     }
+    if vocab is not None:
+        from rtvla_edge.vocab import manifest_entry
+
+        manifest["language"]["vocab"] = manifest_entry(vocab)
+    return manifest
 
 
 def write_manifest(directory: Path, manifest: dict) -> None:
@@ -144,9 +150,13 @@ def metadata_props(loaded: LoadedCheckpoint, opset: int, precision: str) -> dict
 def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | None = None, opset: int = DEFAULT_OPSET,
                   images: str | Path | None = None, tokenizer: str | Path | None = None, samples: int = 4,
                   force: bool = False, fuse_rope: bool = False, parity_tokens: int = PARITY_TOKENS,
-                  progress=lambda message: None) -> ExportResult:
+                  vocab: str | Path | None = None, progress=lambda message: None) -> ExportResult:
     """Export, check and prove a bundle; `parity_tokens` greedy tokens are compared (32 by default;
-    fewer only where time forbids, e.g. the demo's true-size teacher, and the report says how many)."""
+    fewer only where time forbids, e.g. the demo's true-size teacher, and the report says how many).
+
+    vocab: a vocabulary file (`rtvla-edge vocab build`) pruning the student's decoder to its ids;
+    it needs `tokenizer`, the one it was built with. Parity then checks greedy tokens against the
+    checkpoint's full head restricted to those ids."""
     start = time.perf_counter()
     out = Path(out)
     check_output_dir(out, force)
@@ -156,6 +166,7 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
         _check_tokenizer(Path(tokenizer))
     progress(f"load {checkpoint}")
     loaded = load_checkpoint(checkpoint, profile)
+    kept = _vocabulary(loaded, vocab, tokenizer)
     precision = "fp32"
     tolerance, tolerance_source = tolerance_for(loaded, profile, precision)
     staging = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
@@ -164,10 +175,14 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
     except OSError as exc:  # root passes os.access everywhere; the filesystem has the last word
         raise OutputDirError(f"output {out}: cannot write in {out.parent} ({exc.strerror})") from None
     try:
-        specs = _export_graphs(loaded, staging, opset, precision, progress, fuse_rope)
+        specs = _export_graphs(loaded, staging, opset, precision, progress, fuse_rope, kept)
         if tokenizer is not None:
             shutil.copyfile(tokenizer, staging / TOKENIZER_NAME)
-        manifest = build_manifest(loaded, specs, opset, precision, str(tokenizer) if tokenizer else None)
+        if kept is not None:
+            from rtvla_edge.vocab import VOCAB_NAME
+
+            kept.save(staging / VOCAB_NAME)
+        manifest = build_manifest(loaded, specs, opset, precision, str(tokenizer) if tokenizer else None, kept)
         write_manifest(staging, manifest)
         progress(f"validate: parity against {Path(checkpoint).name} on {samples} samples")
         report = run_parity(loaded, staging, tolerance, samples, images, parity_tokens)
@@ -187,12 +202,27 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
     return ExportResult(out, manifest, report, time.perf_counter() - start)
 
 
-def _export_graphs(loaded: LoadedCheckpoint, directory: Path, opset: int, precision: str, progress, fuse_rope: bool):
+def _vocabulary(loaded: LoadedCheckpoint, vocab, tokenizer):
+    """The checked vocabulary of `export --vocab` (before minutes of export), or None."""
+    if vocab is None:
+        return None
+    if not isinstance(loaded.config, StudentConfig):
+        raise ExportError("--vocab prunes the student's decoder; a teacher bundle keeps its full vocabulary")
+    from rtvla_edge.vocab import vocabulary_for_export
+
+    return vocabulary_for_export(vocab, tokenizer, loaded.config)
+
+
+def _export_graphs(loaded: LoadedCheckpoint, directory: Path, opset: int, precision: str, progress, fuse_rope: bool,
+                   vocab=None):
     props = metadata_props(loaded, opset, precision)
     if isinstance(loaded.config, StudentConfig):
         from rtvla_edge.exporters.student import export_student
 
-        return export_student(loaded.model, directory, opset, props, progress, fuse_rope=fuse_rope)
+        if vocab is not None:
+            props["rtvla_edge.vocab"] = json.dumps({"size": len(vocab), "ids_sha256": vocab.sha256})
+        return export_student(loaded.model, directory, opset, props, progress, fuse_rope=fuse_rope,
+                              kept_ids=None if vocab is None else vocab.ids)
     if fuse_rope:
         raise ExportError("--fuse-rope applies to the student's EVA-02 encoder; the teacher (InternViT) has no RoPE")
     from rtvla_edge.exporters.teacher import export_teacher

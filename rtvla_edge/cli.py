@@ -19,6 +19,7 @@ import click
 
 import rtvla_edge
 from rtvla_edge.errors import ParityError, RtvlaError
+from rtvla_edge.vocab.cli import vocab_group
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -161,8 +162,10 @@ def info_cmd(checkpoint: str, profile: str | None, as_json: bool) -> None:
 @click.option("--force", is_flag=True, help="Replace an existing, non-empty output directory.")
 @click.option("--fuse-rope", is_flag=True,
               help="Fuse the student's EVA-02 RoPE into onnxruntime's RotaryEmbedding (faster; onnxruntime-only graph).")
+@click.option("--vocab", type=click.Path(dir_okay=False),
+              help="A vocabulary (rtvla-edge vocab build) pruning the decoder's table to its ids; needs --tokenizer.")
 @json_option
-def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, as_json) -> None:
+def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, vocab, as_json) -> None:
     """Export a checkpoint to a verified deployment bundle (ONNX graphs + manifest).
 
     The bundle appears only if every graph exported, passed onnx.checker and passed parity
@@ -172,12 +175,13 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
     \b
     rtvla-edge export ckpt.pt -o bundle
     rtvla-edge export ckpt.pt -o bundle --tokenizer tokenizer.json --images frames/ --force
+    rtvla-edge export ckpt.pt -o bundle --tokenizer tokenizer.json --vocab vocab.json
     """
     from rtvla_edge.bundle import export_bundle
     from rtvla_edge.parity import format_report
 
     result = export_bundle(checkpoint, output, profile=profile, opset=opset, images=images, tokenizer=tokenizer,
-                           samples=samples, force=force, fuse_rope=fuse_rope, progress=progress)
+                           samples=samples, force=force, fuse_rope=fuse_rope, vocab=vocab, progress=progress)
     files = result.manifest["files"]
     sizes = {name: (result.bundle / name).stat().st_size for name in files}
     data = {"bundle": str(result.bundle), "seconds": round(result.seconds, 2), "bytes": sizes,
@@ -488,6 +492,9 @@ def distill_data_cmd(samples, output, student_profile, teacher_profile, seed, as
     result = {"data": str(path), "samples": samples, "student_hw": list(student.config.preprocess.resize_hw),
               "teacher_hw": list(teacher.config.preprocess.resize_hw)}
     emit(result, as_json, f"wrote {path}: {samples} synthetic samples for {student.name} / {teacher.name}")
+
+
+main.add_command(vocab_group)
 
 
 def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:

@@ -88,6 +88,16 @@ class DistillDataError(RtvlaError):
     """A distillation data folder is missing, malformed, or made for other model resolutions."""
 
 
+# --- commentary vocabularies -------------------------------------------------------------------
+class VocabError(RtvlaError):
+    """A vocabulary file is unreadable, malformed, or breaks the decoder's contract (a stop or
+    prompt id missing, an id beyond the tokenizer or the model)."""
+
+
+class VocabTokenizerError(VocabError):
+    """A vocabulary was built with another tokenizer than the one it is used with (hash mismatch)."""
+
+
 # --- runtime -----------------------------------------------------------------------------------
 class InputError(RtvlaError, ValueError):
     """A runtime input has the wrong rank, shape, dtype, or a non-finite or absurd value."""

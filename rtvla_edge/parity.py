@@ -98,6 +98,9 @@ class ParityReport:
     checks: dict[str, TokenReport] = field(default_factory=dict)  # "greedy tokens ...": token equality
     inputs: str = "synthetic"
     tolerance_source: str = ""  # the profile whose tolerances were applied
+    # A pruned vocabulary: its size and how often the full head's unrestricted argmax fell outside
+    # it along the compared trajectory (reported, not a failure: the cost of pruning).
+    vocab: dict | None = None
 
     @property
     def passed(self) -> bool:
@@ -117,6 +120,7 @@ class ParityReport:
             "samples": self.samples, "inputs": self.inputs, "tolerance_source": self.tolerance_source,
             "outputs": [asdict(o) for o in self.outputs],
             "checks": {k: asdict(v) for k, v in self.checks.items()},
+            "vocab": self.vocab,
             "failures": self.failures(),
         }
 
@@ -128,6 +132,8 @@ class ParityReport:
             "max_abs": {o.name: o.max_abs for o in self.outputs},
             "max_error_m": {o.name: o.max_error_m for o in self.outputs if o.max_error_m is not None},
             "checks": {k: v.equal for k, v in self.checks.items()},
+            **({"vocab": {k: v for k, v in self.vocab["unrestricted_argmax"].items() if k != "first"}}
+               if self.vocab else {}),
         }
 
 
@@ -144,5 +150,9 @@ def format_report(report: ParityReport) -> str:
     for name, check in report.checks.items():
         verdict = "ok" if check.equal else f"FAIL at sample {check.first_mismatch[0]}, step {check.first_mismatch[1]}"
         lines.append(f"{name}: {check.samples} x {check.compared} tokens {verdict}")
+    if report.vocab:
+        out = report.vocab["unrestricted_argmax"]
+        lines.append(f"vocabulary ({report.vocab['size']} ids): the full head's unrestricted argmax fell outside it "
+                     f"at {out['outside']} of {out['steps']} steps ({out['share']:.1%})")
     lines.append("PASS" if report.passed else "FAIL: " + "; ".join(report.failures()))
     return "\n".join(lines)

@@ -49,12 +49,22 @@ def student_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=N
         latents = model.resampler(visual_tokens).numpy()
     outputs.append(compare("latents", latents, language.latents(visual_tokens.numpy()), tol))
 
-    reference = model.explain(visual_tokens, tokens, return_logits=True, stop_ids=())
+    # A pruned vocabulary's contract: torch's full head with the argmax restricted to the kept ids.
+    kept = None if language.vocab_ids is None else torch.from_numpy(language.vocab_ids)
+    reference = model.explain(visual_tokens, tokens, return_logits=True, stop_ids=(), keep_ids=kept)
     # End to end, as a car runs it: the bundle's own visual tokens feed its language branch.
     commentary = language.generate(found["visual_tokens"], tokens, stop_ids=(), return_logits=True)
-    checks = {"greedy tokens (onnxruntime vs torch)": compare_tokens(reference.tokens.numpy(), commentary.tokens)}
+    name = "greedy tokens (onnxruntime vs torch" + (", argmax over the kept ids)" if kept is not None else ")")
+    checks = {name: compare_tokens(reference.tokens.numpy(), commentary.tokens)}
     agree = _agreeing_steps(reference.tokens.numpy(), commentary.tokens)
-    outputs.append(compare("logits", reference.step_logits[:, :agree].numpy(), commentary.step_logits[:, :agree], tol))
+    reference_logits = reference.step_logits if kept is None else reference.step_logits[..., kept]
+    outputs.append(compare("logits", reference_logits[:, :agree].numpy(), commentary.step_logits[:, :agree], tol))
+    vocab = None
+    if kept is not None:
+        from rtvla_edge.vocab import outside_steps
+
+        vocab = {"size": len(kept), "ids_sha256": language.vocab.sha256,
+                 "unrestricted_argmax": outside_steps(reference.step_logits.numpy(), language.vocab_ids)}
 
     # KV-cached decoding against full recomputation, both in onnxruntime: step t's logits must be
     # those of a fresh prefill of [latents; prompt; tokens < t].
@@ -62,8 +72,10 @@ def student_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=N
     recomputed = np.stack([language.logits_without_cache(ort_latents, commentary.tokens[:, :t])
                            for t in range(commentary.tokens.shape[1])], axis=1)
     outputs.append(compare("logits (KV cache vs recompute)", recomputed, commentary.step_logits, tol))
-    checks["greedy tokens (KV cache vs recompute)"] = compare_tokens(recomputed.argmax(-1), commentary.tokens)
-    return ParityReport("fp32", tol, samples, outputs, checks, inputs="synthetic" if images is None else "image-folder")
+    checks["greedy tokens (KV cache vs recompute)"] = compare_tokens(language.token_ids(recomputed.argmax(-1)),
+                                                                     commentary.tokens)
+    return ParityReport("fp32", tol, samples, outputs, checks, inputs="synthetic" if images is None else "image-folder",
+                        vocab=vocab)
 
 
 def _agreeing_steps(a: np.ndarray, b: np.ndarray) -> int:

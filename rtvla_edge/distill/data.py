@@ -271,6 +271,12 @@ class DataFolder(Sequence):
         self._check_values(sample, f"{self.directory} sample {i} (shard {shard_no}, row {row})")
         return sample
 
+    def commentary_ids(self):
+        """Every sample's answer ids (before its padding), read without touching the images."""
+        for shard in self.shards:
+            for ids, mask in zip(shard["commentary_ids"], shard["commentary_mask"]):
+                yield np.array(ids[mask])
+
     def _read_index(self) -> dict:
         path = self.directory / INDEX_NAME
         if not path.is_file():

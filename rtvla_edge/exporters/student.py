@@ -74,12 +74,13 @@ def resampler_spec(cfg: StudentConfig) -> GraphSpec:
 
 
 def export_student(student, directory: Path, opset: int, metadata_props: dict[str, str], progress,
-                   fuse_rope: bool = False) -> list[GraphSpec]:
+                   fuse_rope: bool = False, kept_ids: tuple[int, ...] | None = None) -> list[GraphSpec]:
     """Write the three student graphs into `directory`; returns their specs (for the manifest).
 
     fuse_rope: rewrite the driving graph's EVA-02 RoPE into onnxruntime's contrib RotaryEmbedding
     (measured -7% per frame on rtvla-small on this CPU); off by default because the graph then runs
-    on onnxruntime only.
+    on onnxruntime only. kept_ids: a pruned vocabulary's ids (`rtvla_edge.vocab`): the decoder
+    keeps only those rows of its tables and its logits cover only them.
     """
     cfg: StudentConfig = student.cfg
     example = student.example_inputs(batch=2)
@@ -87,8 +88,9 @@ def export_student(student, directory: Path, opset: int, metadata_props: dict[st
     for module, spec, args in (
         (DrivingGraph(student), driving_spec(cfg), (example["image"], example["speed"], example["target_points"])),
         (ResamplerGraph(student), resampler_spec(cfg), (torch.randn(2, *driving_spec(cfg).outputs[2].shape[1:]),)),
-        (DecoderGraph(student.decoder, with_hidden=False), decoder_spec(cfg.decoder, with_hidden=False),
-         decoder_example(cfg.decoder)),
+        (DecoderGraph(student.decoder, with_hidden=False, kept_ids=kept_ids),
+         decoder_spec(cfg.decoder, with_hidden=False, kept=None if kept_ids is None else len(kept_ids)),
+         decoder_example(cfg.decoder, id_range=None if kept_ids is None else len(kept_ids))),
     ):
         progress(f"export {spec.file}")
         passes = (fuse_patch_rope,) if fuse_rope and spec.name == "driving" else ()

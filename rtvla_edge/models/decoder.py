@@ -19,6 +19,17 @@ from rtvla_edge.tokens import before_stop
 KV = list[tuple[torch.Tensor, torch.Tensor]]
 
 
+def head_logits(hidden: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """(..., D) hidden states x a (V, D) table -> (..., V) logits.
+
+    Through a 2-D linear so the ONNX graph holds Gemm(transB=1) reading the table as stored; a
+    3-D linear exports as MatMul(Transpose(W)), which onnxruntime folds into a second, transposed
+    151,655-row copy of the table at load time.
+    """
+    flat = F.linear(hidden.reshape(-1, hidden.shape[-1]), weight)  # (B*T, V)
+    return flat.view(*hidden.shape[:-1], weight.shape[0])
+
+
 class Decoder(nn.Module):
     def __init__(self, cfg: DecoderConfig):
         super().__init__()
@@ -28,13 +39,13 @@ class Decoder(nn.Module):
         self.stack = TransformerStack(cfg.transformer)
         self.lm_head = None if cfg.tie_embeddings else nn.Linear(hidden, cfg.vocab_size, bias=False)
 
+    @property
+    def head_weight(self) -> torch.Tensor:
+        """The (V, D) output table: the token embeddings when tied."""
+        return self.embed_tokens.weight if self.lm_head is None else self.lm_head.weight
+
     def logits(self, hidden: torch.Tensor) -> torch.Tensor:
-        weight = self.embed_tokens.weight if self.lm_head is None else self.lm_head.weight
-        # Through a 2-D linear so the ONNX graph holds Gemm(transB=1) reading the (V, D) table as
-        # stored; a 3-D linear exports as MatMul(Transpose(W)), which onnxruntime folds into a
-        # second, transposed 151,655-row copy of the table at load time.
-        flat = F.linear(hidden.reshape(-1, hidden.shape[-1]), weight)  # (B*T, V)
-        return flat.view(*hidden.shape[:-1], weight.shape[0])
+        return head_logits(hidden, self.head_weight)
 
     def hidden_states(self, x, attention_mask=None, position_ids=None, past_key_values: KV | None = None):
         """Run the block stack on embeddings x (B, T, D); masks and positions default to a dense causal run."""
@@ -77,12 +88,15 @@ class Generation:
 @torch.no_grad()
 def greedy_generate(decoder: Decoder, prefix_embeds: torch.Tensor | None, prompt_ids: torch.Tensor,
                     max_new_tokens: int, stop_ids=(), use_cache: bool = True,
-                    return_logits: bool = False) -> Generation:
+                    return_logits: bool = False, keep_ids: torch.Tensor | None = None) -> Generation:
     """Greedy decoding of `max_new_tokens` after [prefix_embeds; prompt_ids], stopping early when
     every sample has produced a stop id.
 
     use_cache=False re-runs the whole sequence at every step (SimLingo as shipped); use_cache=True
     prefills once and then feeds one token per step against explicit KV tensors.
+    keep_ids (K,) sorted int64: the argmax runs over these ids only (a pruned vocabulary's
+    contract, computed from the full head); `step_logits` stay full-width, so a caller can see
+    where the unrestricted argmax would have gone.
     """
     stop_ids = tuple(stop_ids)
     batch = prompt_ids.shape[0]
@@ -99,7 +113,10 @@ def greedy_generate(decoder: Decoder, prefix_embeds: torch.Tensor | None, prompt
         else:
             logits, past = decoder(tokens[-1], past_key_values=past)
         logits = logits[:, -1]  # (B, V)
-        next_token = logits.argmax(dim=-1)
+        if keep_ids is None:
+            next_token = logits.argmax(dim=-1)
+        else:
+            next_token = keep_ids[logits[:, keep_ids].argmax(dim=-1)]
         if stop_ids:
             # A finished sample keeps emitting its stop id so the batch stays rectangular.
             next_token = torch.where(done, torch.full_like(next_token, stop_ids[0]), next_token)

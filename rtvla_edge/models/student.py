@@ -156,15 +156,17 @@ class RTVLAStudent(nn.Module):
                 "query_outputs": query_outputs}
 
     def explain(self, visual_tokens: torch.Tensor, max_new_tokens: int | None = None, use_cache: bool = True,
-                return_logits: bool = False, stop_ids: tuple[int, ...] | None = None) -> Generation:
+                return_logits: bool = False, stop_ids: tuple[int, ...] | None = None,
+                keep_ids: torch.Tensor | None = None) -> Generation:
         """Greedy commentary for V^S: [a^k; prompt] as prefix, then up to max_new_tokens tokens
-        (stop_ids: the config's by default; () runs all max_new_tokens steps)."""
+        (stop_ids: the config's by default; () runs all max_new_tokens steps; keep_ids: argmax
+        over a pruned vocabulary's ids only)."""
         language = self.cfg.language
         latents = self.resampler(visual_tokens)  # (B, k, Dd)
         prompt = torch.tensor(language.prompt_ids, dtype=torch.int64).expand(visual_tokens.shape[0], -1)
         return greedy_generate(self.decoder, latents, prompt, max_new_tokens or language.max_new_tokens,
                                language.stop_ids if stop_ids is None else stop_ids, use_cache=use_cache,
-                               return_logits=return_logits)
+                               return_logits=return_logits, keep_ids=keep_ids)
 
     def example_inputs(self, batch: int = 1, seed: int = 0) -> dict[str, torch.Tensor]:
         """Valid random driving inputs (uint8 image, speed in [0, 15) m/s, target points ahead)."""

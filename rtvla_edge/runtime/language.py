@@ -10,6 +10,12 @@ TensorRT), so the cache never passes through numpy; only the last position's log
 the host, for the argmax. The attention mask, the one per-step input that grows with the sequence, is a
 view of a ones buffer sized once per generation; a step allocates only its (B, 1) id and position.
 
+A bundle exported with a pruned vocabulary (`rtvla_edge.vocab`) has a decoder whose logits cover
+only the kept ids and whose input_ids are positions among them. The runner works in positions
+between steps (the argmax is a position and is fed back as one) and maps them to token ids once, at
+the end: callers, `Commentary.tokens` and the tokenizer see real ids either way; `step_logits`
+columns are then the kept ids in order (`Commentary.vocab_ids`).
+
 The pieces are separate so that other decoders with the same flat-KV contract (the teacher's) can
 reuse them: `KVDecoder` (one decoder session, `step(ids, embeds, cache) -> (outputs, cache)`),
 `KVCache` (the past, immutable), `greedy` (the token loop).
@@ -23,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rtvla_edge.errors import InputError
+from rtvla_edge.errors import InputError, VocabError
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_session
 from rtvla_edge.tokens import before_stop
@@ -37,8 +43,9 @@ class Commentary:
     stop_ids: tuple[int, ...]
     prefill_ms: float
     token_ms: list[float]  # one per decode step after the prefill
-    step_logits: np.ndarray | None = None  # (B, steps, V) when asked for
+    step_logits: np.ndarray | None = None  # (B, steps, V) when asked for; V = len(vocab_ids) when pruned
     texts: list[str] = field(default_factory=list)
+    vocab_ids: np.ndarray | None = None  # a pruned bundle's kept ids: the token id of each logits column
 
     def sequences(self) -> list[list[int]]:
         """Per sample, the ids before the first stop token."""
@@ -187,18 +194,39 @@ class LanguageRunner:
         self.stop_ids = tuple(bundle.language["stop_ids"])
         self.max_new_tokens = int(bundle.language["max_new_tokens"])
         self._tokenizer = None
+        from rtvla_edge.vocab import bundle_vocabulary
+
+        self.vocab = bundle_vocabulary(bundle.root, bundle.language)
+        self.vocab_ids = None if self.vocab is None else np.asarray(self.vocab.ids, np.int64)
+        self._prompt_inputs = self.graph_ids(self.prompt_ids, "the bundle's prompt ids")
+
+    def graph_ids(self, token_ids, what: str) -> np.ndarray:
+        """Token ids -> what the decoder's input_ids take: the ids, or positions in a pruned vocabulary."""
+        token_ids = np.asarray(token_ids, np.int64)
+        if self.vocab is None:
+            return token_ids
+        try:
+            return np.asarray(self.vocab.positions(token_ids.ravel(), what), np.int64).reshape(token_ids.shape)
+        except VocabError as exc:
+            raise InputError(str(exc)) from None
+
+    def token_ids(self, graph_ids: np.ndarray) -> np.ndarray:
+        """The decoder's outputs (argmax positions in a pruned vocabulary) -> token ids."""
+        return graph_ids if self.vocab is None else self.vocab_ids[graph_ids]
 
     def latents(self, visual_tokens: np.ndarray) -> np.ndarray:
         visual_tokens = check_visual_tokens(visual_tokens, self.visual_shape)
         return self.resampler.run(None, {"visual_tokens": visual_tokens})[0]
 
     def prompt(self, batch: int) -> np.ndarray:
-        return np.ascontiguousarray(np.broadcast_to(self.prompt_ids, (batch, len(self.prompt_ids))))
+        """The prompt as the decoder reads it (positions in a pruned vocabulary), (B, P)."""
+        prompt = self._prompt_inputs
+        return np.ascontiguousarray(np.broadcast_to(prompt, (batch, len(prompt))))
 
     def logits_without_cache(self, latents: np.ndarray, token_ids: np.ndarray) -> np.ndarray:
         """Next-token logits after [latents; prompt; token_ids], recomputed from scratch (past 0)."""
         batch = latents.shape[0]
-        ids = np.concatenate([self.prompt(batch), token_ids], axis=1)
+        ids = np.concatenate([self.prompt(batch), self.graph_ids(token_ids, "token_ids")], axis=1)
         outputs, _ = self.kv.step(ids, latents, self.kv.empty_cache(batch))
         return outputs["logits"]
 
@@ -209,6 +237,7 @@ class LanguageRunner:
         steps = self.max_new_tokens if max_new_tokens is None else max_new_tokens
         if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
             raise InputError(f"max_new_tokens: expected an int >= 0, found {steps!r}")
+        graph_stops = tuple(int(i) for i in self.graph_ids(stop_ids, "stop_ids"))
         start = time.perf_counter()
         latents = self.latents(visual_tokens)
         batch = latents.shape[0]
@@ -225,10 +254,10 @@ class LanguageRunner:
             return outputs["logits"]
 
         setup_ms = (time.perf_counter() - start) * 1e3  # the resampler, mostly
-        result = greedy(next_logits, batch, int(steps), stop_ids, return_logits)
+        result = greedy(next_logits, batch, int(steps), graph_stops, return_logits)
         commentary = Commentary(
-            tokens=result.tokens, stop_ids=stop_ids, prefill_ms=setup_ms + result.first_ms,
-            token_ms=result.token_ms, step_logits=result.step_logits,
+            tokens=self.token_ids(result.tokens), stop_ids=stop_ids, prefill_ms=setup_ms + result.first_ms,
+            token_ms=result.token_ms, step_logits=result.step_logits, vocab_ids=self.vocab_ids,
         )
         commentary.texts = self.decode_text(commentary.sequences())
         return commentary
