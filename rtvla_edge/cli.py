@@ -435,9 +435,11 @@ def demo_cmd(budget, as_json) -> None:
               help="A loss weight or the KL temperature: gt, vision, query, waypoint, language_gt, kl, temperature.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Student and projection init, batch order.")
 @click.option("--resume", is_flag=True, help="Continue the run saved at OUTPUT (and OUTPUT.state).")
+@click.option("--vocab", type=click.Path(dir_okay=False),
+              help="Train the language stages over this vocabulary's ids only, as a bundle exported with it decodes.")
 @json_option
 def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, batch, checkpoint_every, rollout_tokens,
-                weights, seed, resume, as_json) -> None:
+                weights, seed, resume, vocab, as_json) -> None:
     """Distil a student from a frozen teacher (driving, then language, then on-policy).
 
     Progress goes to stderr; the checkpoint is rewritten atomically every --checkpoint-every
@@ -455,7 +457,8 @@ def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, ba
 
     options = TrainOptions(steps=steps, lr=lr, batch=batch, checkpoint_every=checkpoint_every, seed=seed,
                            rollout_tokens=rollout_tokens, weights=parse_weights(weights))
-    result = distill_files(teacher, student_profile, data_dir, output, stage, options, resume=resume, progress=progress)
+    result = distill_files(teacher, student_profile, data_dir, output, stage, options, resume=resume, vocab_path=vocab,
+                           progress=progress)
     last = {}
     for record in result.history:
         last[record.stage] = {"step": record.step, "loss": record.loss, **record.terms}

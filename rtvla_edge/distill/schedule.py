@@ -33,6 +33,7 @@ class TrainOptions:
     seed: int = 0  # student and phi initialisation, batch order
     rollout_tokens: int | None = None  # on-policy rollout length; None: the student's max_new_tokens
     weights: LossWeights = field(default_factory=LossWeights)
+    vocab_sha256: str | None = None  # `--vocab`: the language losses run over that vocabulary's ids
 
 
 def stage_plan(stage: str) -> tuple[str, ...]:

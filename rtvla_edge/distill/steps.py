@@ -1,5 +1,6 @@
 """The loss one training step computes, per stage: (student, teacher, phi, batch, options) -> (loss, terms).
 
+With a vocabulary (`distill --vocab`) the language steps score only the kept ids (`restrict.py`).
 The teacher runs without gradients in every stage; so does whatever a stage keeps frozen, which
 both saves the memory of its activations and guarantees it cannot receive a gradient.
 """
@@ -16,13 +17,15 @@ from rtvla_edge.distill.features import (
     teacher_text_states,
 )
 from rtvla_edge.distill.losses import aligned_kl_loss, driving_loss, language_loss
+from rtvla_edge.distill.restrict import VocabRestriction
 from rtvla_edge.distill.schedule import TrainOptions
 from rtvla_edge.models.decoder import greedy_generate
 
 Terms = dict[str, torch.Tensor]
 
 
-def driving_step(student, teacher, projections, batch, options: TrainOptions) -> tuple[torch.Tensor, Terms]:
+def driving_step(student, teacher, projections, batch, options: TrainOptions,
+                 vocab: VocabRestriction | None = None) -> tuple[torch.Tensor, Terms]:
     """Stage 1: L_driving on the student's driving outputs and projected V^S, Q^S."""
     out = student(batch["image"], batch["speed"], batch["target_points"])
     visual, queries = projections(out["visual_tokens"], out["query_outputs"])
@@ -31,20 +34,27 @@ def driving_step(student, teacher, projections, batch, options: TrainOptions) ->
     return driving_loss(mine, theirs, batch["path"], batch["speed_waypoints"], options.weights)
 
 
-def language_step(student, teacher, projections, batch, options: TrainOptions) -> tuple[torch.Tensor, Terms]:
+def language_step(student, teacher, projections, batch, options: TrainOptions,
+                  vocab: VocabRestriction | None = None) -> tuple[torch.Tensor, Terms]:
     """Stage 2: L_language, both models teacher-forced on the ground-truth commentary."""
     answer, mask = batch["commentary_ids"], batch["commentary_mask"]
     mine = student_text_states(student, frozen_visual_tokens(student, batch["image"]), answer, mask)
     theirs = teacher_text_states(teacher, batch["teacher_image"], batch["speed"], batch["target_points"], answer, mask)
+    if vocab is not None:
+        mine, theirs = vocab.text_states(mine), vocab.text_states(theirs)
     return language_loss(mine, theirs, options.weights)
 
 
-def onpolicy_step(student, teacher, projections, batch, options: TrainOptions) -> tuple[torch.Tensor, Terms]:
+def onpolicy_step(student, teacher, projections, batch, options: TrainOptions,
+                  vocab: VocabRestriction | None = None) -> tuple[torch.Tensor, Terms]:
     """On-policy fine-tuning: the student decodes greedily; both models score that rollout; L_kl over it."""
     visual = frozen_visual_tokens(student, batch["image"])
-    rollout, mask = student_rollout(student, visual, options.rollout_tokens or student.cfg.language.max_new_tokens)
+    rollout, mask = student_rollout(student, visual, options.rollout_tokens or student.cfg.language.max_new_tokens,
+                                    keep_ids=None if vocab is None else vocab.ids)
     mine = student_text_states(student, visual, rollout, mask)
     theirs = teacher_text_states(teacher, batch["teacher_image"], batch["speed"], batch["target_points"], rollout, mask)
+    if vocab is not None:
+        mine, theirs = vocab.text_states(mine), vocab.text_states(theirs)
     kl = aligned_kl_loss(mine, theirs, options.weights.temperature)
     return kl, {"kl": kl.detach(), "rollout_tokens": mask.sum(dim=1).float().mean()}
 
@@ -59,12 +69,14 @@ def frozen_visual_tokens(student, image) -> torch.Tensor:
 
 
 @torch.no_grad()
-def student_rollout(student, visual_tokens, max_new_tokens: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Greedy commentary as deployed (KV-cached), as (ids (B, R), `rollout_mask`)."""
+def student_rollout(student, visual_tokens, max_new_tokens: int,
+                    keep_ids: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Greedy commentary as deployed (KV-cached; over the kept ids of a vocabulary when given),
+    as (ids (B, R), `rollout_mask`)."""
     latents = student.resampler(visual_tokens)
     stop_ids = student.cfg.language.stop_ids
     prompt = student_prompt(student, visual_tokens.shape[0], visual_tokens.device)
-    tokens = greedy_generate(student.decoder, latents, prompt, max_new_tokens, stop_ids).tokens  # (B, R)
+    tokens = greedy_generate(student.decoder, latents, prompt, max_new_tokens, stop_ids, keep_ids=keep_ids).tokens
     return tokens, rollout_mask(tokens, stop_ids)
 
 

@@ -21,13 +21,14 @@ from rtvla_edge.checkpoint import save_checkpoint
 from rtvla_edge.config import StudentConfig, TeacherConfig
 from rtvla_edge.distill.data import DataFolder, batch_indices, check_data, collate
 from rtvla_edge.distill.projections import FeatureProjections
+from rtvla_edge.distill.restrict import VocabRestriction
 from rtvla_edge.distill.schedule import TrainOptions, set_trainable, stage_plan
 from rtvla_edge.distill.state import check_matches, load_state, save_state, state_path
 from rtvla_edge.distill.steps import STEP_LOSSES
 from rtvla_edge.errors import CheckpointError, ConfigError
 
 # Options a resumed stage must keep for its loss trajectory to continue unchanged.
-TRAJECTORY_OPTIONS = ("lr", "batch", "seed", "rollout_tokens", "weights")
+TRAJECTORY_OPTIONS = ("lr", "batch", "seed", "rollout_tokens", "weights", "vocab_sha256")
 
 
 @dataclass
@@ -47,15 +48,20 @@ class DistillResult:
 
 
 def distill(student, teacher, data: Sequence[dict], output, stages: Sequence[str], options: TrainOptions, *,
-            metadata: dict, resume: dict | None = None,
+            metadata: dict, resume: dict | None = None, vocab=None,
             progress: Callable[[str], None] | None = None) -> DistillResult:
     """Train `student` against the frozen `teacher` on `data` through `stages`, saving to `output`.
 
     `resume` is a training state (`state.load_state`) that `student`'s weights belong to: its stage
     continues from its step with its optimiser; a stage it finished, or one outside `stages`,
     means the run starts at the next stage (or the first of `stages`) with the weights as they are.
+    `vocab` (a `rtvla_edge.vocab.Vocabulary`, whose hash `options.vocab_sha256` records) restricts
+    the language stages to its ids.
     """
     output = Path(output)
+    if (None if vocab is None else vocab.sha256) != options.vocab_sha256:
+        raise ConfigError("distill: options.vocab_sha256 must be the hash of the vocabulary passed (or None without one)")
+    restriction = None if vocab is None else VocabRestriction(vocab.ids, student.cfg.decoder.vocab_size, vocab.where)
     teacher.eval().requires_grad_(False)
     student.train()
     with torch.random.fork_rng(devices=[]):
@@ -74,7 +80,7 @@ def distill(student, teacher, data: Sequence[dict], output, stages: Sequence[str
         for step in range(first_step, options.steps):
             start = time.perf_counter()
             batch = collate([data[i] for i in batch_indices(step, options.batch, len(data), options.seed)])
-            loss, terms = STEP_LOSSES[stage](student, teacher, projections, batch, options)
+            loss, terms = STEP_LOSSES[stage](student, teacher, projections, batch, options, vocab=restriction)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -94,9 +100,11 @@ def distill(student, teacher, data: Sequence[dict], output, stages: Sequence[str
 
 
 def distill_files(teacher_path, student_profile: str, data_dir, output, stage: str, options: TrainOptions, *,
-                  resume: bool = False, progress: Callable[[str], None] | None = None) -> DistillResult:
-    """`rtvla-edge distill`: load and check the teacher, the data and (with `resume`) the run to
-    continue, or start a seeded random student of `student_profile`; then `distill`."""
+                  resume: bool = False, vocab_path=None,
+                  progress: Callable[[str], None] | None = None) -> DistillResult:
+    """`rtvla-edge distill`: load and check the teacher, the data, the vocabulary (`vocab_path`)
+    and (with `resume`) the run to continue, or start a seeded random student of
+    `student_profile`; then `distill`."""
     from rtvla_edge.checkpoint import load_checkpoint
     from rtvla_edge.models import init_random
     from rtvla_edge.profiles import load_profile
@@ -109,6 +117,15 @@ def distill_files(teacher_path, student_profile: str, data_dir, output, stage: s
     check_pair(profile.config, teacher.config, student_profile, teacher_path)
     data = DataFolder(data_dir)
     check_data(data, profile.config, teacher.config, str(data_dir))
+    vocab = None
+    if vocab_path is not None:
+        from rtvla_edge.vocab import load_vocabulary
+
+        vocab = load_vocabulary(vocab_path)
+        vocab.check_within(profile.config.decoder.vocab_size, "student's decoder")
+        vocab.check_keeps(profile.config.language.prompt_ids, profile.config.language.stop_ids)
+        VocabRestriction(vocab.ids, profile.config.decoder.vocab_size, vocab.where).check_data(data, str(data_dir))
+        options = dataclasses.replace(options, vocab_sha256=vocab.sha256)
     state = None
     if resume:
         state = load_state(state_path(output))
@@ -121,8 +138,10 @@ def distill_files(teacher_path, student_profile: str, data_dir, output, stage: s
     else:
         student = init_random(profile.config, seed=options.seed)
     metadata = {"profile": profile.name, "profile_source": profile.source, "teacher": str(teacher_path)}
+    if vocab is not None:
+        metadata["vocab"] = {"size": len(vocab), "ids_sha256": vocab.sha256, "file": str(vocab_path)}
     return distill(student, teacher.model, data, output, stage_plan(stage), options, metadata=metadata,
-                   resume=state, progress=progress)
+                   resume=state, vocab=vocab, progress=progress)
 
 
 def check_pair(student, teacher, student_name, teacher_name) -> None:

@@ -104,3 +104,19 @@ def decoder_example(decoder_cfg: DecoderConfig, batch: int = 2, ids: int = 3, pr
         torch.ones(batch, total, dtype=torch.int64),
         torch.arange(past, total).expand(batch, -1).contiguous(),
     ) + tuple(torch.randn(batch, t.kv_heads, past, t.head_dim, generator=gen) for _ in range(2 * t.layers))
+
+
+def lm_head(model) -> tuple[object, str]:
+    """The LM head of an exported decoder (an onnx.ModelProto): (its Gemm or MatMul node, the name of
+    its weight initializer). The same walk finds the full head (V, D) and a pruned one (K, D), so a
+    graph pass (quantization) treats both alike: back from the `logits` output through reshapes."""
+    producer = {out: node for node in model.graph.node for out in node.output}
+    initializers = {init.name for init in model.graph.initializer}
+    node = producer["logits"]
+    while node.op_type in ("Reshape", "Squeeze", "Unsqueeze", "Identity"):
+        node = producer[node.input[0]]
+    weight = next((name for name in node.input[1:2] if name in initializers), None)
+    if node.op_type not in ("Gemm", "MatMul", "MatMulNBits") or weight is None:
+        raise ValueError(f"decoder graph: expected the logits to come from a Gemm/MatMul over an initializer, "
+                         f"found {node.op_type}({', '.join(node.input)})")
+    return node, weight
