@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rtvla_edge.config import DecoderConfig
+from rtvla_edge.errors import ExportError
 from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec
 from rtvla_edge.models.decoder import head_logits
 
@@ -117,6 +118,6 @@ def lm_head(model) -> tuple[object, str]:
         node = producer[node.input[0]]
     weight = next((name for name in node.input[1:2] if name in initializers), None)
     if node.op_type not in ("Gemm", "MatMul", "MatMulNBits") or weight is None:
-        raise ValueError(f"decoder graph: expected the logits to come from a Gemm/MatMul over an initializer, "
+        raise ExportError(f"decoder graph: expected the logits to come from a Gemm/MatMul over an initializer, "
                          f"found {node.op_type}({', '.join(node.input)})")
     return node, weight

@@ -18,7 +18,8 @@ import torch
 from torch import nn
 
 from rtvla_edge.config import StudentConfig
-from rtvla_edge.exporters.decoder import DecoderGraph, decoder_example, decoder_spec
+from rtvla_edge.errors import ExportError
+from rtvla_edge.exporters.decoder import DecoderGraph, decoder_example, decoder_spec, lm_head
 from rtvla_edge.exporters.passes import fuse_patch_rope
 from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec, export_graph
 
@@ -97,4 +98,23 @@ def export_student(student, directory: Path, opset: int, metadata_props: dict[st
         export_graph(module, args, [t.name for t in spec.inputs], spec, directory, opset,
                      {**metadata_props, "rtvla_edge.graph": spec.name}, passes=passes)
         specs.append(spec)
+    if kept_ids is not None:
+        check_pruned_head(directory / "decoder.onnx", len(kept_ids), cfg.decoder.transformer.hidden,
+                          cfg.decoder.vocab_size)
     return specs
+
+
+def check_pruned_head(path: Path, kept: int, hidden: int, vocab_size: int) -> None:
+    """The exported decoder's head and its token lookup must read (kept, hidden) tables and no
+    full-vocabulary table may remain: what the bundle's size and per-token speed rest on."""
+    import onnx
+
+    model = onnx.load(path, load_external_data=False)
+    _, weight = lm_head(model)
+    dims = {init.name: tuple(init.dims) for init in model.graph.initializer}
+    lookups = sorted({n.input[0] for n in model.graph.node if n.op_type == "Gather" and "input_ids" in n.input})
+    wrong = {name: dims.get(name) for name in [weight, *lookups] if dims.get(name) != (kept, hidden)}
+    full = [name for name, shape in dims.items() if shape and shape[0] == vocab_size]
+    if wrong or full:
+        raise ExportError(f"{path.name}: expected the LM head and token lookup over ({kept}, {hidden}) tables and no "
+                          f"{vocab_size}-row table, found {wrong or {name: dims[name] for name in full}}")

@@ -33,6 +33,7 @@ from rtvla_edge.errors import InputError, VocabError
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_session
 from rtvla_edge.tokens import before_stop
+from rtvla_edge.vocab import bundle_vocabulary
 
 GPU_PROVIDERS = ("CUDAExecutionProvider", "TensorrtExecutionProvider")
 
@@ -194,8 +195,6 @@ class LanguageRunner:
         self.stop_ids = tuple(bundle.language["stop_ids"])
         self.max_new_tokens = int(bundle.language["max_new_tokens"])
         self._tokenizer = None
-        from rtvla_edge.vocab import bundle_vocabulary
-
         self.vocab = bundle_vocabulary(bundle.root, bundle.language)
         self.vocab_ids = None if self.vocab is None else np.asarray(self.vocab.ids, np.int64)
         self._prompt_inputs = self.graph_ids(self.prompt_ids, "the bundle's prompt ids")
