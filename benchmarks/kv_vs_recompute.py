@@ -28,7 +28,7 @@ def recompute_tokens(runner: LanguageRunner, visual: np.ndarray, tokens: int) ->
     latents = runner.latents(visual)
     ids = np.zeros((1, 0), np.int64)
     for _ in range(tokens):
-        next_id = runner.logits_without_cache(latents, ids).argmax(axis=-1).astype(np.int64)
+        next_id = runner.token_ids(runner.logits_without_cache(latents, ids).argmax(axis=-1).astype(np.int64))
         ids = np.concatenate([ids, next_id[:, None]], axis=1)
     return ids
 

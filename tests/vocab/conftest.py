@@ -45,3 +45,62 @@ def train_file(tmp_path):
     path = tmp_path / "train.txt"
     path.write_text(TRAIN_TEXT)
     return path
+
+
+# --- a pruned tiny-student bundle whose vocabulary is constructed so the answer is known --------------
+# It keeps every id the tiny student's unrestricted greedy commentary uses on the parity inputs
+# except sample 0's first token, so the full head's unrestricted argmax falls outside the set at
+# least at (sample 0, step 0).
+SAMPLES = 2  # the parity inputs are seeded: the same 2 scenes here and in export's parity
+
+
+def required_ids(cfg, tokenizer) -> set[int]:
+    return set(cfg.language.prompt_ids) | set(cfg.language.stop_ids) | {i for i in tokenizer.special_ids() if i < 151655}
+
+
+@pytest.fixture(scope="session")
+def student(tiny_ckpt):
+    from rtvla_edge.checkpoint import load_checkpoint
+
+    return load_checkpoint(tiny_ckpt).model
+
+
+@pytest.fixture(scope="session")
+def visual_tokens(student):
+    import torch
+
+    from rtvla_edge.parity_runs import driving_feed
+
+    with torch.no_grad():
+        feed = driving_feed(student.cfg, SAMPLES, None)
+        return student(**{k: torch.from_numpy(v) for k, v in feed.items()})["visual_tokens"]
+
+
+@pytest.fixture(scope="session")
+def unrestricted(student, visual_tokens):
+    from rtvla_edge.parity_runs import PARITY_TOKENS
+
+    return student.explain(visual_tokens, PARITY_TOKENS, stop_ids=()).tokens
+
+
+@pytest.fixture(scope="session")
+def constructed(student, unrestricted, tokenizer, tmp_path_factory):
+    """(vocabulary file, its Vocabulary, the id left out)."""
+    from rtvla_edge.vocab import Vocabulary
+
+    left_out = int(unrestricted[0, 0])
+    required = required_ids(student.cfg, tokenizer)
+    assert left_out not in required  # a random decoder's first pick is an ordinary token
+    ids = tuple(sorted((set(unrestricted.flatten().tolist()) - {left_out}) | required))
+    vocab = Vocabulary(ids, tokenizer.sha256, tokenizer.size)
+    path = vocab.save(tmp_path_factory.mktemp("vocab") / "vocab.json")
+    return path, vocab, left_out
+
+
+@pytest.fixture(scope="session")
+def pruned(tiny_ckpt, constructed, tokenizer_path, tmp_path_factory):
+    """ExportResult of the tiny student pruned to the constructed vocabulary (fp32)."""
+    from rtvla_edge.bundle import export_bundle
+
+    return export_bundle(tiny_ckpt, tmp_path_factory.mktemp("pruned") / "bundle", tokenizer=tokenizer_path,
+                         vocab=constructed[0], samples=SAMPLES)

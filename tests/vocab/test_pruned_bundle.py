@@ -14,7 +14,6 @@ import onnx
 import pytest
 import torch
 
-from rtvla_edge.checkpoint import load_checkpoint
 from rtvla_edge.errors import ExportError, InputError, VocabError, VocabTokenizerError
 from rtvla_edge.exporters.decoder import lm_head
 from rtvla_edge.parity import format_report
@@ -22,49 +21,7 @@ from rtvla_edge.parity_runs import PARITY_TOKENS, driving_feed
 from rtvla_edge.runtime.language import KVDecoder, LanguageRunner, greedy
 from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.vocab import Vocabulary, outside_steps
-
-SAMPLES = 2  # the parity inputs are seeded: the same 2 scenes here and in export's parity
-
-
-@pytest.fixture(scope="module")
-def student(tiny_ckpt):
-    return load_checkpoint(tiny_ckpt).model
-
-
-@pytest.fixture(scope="module")
-def visual_tokens(student):
-    with torch.no_grad():
-        return student(**{k: torch.from_numpy(v) for k, v in driving_feed(student.cfg, SAMPLES, None).items()})["visual_tokens"]
-
-
-@pytest.fixture(scope="module")
-def unrestricted(student, visual_tokens):
-    return student.explain(visual_tokens, PARITY_TOKENS, stop_ids=()).tokens
-
-
-def required_ids(cfg, tokenizer) -> set[int]:
-    return set(cfg.language.prompt_ids) | set(cfg.language.stop_ids) | {i for i in tokenizer.special_ids() if i < 151655}
-
-
-@pytest.fixture(scope="module")
-def constructed(student, unrestricted, tokenizer, tmp_path_factory):
-    """(vocabulary file, its Vocabulary, the id left out)."""
-    left_out = int(unrestricted[0, 0])
-    required = required_ids(student.cfg, tokenizer)
-    assert left_out not in required  # a random decoder's first pick is an ordinary token
-    ids = tuple(sorted((set(unrestricted.flatten().tolist()) - {left_out}) | required))
-    vocab = Vocabulary(ids, tokenizer.sha256, tokenizer.size)
-    path = vocab.save(tmp_path_factory.mktemp("vocab") / "vocab.json")
-    return path, vocab, left_out
-
-
-@pytest.fixture(scope="module")
-def pruned(tiny_ckpt, constructed, tokenizer_path, tmp_path_factory):
-    from rtvla_edge.bundle import export_bundle
-
-    return export_bundle(tiny_ckpt, tmp_path_factory.mktemp("pruned") / "bundle", tokenizer=tokenizer_path,
-                         vocab=constructed[0], samples=SAMPLES)
-
+from tests.vocab.conftest import SAMPLES, required_ids
 
 def test_the_decoder_keeps_only_the_kept_rows_stored_once(pruned, constructed, tiny_bundle):
     _, vocab, _ = constructed
