@@ -8,9 +8,11 @@ same seed-0 rtvla-small checkpoint):
     full     rtvla-small/, the benchmarks' default bundle
     pruned   rtvla-small-vocab<size>/, `export --vocab` with a vocabulary built from 20,000 seeded
              utterances of commentary_text.py (all phrases) filled to --size ids
-`--extra NAME=BUNDLE` adds rows (e.g. int4 bundles from the precision ladder); each row's
-precision and vocabulary size come from its manifest, and its ratio is against the full-vocabulary
-row of the same precision when there is one.
+    full-int4, pruned-int4   with --int4: both derived by the precision ladder
+             (`rtvla_edge.quantize.quantize_bundle`, decoder MatMulNBits 4-bit with the LM head,
+             gates against the checkpoint, the SmolLM2 judge skipped), cached beside them
+`--extra NAME=BUNDLE` adds rows; each row's precision and vocabulary size come from its manifest,
+and its ratio is against the full-vocabulary row of the same precision when there is one.
 
 Every repeat runs each bundle once, interleaved (a generation of 1 + --tokens steps, stop ids
 disabled), after one warm-up generation each; per-token figures are medians over all repeats'
@@ -74,18 +76,39 @@ def pruned_bundle(tokenizer: Path, size: int) -> Path:
     return bundle
 
 
+def int4_bundle(source: Path) -> Path:
+    """`source` derived to int4 by the precision ladder, cached as <source>-int4."""
+    from rtvla_edge.errors import BundleError
+    from rtvla_edge.quantize.bundle import quantize_bundle
+    from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
+
+    out = source.with_name(source.name + "-int4")
+    try:
+        derived = open_bundle(out).manifest.get("derived_from", {})
+        if derived.get("manifest_sha256") == sha256_file(source / MANIFEST_NAME):
+            return out
+    except BundleError as exc:
+        progress(f"cached bundle {out} is unusable ({exc}); deriving")
+    quantize_bundle(source, out, precision="int4", checkpoint=bench_dir() / "rtvla-small.pt", samples=2,
+                    trained_judge=False, force=True, progress=progress)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tokenizer", type=Path, default=DEFAULT_TOKENIZER)
     parser.add_argument("--size", type=int, default=8192, help="kept ids of the pruned vocabulary")
     parser.add_argument("--tokens", type=int, default=64, help="decode steps per generation")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--int4", action="store_true", help="also time int4 derivations of both bundles")
     parser.add_argument("--extra", action="append", default=[], metavar="NAME=BUNDLE")
     parser.add_argument("--threads", type=int, default=None, help="intra-op threads (default: physical cores)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     threads = args.threads or physical_cores()
     bundles = {"full": default_bundle(), "pruned": pruned_bundle(args.tokenizer, args.size)}
+    if args.int4:
+        bundles.update({f"{name}-int4": int4_bundle(path) for name, path in list(bundles.items())})
     bundles.update(dict(item.split("=", 1) for item in args.extra))
     runners = {name: LanguageRunner(open_bundle(path), SessionConfig(threads=threads)) for name, path in bundles.items()}
     visual = np.random.default_rng(0).standard_normal((1, *next(iter(runners.values())).visual_shape), np.float32)
@@ -108,12 +131,15 @@ def main() -> None:
         rows.append({"name": name, "bundle": str(bundles[name]), "precision": manifest["precision"],
                      "vocab_size": vocab["size"] if vocab else manifest["model"]["config"]["decoder"]["vocab_size"],
                      "pruned": vocab is not None, "token_ms_p50": statistics.median(token_ms[name]),
+                     "token_ms_p10": float(np.percentile(token_ms[name], 10)),
                      "token_ms_p90": float(np.percentile(token_ms[name], 90)),
                      "prefill_ms_p50": statistics.median(prefill_ms[name]),
                      "decoder_mb": runner.bundle.path("decoder").stat().st_size / 1e6})
     for row in rows:
         same = [r for r in rows if not r["pruned"] and r["precision"] == row["precision"]]
         row["speedup_vs_full_same_precision"] = same[0]["token_ms_p50"] / row["token_ms_p50"] if same else None
+        # The fastest decile: a step's own cost when other processes' bursts are the noise.
+        row["speedup_p10_vs_full_same_precision"] = same[0]["token_ms_p10"] / row["token_ms_p10"] if same else None
         row["speedup_vs_full_fp32"] = rows[0]["token_ms_p50"] / row["token_ms_p50"]
     record = {"stamp": stamp(threads=threads, providers=runners["full"].status[1].in_use, machine_load=machine,
                              tokens=args.tokens, repeats=args.repeats), "rows": rows}
@@ -123,13 +149,14 @@ def main() -> None:
     print(format_stamp(record["stamp"]))
     print(f"other processes' CPU share {machine['others_cpu_share']}; rtvla-small decoder, batch 1, "
           f"{args.tokens} decode steps x {args.repeats} interleaved repeats, medians")
-    print(f"  {'bundle':<14} {'precision':<9} {'ids':>7} {'decoder.onnx':>12} {'prefill':>9} {'ms/token':>9} "
-          f"{'p90':>7} {'vs full, same precision':>24} {'vs full fp32':>13}")
+    print(f"  {'bundle':<12} {'precision':<9} {'ids':>7} {'decoder.onnx':>12} {'prefill':>9} {'ms/token':>9} "
+          f"{'p10':>6} {'p90':>6} {'vs full, same precision (p10)':>30} {'vs full fp32':>13}")
     for r in rows:
-        same = "-" if r["speedup_vs_full_same_precision"] is None else f"{r['speedup_vs_full_same_precision']:.2f}x"
-        print(f"  {r['name']:<14} {r['precision']:<9} {r['vocab_size']:>7,} {r['decoder_mb']:>9.1f} MB "
-              f"{r['prefill_ms_p50']:>6.1f} ms {r['token_ms_p50']:>6.2f} ms {r['token_ms_p90']:>5.2f} "
-              f"{same:>24} {r['speedup_vs_full_fp32']:>12.2f}x")
+        same = "-" if r["speedup_vs_full_same_precision"] is None else (
+            f"{r['speedup_vs_full_same_precision']:.2f}x ({r['speedup_p10_vs_full_same_precision']:.2f}x)")
+        print(f"  {r['name']:<12} {r['precision']:<9} {r['vocab_size']:>7,} {r['decoder_mb']:>9.1f} MB "
+              f"{r['prefill_ms_p50']:>6.1f} ms {r['token_ms_p50']:>6.2f} ms {r['token_ms_p10']:>6.2f} "
+              f"{r['token_ms_p90']:>6.2f} {same:>30} {r['speedup_vs_full_fp32']:>12.2f}x")
 
 
 if __name__ == "__main__":
