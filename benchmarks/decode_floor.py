@@ -131,7 +131,8 @@ def main() -> None:
     bandwidth = gemv.best
     floor_ms = step_bytes / bandwidth * 1e3
     numpy_floor_ms = step_bytes / numpy_max.best * 1e3
-    vocab = bundle.manifest["graphs"]["decoder"]["vocab_size"]
+    graph = bundle.manifest["graphs"]["decoder"]
+    vocab = graph.get("logits_size", graph["vocab_size"])  # a pruned vocabulary's head is its kept ids
     flops = matmul_flops(prefix, kv.hidden)
     full_head_ms = prefix * 2 * kv.hidden * vocab / flops * 1e3
     logits_shape = runner.decoder.get_outputs()[0].shape
