@@ -8,9 +8,8 @@ same seed-0 rtvla-small checkpoint):
     full     rtvla-small/, the benchmarks' default bundle
     pruned   rtvla-small-vocab<size>/, `export --vocab` with a vocabulary built from 20,000 seeded
              utterances of commentary_text.py (all phrases) filled to --size ids
-    full-int4, pruned-int4   with --int4: both derived by the precision ladder
-             (`rtvla_edge.quantize.quantize_bundle`, decoder MatMulNBits 4-bit with the LM head,
-             gates against the checkpoint, the SmolLM2 judge skipped), cached beside them
+    full-int4, pruned-int4   with --int4: both with the decoder through the precision ladder's
+             int4 language pass (MatMulNBits 4-bit with the LM head), for timing only (see int4_bundle)
 `--extra NAME=BUNDLE` adds rows; each row's precision and vocabulary size come from its manifest,
 and its ratio is against the full-vocabulary row of the same precision when there is one.
 
@@ -77,20 +76,43 @@ def pruned_bundle(tokenizer: Path, size: int) -> Path:
 
 
 def int4_bundle(source: Path) -> Path:
-    """`source` derived to int4 by the precision ladder, cached as <source>-int4."""
+    """`source` with its decoder through the precision ladder's int4 language pass
+    (`rtvla_edge.quantize.language.quantize_weights`: MatMulNBits 4-bit, block 32, accuracy level 4,
+    the LM head included, the lookup served from its bytes), cached as <source>-int4-decoder.
+
+    For timing only: the ladder's own `quantize` also gates the result, and on these random weights
+    the int4 decoder fails its token-agreement gate (random decoders have near-tied logits), full
+    vocabulary or pruned alike. The manifest says so ("parity": null, a "benchmark_only" note).
+    """
+    import json
+    import shutil
+
+    import onnx
+
+    from rtvla_edge.bundle import write_manifest
     from rtvla_edge.errors import BundleError
-    from rtvla_edge.quantize.bundle import quantize_bundle
+    from rtvla_edge.quantize.language import quantize_weights
     from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
 
-    out = source.with_name(source.name + "-int4")
+    out = source.with_name(source.name + "-int4-decoder")
+    source_hash = sha256_file(source / MANIFEST_NAME)
     try:
-        derived = open_bundle(out).manifest.get("derived_from", {})
-        if derived.get("manifest_sha256") == sha256_file(source / MANIFEST_NAME):
+        if open_bundle(out).manifest.get("benchmark_only", {}).get("derived_from") == source_hash:
             return out
     except BundleError as exc:
         progress(f"cached bundle {out} is unusable ({exc}); deriving")
-    quantize_bundle(source, out, precision="int4", checkpoint=bench_dir() / "rtvla-small.pt", samples=2,
-                    trained_judge=False, force=True, progress=progress)
+    progress(f"int4 decoder for {source.name}")
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(source, out, ignore=shutil.ignore_patterns("reports"))
+    model = onnx.load(out / "decoder.onnx")
+    recipe = quantize_weights(model, 4)
+    onnx.save(model, out / "decoder.onnx")
+    manifest = json.loads((out / MANIFEST_NAME).read_text())
+    manifest.update(precision="int4", parity=None, benchmark_only={
+        "derived_from": source_hash, "decoder": recipe,
+        "note": "decoder int4 for timing only, not gated (random weights fail the token gates)"})
+    manifest["graphs"]["decoder"]["precision"] = "int4"
+    write_manifest(out, manifest)
     return out
 
 
