@@ -112,6 +112,7 @@ def int4_bundle(source: Path) -> Path:
         "derived_from": source_hash, "decoder": recipe,
         "note": "decoder int4 for timing only, not gated (random weights fail the token gates)"})
     manifest["graphs"]["decoder"]["precision"] = "int4"
+    manifest["files"] = {}  # rehash everything: write_manifest keeps the hashes it is given
     write_manifest(out, manifest)
     return out
 
