@@ -7,6 +7,8 @@ One process: the bundle's fp32 driving graph is quantized by `quantize_driving_i
 on seeded scenes at CALIBRATION_SEED, judged on parity's seeds 0..N-1), then fp32 and int8 are
 timed interleaved (run fp32, run int8, repeat; spinning off, so neither pool steals the other's
 cores), each the graph run alone on one preprocessed frame. The figure: fp32 median / int8 median.
+fp32 and int8 are timed again with denormals flushed to zero (onnxruntime's session.set_denormal_as_zero,
+a runtime setting, not part of the graph): the driving LM's causal softmax produces denormals.
 Then, where the CPU has AMX-BF16, the same checkpoint under `torch.compile` + bf16 autocast, timed
 after the onnxruntime runs (interleaved, torch's OpenMP pool and onnxruntime's threads compete).
 Path errors are the int8 graph's against the fp32 graph in metres, on the reference frames.
@@ -65,14 +67,17 @@ def torch_bf16_peer(checkpoint: Path, feed: dict, threads: int, runs: int, cpu: 
     compiled = torch.compile(model)
     started = time.perf_counter()
     times = []
-    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-        for i in range(3 + runs):
-            start = time.perf_counter()
-            compiled(*inputs)
-            if i >= 3:
-                times.append((time.perf_counter() - start) * 1e3)
-            elif i == 0:
-                compile_s = time.perf_counter() - started
+    try:
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+            for i in range(3 + runs):
+                start = time.perf_counter()
+                compiled(*inputs)
+                if i >= 3:
+                    times.append((time.perf_counter() - start) * 1e3)
+                elif i == 0:
+                    compile_s = time.perf_counter() - started
+    except Exception as exc:  # inductor needs a C++ toolchain; a peer that cannot run is reported, not fatal
+        return {"skipped": f"torch.compile failed: {type(exc).__name__}: {str(exc)[:300]}"}
     return {"p50_ms": float(np.median(times)), "min_ms": float(np.min(times)), "compile_s": round(compile_s, 1),
             "torch": torch.__version__}
 
@@ -113,21 +118,28 @@ def main() -> None:
         # fp32 with the recipe's fp32 rewrites alone (fused RoPE and RMSNorm): how much of the
         # speedup is the rewrites and how much is int8.
         prepared_with = prepare_fp32(bundle.path("driving"), Path(tmp) / "prepared.onnx")
-        sessions = {"fp32": session_from_model(onnx.load(bundle.path("driving")), args.threads),
-                    "fp32_prepared": session_from_model(onnx.load(Path(tmp) / "prepared.onnx"), args.threads),
-                    "int8": session_from_model(onnx.load(int8_path), args.threads)}
-    progress(f"timing fp32, fused fp32 and int8 interleaved, {args.runs} runs each")
+        graphs = {"fp32": onnx.load(bundle.path("driving")), "fp32_prepared": onnx.load(Path(tmp) / "prepared.onnx"),
+                  "int8": onnx.load(int8_path)}
+        sessions = {name: session_from_model(graph, args.threads) for name, graph in graphs.items()}
+        # The same graphs with denormals flushed to zero (see session_from_model): a runtime setting.
+        sessions.update({f"{name}_ftz": session_from_model(graphs[name], args.threads, flush_denormals=True)
+                         for name in ("fp32", "int8")})
+        del graphs
+    progress(f"timing fp32, fused fp32, int8 and both with denormals flushed, interleaved, {args.runs} runs each")
     times = interleaved_ms(sessions, reference[0], args.runs)
     del sessions
     peer = {"skipped": "--no-torch"} if args.no_torch else torch_bf16_peer(checkpoint, reference[0], args.threads,
                                                                          args.runs, cpu)
     fp32_ms, prepared_ms, int8_ms = (float(np.median(times[name])) for name in ("fp32", "fp32_prepared", "int8"))
+    fp32_ftz_ms, int8_ftz_ms = (float(np.median(times[name])) for name in ("fp32_ftz", "int8_ftz"))
     record = {
         "stamp": stamp(threads=args.threads, providers=["CPUExecutionProvider"], precision="fp32 vs int8",
                        cpu_int8=cpu, bundle=str(bundle.root), profile=bundle.manifest["model"]["profile"],
                        trained=bundle.manifest["model"]["trained"], machine_load=contention.stop()),
         "fp32_p50_ms": fp32_ms, "fp32_prepared_p50_ms": prepared_ms, "int8_p50_ms": int8_ms,
         "speedup_int8_over_fp32": fp32_ms / int8_ms, "speedup_int8_over_fp32_prepared": prepared_ms / int8_ms,
+        "fp32_ftz_p50_ms": fp32_ftz_ms, "int8_ftz_p50_ms": int8_ftz_ms, "speedup_int8_over_fp32_ftz": fp32_ftz_ms / int8_ftz_ms,
+        "speedup_int8_ftz_over_fp32": fp32_ms / int8_ftz_ms,
         "fp32_prepared_with": prepared_with,
         "ms": times,
         "torch_compile_bf16": peer,
@@ -158,6 +170,10 @@ def report(record: dict, args) -> None:
           f"RoPE, RMSNorm)")
     print(f"  onnxruntime int8 (QDQ)  {record['int8_p50_ms']:8.1f} ms/frame   {record['speedup_int8_over_fp32']:.2f}x fp32, "
           f"{record['speedup_int8_over_fp32_prepared']:.2f}x fused fp32")
+    print("  with denormals flushed to zero (session.set_denormal_as_zero):")
+    print(f"  onnxruntime fp32 + FTZ  {record['fp32_ftz_p50_ms']:8.1f} ms/frame   {record['fp32_p50_ms'] / record['fp32_ftz_p50_ms']:.2f}x fp32")
+    print(f"  onnxruntime int8 + FTZ  {record['int8_ftz_p50_ms']:8.1f} ms/frame   {record['speedup_int8_ftz_over_fp32']:.2f}x fp32, "
+          f"{record['speedup_int8_over_fp32_ftz']:.2f}x fp32 + FTZ")
     peer = record["torch_compile_bf16"]
     if "skipped" in peer:
         print(f"  torch.compile bf16      not timed: {peer['skipped']}")
@@ -166,12 +182,16 @@ def report(record: dict, args) -> None:
               f"(torch {peer['torch']}, compiled in {peer['compile_s']} s, timed after the onnxruntime runs)")
     print(f"int8 vs fp32 on {recipe['reference_samples']} reference frames: path max {errors['path_max_m']:.4f} m, "
           f"p99 {errors['path_p99_m']:.4f} m; speed waypoints max {errors['speed_waypoints_max_m']:.4f} m, "
-          f"p99 {errors['speed_waypoints_p99_m']:.4f} m; visual-token cosine min {errors['visual_tokens_cosine_min']:.5f}")
+          f"p99 {errors['speed_waypoints_p99_m']:.4f} m; visual-token cosine min {errors['visual_tokens_cosine_min']:.5f} "
+          f"(the fp32 paths reach {errors['path_extent_m']:.2f} m)")
+    print(f"recipe: {recipe['weights']}, {recipe['bias_fused_matmuls']} MatMuls with their bias fused; "
+          f"prepared: {recipe['prepared_with']}")
     print(f"recipe: {recipe['nodes_int8']} nodes int8 ({', '.join(recipe['op_types'])}), "
           f"{len(recipe['kept_fp32'])} kept fp32 for a {recipe['max_path_error_m']:g} m budget "
           f"(quantized in {recipe['seconds']} s):")
     for kept in recipe["kept_fp32"]:
-        print(f"  {kept['node']:36s} {kept['op_type']:8s} alone at int8: {kept['path_error_m']:.4f} m")
+        print(f"  {kept['node']:36s} {kept['op_type']:8s} weight {kept['weight_shape']}  alone at int8: "
+              f"{kept['path_error_m']:.4f} m")
 
 
 if __name__ == "__main__":

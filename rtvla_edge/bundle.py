@@ -97,7 +97,7 @@ def build_manifest(loaded: LoadedCheckpoint, specs, opset: int, precision: str, 
         "preprocess": describe_preprocess(to_dict(config.preprocess)),
         "camera": to_dict(config.camera),
         "coordinate_frame": "ego: x forward, y right, metres; origin at the ego vehicle",
-        "graphs": {spec.name: spec.to_json() for spec in specs},
+        "graphs": {spec.name: {**spec.to_json(), "precision": precision} for spec in specs},
         "language": {
             "prompt_ids": list(config.language.prompt_ids),
             "stop_ids": list(config.language.stop_ids),
@@ -178,11 +178,14 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
         specs = _export_graphs(loaded, staging, opset, precision, progress, fuse_rope, kept)
         if tokenizer is not None:
             shutil.copyfile(tokenizer, staging / TOKENIZER_NAME)
+        elif loaded.tokenizer_json is not None:  # the checkpoint's own (an import stores the source's)
+            (staging / TOKENIZER_NAME).write_text(loaded.tokenizer_json, encoding="utf-8")
         if kept is not None:
             from rtvla_edge.vocab import VOCAB_NAME
 
             kept.save(staging / VOCAB_NAME)
-        manifest = build_manifest(loaded, specs, opset, precision, str(tokenizer) if tokenizer else None, kept)
+        shipped = tokenizer is not None or loaded.tokenizer_json is not None
+        manifest = build_manifest(loaded, specs, opset, precision, TOKENIZER_NAME if shipped else None, kept)
         write_manifest(staging, manifest)
         progress(f"validate: parity against {Path(checkpoint).name} on {samples} samples")
         report = run_parity(loaded, staging, tolerance, samples, images, parity_tokens)
@@ -210,7 +213,7 @@ def _vocabulary(loaded: LoadedCheckpoint, vocab, tokenizer):
         raise ExportError("--vocab prunes the student's decoder; a teacher bundle keeps its full vocabulary")
     from rtvla_edge.vocab import vocabulary_for_export
 
-    return vocabulary_for_export(vocab, tokenizer, loaded.config)
+    return vocabulary_for_export(vocab, tokenizer, loaded.config, tokenizer_json=loaded.tokenizer_json)
 
 
 def _export_graphs(loaded: LoadedCheckpoint, directory: Path, opset: int, precision: str, progress, fuse_rope: bool,

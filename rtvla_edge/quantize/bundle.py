@@ -86,11 +86,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
         raise OutputDirError(f"output {out}: cannot write in {out.parent} ({exc.strerror})") from None
     try:
         manifest = copy.deepcopy(fp32.manifest)
-        for name in fp32.manifest["files"]:
-            if name not in {g["file"] for g in fp32.manifest["graphs"].values()} and name != "parity.json" \
-                    and not name.startswith("reports/"):
-                (staging / name).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(fp32.root / name, staging / name)
+        copy_extras(fp32, staging)
         limits = {graph: limits_for(limits_profile, p) for graph, p in per_graph.items()}
         for graph in GRAPHS:
             entry = manifest["graphs"][graph]
@@ -155,6 +151,15 @@ def export_quantized(checkpoint: str | Path, out: str | Path, *, precision: str,
         shutil.rmtree(fp32_dir, ignore_errors=True)
 
 
+def copy_extras(fp32, directory: Path) -> None:
+    """The fp32 bundle's files other than its graphs and fp32 reports (the tokenizer) into `directory`."""
+    graphs = {g["file"] for g in fp32.manifest["graphs"].values()}
+    for name in fp32.manifest["files"]:
+        if name not in graphs and name != "parity.json" and not name.startswith("reports/"):
+            (directory / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(fp32.root / name, directory / name)
+
+
 def limits_for(profile, precision: str) -> dict[str, float]:
     """Gate limits of one graph precision; an fp32 graph inside a mixed bundle meets fp16's (tightest)."""
     return profile.gate_limits("fp16" if precision == "fp32" else precision)
@@ -170,7 +175,9 @@ def run_gates(model, bundle_dir: Path, per_graph: dict[str, str], limits: dict[s
     figures = student_figures(model, open_bundle(bundle_dir), samples, images, tokens,
                               clear_margin=decoder_limits.get("clear_margin", 0.0))
     notes = []
-    if trained_judge:
+    if per_graph["decoder"] == "fp32":
+        notes.append("trained-decoder judge not needed: the decoder is fp32 (held to fp32 parity at export)")
+    elif trained_judge:
         from rtvla_edge.quantize.judge import trained_decoder_figures
 
         found, note = trained_decoder_figures(per_graph["decoder"], tokens=tokens,
@@ -183,7 +190,9 @@ def run_gates(model, bundle_dir: Path, per_graph: dict[str, str], limits: dict[s
     checks: list[GateCheck] = []
     for graph, precision in per_graph.items():
         graph_limits = {m: v for m, v in limits[graph].items() if m in METRICS and METRICS[m][0] == graph}
-        if precision == "int4":  # SmolLM2 sits on a 4-bit grid already: its int4 agreement is reported, not gated
+        # SmolLM2 sits on a 4-bit grid already: its int4 agreement is reported, not gated; an fp32
+        # decoder (auto may keep one) was proven by fp32 parity and is not re-judged.
+        if precision in ("int4", "fp32"):
             graph_limits = {m: v for m, v in graph_limits.items() if not m.startswith("trained_")}
         for metric, bound in (overrides or {}).get(graph, {}).items():
             if metric == "greedy_agreement_for_auto":  # the trained judge's where it ran, else the bundle's own

@@ -3,7 +3,7 @@
     driving.onnx (fp32)
       --prepare (RoPE and RMSNorm respelled for onnxruntime's fused kernels, constants folded)--> prepared
       --quantize_static: MinMax ranges on the calibration feeds, QDQ, activations uint8, weights
-        int8 per output channel, MatMul/Gemm/Conv outputs left fp32 (see below)--> every node int8
+        int8 per output channel, MatMul/Gemm outputs left fp32 (see below)--> every node int8
       --sweep: for each quantized node, the prepared graph with ONLY that node int8, run on the
         first reference feeds: its path error in metres against fp32 is its sensitivity
       --keep: nodes back to fp32, most sensitive first, until the whole graph's max path error on
@@ -44,15 +44,24 @@ import onnx
 
 from rtvla_edge.errors import ExportError, InputError
 
-QUANTIZED_OP_TYPES = ("MatMul", "Gemm", "Conv")
+# Not Conv: the one Conv is the patch embedding (~1% of the MACs), and onnxruntime's QLinearConv
+# needs a quantized output, which its reader (a Reshape into the fp32 token stream) would
+# dequantize at once; with an fp32 output it ran as DequantizeLinear + fp32 Conv, no gain.
+QUANTIZED_OP_TYPES = ("MatMul", "Gemm")
 DEFAULT_MAX_PATH_ERROR_M = 0.05
 SWEEP_SAMPLES = 2
 
 
 def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterable[dict[str, np.ndarray]], *,
                           reference_feeds: list[dict], max_path_error_m: float | None = None,
-                          threads: int = 2, sweep_samples: int = SWEEP_SAMPLES) -> dict:
-    """Quantize `fp32_model` to `out_model` (written atomically) and return the recipe."""
+                          threads: int = 2, sweep_samples: int = SWEEP_SAMPLES,
+                          reduce_range: bool | None = None) -> dict:
+    """Quantize `fp32_model` to `out_model` (written atomically) and return the recipe.
+
+    reduce_range: 7-bit weights (-64..63). None: chosen for the CPU this runs on, True where it
+    has no VNNI/AMX (see `weight_range_for`). A graph made for a VNNI machine and run on an AVX2
+    one can saturate there; the recipe records which it was made for.
+    """
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
@@ -65,6 +74,9 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     calibration = list(calibration)
     if not calibration:
         raise InputError("calibration: expected at least one feed, found none")
+    cpu = cpu_int8_support()
+    if reduce_range is None:
+        reduce_range = weight_range_for(cpu)
     out_model.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out_model.parent, prefix=f".{out_model.name}.") as tmp:
         tmp = Path(tmp)
@@ -75,6 +87,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         quantize_static(
             str(prepared_path), str(all_int8_path), _Feeds(calibration), quant_format=QuantFormat.QDQ,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+            reduce_range=reduce_range,
             op_types_to_quantize=list(QUANTIZED_OP_TYPES), calibrate_method=CalibrationMethod.MinMax,
             calibration_providers=["CPUExecutionProvider"],
             nodes_to_exclude=activation_products(onnx.load(prepared_path)),
@@ -84,33 +97,40 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         candidates = quantized_nodes(all_int8)
         evaluate = _Evaluator(onnx.load(fp32_model), reference_feeds, threads)  # against the graph as exported
 
+        def int8_nodes(names) -> onnx.ModelProto:
+            return quantized_only(prepared, all_int8, set(names))
+
         sweep_feeds = min(sweep_samples, len(reference_feeds))
-        sensitivity = {name: evaluate(quantized_only(prepared, all_int8, {name}), sweep_feeds)
-                       for name in candidates}
+        sensitivity = {name: evaluate(int8_nodes([name]), sweep_feeds) for name in candidates}
         ranking = sorted(candidates, key=lambda name: -sensitivity[name]["path_max_m"])
-        kept, errors = _smallest_fp32_prefix(ranking, budget,
-                                             lambda k: evaluate(quantized_only(prepared, all_int8, set(ranking[k:]))))
-        final = quantized_only(prepared, all_int8, set(ranking[kept:]))
+        kept = _smallest_fp32_prefix(len(ranking), budget, lambda k: evaluate(int8_nodes(ranking[k:])))
+        final = int8_nodes(ranking[kept:])
+        biases_fused = fuse_bias_into_integer_matmul(final)
+        errors = evaluate(final)  # what the written file computes
         _save_atomically(final, out_model)
         seconds = time.perf_counter() - started
 
     op_types = {node.name: node.op_type for node in prepared.graph.node}
+    shapes = {t.name: list(t.dims) for t in prepared.graph.initializer}
+    weight_shape = {node.name: shapes.get(node.input[1]) for node in prepared.graph.node if len(node.input) > 1}
     kept_nodes = ranking[:kept]
     return {
         "precision": "int8",
-        "format": "QDQ (onnxruntime fuses it into MatMulIntegerToFloat / QLinearConv / QGemm)",
+        "format": "QDQ (onnxruntime fuses it into MatMulIntegerToFloat / QGemm); MatMul + bias as MatMulIntegerToFloat",
         "activations": "uint8 (asymmetric, per tensor)",
-        "weights": "int8 (symmetric, per output channel)",
+        "weights": f"int8 (symmetric, per output channel{', 7-bit range' if reduce_range else ''})",
+        "reduce_range": reduce_range,
         "per_channel": True,
         "op_types": sorted({op_types[name] for name in ranking[kept:]}),
         "outputs_quantized": False,
+        "bias_fused_matmuls": biases_fused,
         "not_quantized": "activation x activation MatMuls (attention): no U8S8 kernel, see module docstring",
         "calibration_method": "MinMax",
         "calibration_samples": len(calibration),
         "prepared_with": prepared_with,
         "nodes_int8": len(ranking) - kept,
         "kept_fp32": [{
-            "node": name, "op_type": op_types[name],
+            "node": name, "op_type": op_types[name], "weight_shape": weight_shape[name],
             "why": (f"alone at int8 it moves the path by {sensitivity[name]['path_max_m']:.4g} m (max over "
                     f"{sweep_feeds} reference frames); keeping the {kept} most sensitive nodes fp32 is the "
                     f"smallest such set that meets the {budget:g} m budget"),
@@ -122,7 +142,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "max_path_error_m": budget,
         "errors": errors,
         "reference_samples": len(reference_feeds),
-        "cpu": cpu_int8_support(),
+        "cpu": cpu,
         "onnxruntime": ort.__version__,
         "seconds": round(seconds, 1),
     }
@@ -175,7 +195,7 @@ def reciprocal_sqrt_as_div(model: onnx.ModelProto) -> int:
         for name in node.input:
             consumers.setdefault(name, []).append(node)
     producer = {out: node for node in model.graph.node for out in node.output}
-    rewritten, dropped = 0, []
+    dropped = []
     for node in model.graph.node:
         if node.op_type != "Reciprocal" or getattr(producer.get(node.input[0]), "op_type", None) != "Sqrt":
             continue
@@ -188,29 +208,24 @@ def reciprocal_sqrt_as_div(model: onnx.ModelProto) -> int:
         del mul.input[:]
         mul.input.extend([x, node.input[0]])
         dropped.append(node)
-        rewritten += 1
     for node in dropped:
         model.graph.node.remove(node)
-    return rewritten
+    return len(dropped)
 
 
-def _smallest_fp32_prefix(ranking: list[str], budget: float, errors_with_fp32_prefix) -> tuple[int, dict]:
-    """Smallest k such that keeping ranking[:k] fp32 meets the budget (binary search: errors shrink
-    as more nodes stay fp32); -> (k, the errors at k). k = len(ranking) is fp32 and always passes."""
-    errors = errors_with_fp32_prefix(0)
-    if errors["path_max_m"] <= budget:
-        return 0, errors
-    low, high, best = 1, len(ranking), None  # invariant: prefix `low - 1` fails
+def _smallest_fp32_prefix(candidates: int, budget: float, errors_with_fp32_prefix) -> int:
+    """Smallest k such that keeping the k most sensitive nodes fp32 meets the budget, by binary
+    search (errors shrink as more nodes stay fp32); k = candidates is all fp32 and always passes."""
+    if errors_with_fp32_prefix(0)["path_max_m"] <= budget:
+        return 0
+    low, high = 1, candidates  # invariant: prefix low - 1 fails, prefix high passes
     while low < high:
         middle = (low + high) // 2
-        found = errors_with_fp32_prefix(middle)
-        if found["path_max_m"] <= budget:
-            high, best = middle, found
+        if errors_with_fp32_prefix(middle)["path_max_m"] <= budget:
+            high = middle
         else:
             low = middle + 1
-    if best is None or high != low:
-        best = errors_with_fp32_prefix(low)
-    return low, best
+    return low
 
 
 class _Evaluator:
@@ -316,6 +331,70 @@ def quantized_only(fp32: onnx.ModelProto, int8: onnx.ModelProto, names: set[str]
     return model
 
 
+def fuse_bias_into_integer_matmul(model: onnx.ModelProto) -> int:
+    """Rewrite DequantizeLinear(x_q), DequantizeLinear(w_q) -> MatMul -> Add(bias) as one
+    com.microsoft MatMulIntegerToFloat(x_q, w_q, scales, zero points, bias), in place; -> how many.
+
+    onnxruntime makes a MatMulIntegerToFloat of the QDQ MatMul by itself when it loads the graph,
+    but leaves the bias Add as a separate pass over every output (55 of them in rtvla-small);
+    the op's own bias input adds it while the output is still in registers.
+    """
+    from onnx import helper
+
+    producer = {out: node for node in model.graph.node for out in node.output}
+    readers: dict[str, list[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            readers.setdefault(name, []).append(node)
+    initializers = {t.name: t for t in model.graph.initializer}
+    outputs = {o.name for o in model.graph.output}
+
+    def made_by(name, op_type):
+        node = producer.get(name)
+        return node if node is not None and node.op_type == op_type else None
+
+    replace = {}
+    for matmul in model.graph.node:
+        if matmul.op_type != "MatMul" or matmul.output[0] in outputs or len(readers.get(matmul.output[0], [])) != 1:
+            continue
+        x, w, add = made_by(matmul.input[0], "DequantizeLinear"), made_by(matmul.input[1], "DequantizeLinear"), \
+            readers[matmul.output[0]][0]
+        if x is None or w is None or w.input[0] not in initializers or add.op_type != "Add":
+            continue
+        bias = add.input[1] if add.input[0] == matmul.output[0] else add.input[0]
+        columns = initializers[w.input[0]].dims[-1]
+        if bias not in initializers or list(initializers[bias].dims) != [columns] \
+                or initializers[bias].data_type != onnx.TensorProto.FLOAT:
+            continue
+        fused = helper.make_node(
+            "MatMulIntegerToFloat", [x.input[0], w.input[0], x.input[1], w.input[1], x.input[2], w.input[2], bias],
+            [add.output[0]], name=f"{matmul.name}/with_bias", domain="com.microsoft")
+        replace[matmul.name], replace[add.name] = fused, None
+    if not replace:
+        return 0
+    nodes = [replace.get(n.name, n) if n.name in replace else n for n in model.graph.node]
+    del model.graph.node[:]
+    model.graph.node.extend(_live(nodes, outputs))
+    used = {name for node in model.graph.node for name in node.input}
+    live_initializers = [t for t in model.graph.initializer if t.name in used]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(live_initializers)
+    if not any(o.domain == "com.microsoft" for o in model.opset_import):
+        model.opset_import.append(helper.make_opsetid("com.microsoft", 1))
+    return sum(node is not None for node in replace.values())
+
+
+def _live(nodes: list, outputs: set[str]) -> list[onnx.NodeProto]:
+    """`nodes` without the Nones and without nodes whose outputs nothing reads any more."""
+    nodes = [n for n in nodes if n is not None]
+    while True:
+        used = {name for node in nodes for name in node.input} | outputs
+        kept = [n for n in nodes if any(o in used for o in n.output)]
+        if len(kept) == len(nodes):
+            return kept
+        nodes = kept
+
+
 def _renamed(node: onnx.NodeProto, names: dict[str, str]) -> onnx.NodeProto:
     """A copy of `node` with the tensors in `names` (inputs or outputs) renamed."""
     copy = onnx.NodeProto()
@@ -339,19 +418,30 @@ def driving_errors(expected: list[dict[str, np.ndarray]], found: list[dict[str, 
     a = np.concatenate([e["visual_tokens"].reshape(-1, e["visual_tokens"].shape[-1]) for e in expected])
     b = np.concatenate([f["visual_tokens"].reshape(-1, f["visual_tokens"].shape[-1]) for f in found])
     cosine = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-30)
+    # The scale errors are read against: the farthest fp32 path waypoint (a random init plans
+    # paths well under a metre; a trained model's reach tens of metres).
+    errors["path_extent_m"] = float(max(np.hypot(*np.moveaxis(e["path"], -1, 0)).max() for e in expected))
     errors["visual_tokens_cosine_min"] = float(cosine.min())
     errors["visual_tokens_cosine_mean"] = float(cosine.mean())
     return errors
 
 
-def session_from_model(model: onnx.ModelProto, threads: int):
-    """A CPU session on an in-memory graph; idle threads do not spin (sessions here run in turns)."""
+def session_from_model(model: onnx.ModelProto, threads: int, *, flush_denormals: bool = False):
+    """A CPU session on an in-memory graph; idle threads do not spin (sessions here run in turns).
+
+    flush_denormals: onnxruntime's session.set_denormal_as_zero (FTZ/DAZ on its threads). The
+    driving LM's causal mask makes half of each softmax row exp(-3.4e38 - max), which MLAS's exp
+    returns as a denormal; summing and multiplying denormals is slow on x86 (measured on one
+    (1, 8, 553, 553) masked Softmax here: 7.9 ms, 3.1 ms with this flag, identical output).
+    """
     import onnxruntime as ort
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if flush_denormals:
+        options.add_session_config_entry("session.set_denormal_as_zero", "1")
     return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
 
 
@@ -376,6 +466,17 @@ def cpu_int8_support(flags: set[str] | None = None) -> dict:
         path = "none"
     support["int8_fast_path"] = path
     return support
+
+
+def weight_range_for(cpu: dict) -> bool:
+    """Whether int8 weights should use a 7-bit range on this CPU (onnxruntime's reduce_range).
+
+    Without VNNI, onnxruntime's x86 U8S8 kernels multiply with AVX2's vpmaddubsw, which sums two
+    u8 x s8 products into a saturating int16: 255 * 127 * 2 overflows it. 7-bit weights keep the
+    pair sum in range (onnxruntime's own advice for per-channel models on non-VNNI machines).
+    VNNI and AMX accumulate in int32 and need no such headroom.
+    """
+    return cpu["int8_fast_path"] in ("avx2", "none")
 
 
 def _cpu_flags() -> set[str]:

@@ -61,21 +61,67 @@ def lm_head_as_matmul(model: onnx.ModelProto) -> str | None:
     return table
 
 
+EMBEDDINGS = ("shared", "fp16", "fp32")
+
+
+def pack_sibling_matmuls(model: onnx.ModelProto) -> int:
+    """MatMuls that read the same activation with constant 2-D weights (q/k/v; gate/up) become one
+    MatMul over the weights concatenated along N, then a Split; returns how many MatMuls went away.
+
+    Why: at accuracy_level 4 every MatMulNBits quantizes its input to int8 blocks before the dot
+    products, so three siblings quantize the same row three times, and each call is a dispatch
+    over the thread pool. Blocks run along K within one output column, so the packed weight
+    quantizes to exactly the bytes the siblings would have had: same numbers, fewer nodes.
+    """
+    inits = {t.name: t for t in model.graph.initializer}
+    groups: dict[str, list] = {}
+    for node in model.graph.node:
+        if node.op_type == "MatMul" and node.input[1] in inits and len(inits[node.input[1]].dims) == 2:
+            groups.setdefault(node.input[0], []).append(node)
+    removed = 0
+    for activation, nodes in groups.items():
+        if len(nodes) < 2 or len({inits[n.input[1]].dims[0] for n in nodes}) != 1:
+            continue
+        weights = [numpy_helper.to_array(inits[n.input[1]]) for n in nodes]
+        name = nodes[0].name + "_packed"
+        packed = numpy_helper.from_array(np.concatenate(weights, axis=1), name + ".weight")
+        sizes = numpy_helper.from_array(np.array([w.shape[1] for w in weights], np.int64), name + ".split")
+        model.graph.initializer.extend([packed, sizes])
+        matmul = helper.make_node("MatMul", [activation, packed.name], [name + ".out"], name=name)
+        split = helper.make_node("Split", [matmul.output[0], sizes.name], [n.output[0] for n in nodes], axis=-1,
+                                 name=name + "_split")
+        _replace_node(model, nodes[0], [matmul, split])
+        for node in nodes[1:]:
+            model.graph.node.remove(node)
+        removed += len(nodes) - 1
+    return removed
+
+
 def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLOCK_SIZE,
                      accuracy_level: int = ACCURACY_LEVEL, symmetric: bool = False,
-                     share_embedding: bool = True) -> dict:
+                     embedding: str = "shared", pack_siblings: bool = True) -> dict:
     """Every constant-weight MatMul (and the LM head) as MatMulNBits; returns the recipe.
 
-    share_embedding: the embedding Gather reads the LM head's quantized table; otherwise it keeps
-    its own fp32 table (the bundle then carries both).
+    embedding: "shared" (the default): the lookup reads the LM head's quantized table
+    (GatherBlockQuantized); "fp16": its own fp16 copy of the table (Gather + Cast); "fp32": its own
+    fp32 table as exported. benchmarks/embedding_table.py measures what each costs.
+    pack_siblings: `pack_sibling_matmuls` first (same numbers, fewer nodes).
     """
     from onnxruntime.quantization.matmul_nbits_quantizer import DefaultWeightOnlyQuantConfig, MatMulNBitsQuantizer
 
     if bits not in (4, 8):
         raise ExportError(f"MatMulNBits weights: expected 4 or 8 bits, found {bits}")
+    if embedding not in EMBEDDINGS:
+        raise ExportError(f"embedding lookup: expected one of {EMBEDDINGS}, found {embedding!r}")
     table = lm_head_as_matmul(model)
     head_weight = None if table is None else table + ".lm_head_T"
     weights_before = _matmul_weights(model)
+    packed = pack_sibling_matmuls(model) if pack_siblings else 0
+    # x * (1 / sqrt(v)) -> x / sqrt(v): the spelling onnxruntime's SimplifiedLayerNormFusion matches,
+    # so each RMSNorm runs as one kernel instead of seven (the driving pass's own rewrite, reused).
+    from rtvla_edge.quantize.driving import reciprocal_sqrt_as_div
+
+    norms = reciprocal_sqrt_as_div(model)
     config = DefaultWeightOnlyQuantConfig(block_size=block_size, is_symmetric=symmetric, accuracy_level=accuracy_level,
                                           bits=bits, op_types_to_quantize=("MatMul",))
     quantizer = MatMulNBitsQuantizer(model, algo_config=config)
@@ -92,18 +138,26 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     left = _matmul_weights(model)
     if left:
         raise ExportError(f"MatMulNBits quantizer left constant-weight MatMuls unquantized: {sorted(left)}")
-    embedding = "none"
+    lookup = "none"
     if table is not None:
-        if share_embedding:
-            embedding = _share_embedding(model, table, head_weight, bits, block_size)
+        if embedding == "shared":
+            lookup = _share_embedding(model, table, head_weight, bits, block_size)
+        elif embedding == "fp16":
+            lookup = _fp16_embedding(model, table)
         else:
-            embedding = "fp32 Gather (own table)"
+            lookup = "fp32 Gather (its own table)"
     _drop_unused_initializers(model)
     return {
         "op": "MatMulNBits", "bits": bits, "block_size": block_size, "accuracy_level": accuracy_level,
         "symmetric": symmetric, "weights_quantized": len(weights_before), "nodes": len(nbits),
+        "packed_siblings": packed, "rms_norms_respelled": norms,
         "lm_head": "MatMulNBits" if head_weight in weights_before else "none",
-        "embedding": embedding, "kept_fp32": [],
+        "embedding": lookup,
+        # Weight-only: nothing with a constant weight is left unquantized (checked above); these run
+        # in fp32 because they have no weight to quantize, and the activations between ops stay fp32.
+        "kept_fp32": ["RMSNorm (SimplifiedLayerNormalization)", "rotary embedding",
+                      "attention scores and weighted values (activation x activation MatMuls)", "softmax",
+                      "residual sums", "KV cache"],
     }
 
 
@@ -139,6 +193,20 @@ def _share_embedding(model: onnx.ModelProto, table: str, head_weight: str, bits:
     for i, (gather, node) in enumerate(replaced):
         _replace_node(model, gather, ([reshape] if i == 0 else []) + [node])
     return f"GatherBlockQuantized on the LM head's {bits}-bit table (shared)"
+
+
+def _fp16_embedding(model: onnx.ModelProto, table: str) -> str:
+    """Gather(table) -> Gather(table as fp16) + Cast to fp32: the alternative to sharing, measured."""
+    inits = {t.name: t for t in model.graph.initializer}
+    half = numpy_helper.from_array(numpy_helper.to_array(inits[table]).astype(np.float16), table + ".fp16")
+    model.graph.initializer.append(half)
+    for gather in [n for n in model.graph.node if n.op_type == "Gather" and n.input[0] == table]:
+        rows = gather.output[0] + ".fp16"
+        cast = helper.make_node("Cast", [rows], [gather.output[0]], to=onnx.TensorProto.FLOAT, name=gather.name + "_to_fp32")
+        lookup = helper.make_node("Gather", [half.name, gather.input[1]], [rows], name=gather.name + "_fp16",
+                                  **{a.name: helper.get_attribute_value(a) for a in gather.attribute})
+        _replace_node(model, gather, [lookup, cast])
+    return "fp16 Gather (its own fp16 copy of the table) + Cast"
 
 
 def _matmul_weights(model: onnx.ModelProto) -> set[str]:

@@ -60,19 +60,28 @@ def load_tokenizer(path) -> TokenizerInfo:
     re-serialised copy of the same tokenizer keeps its hash.
     """
     path = Path(path)
+    if not path.is_file():
+        raise VocabError(f"tokenizer {path}: expected a Hugging Face tokenizer.json, found nothing")
+    return _identify(lambda cls: cls.from_file(str(path)), str(path))
+
+
+def tokenizer_from_json(text: str, where: str) -> TokenizerInfo:
+    """The same for a tokenizer.json held as text (a checkpoint's own)."""
+    return _identify(lambda cls: cls.from_str(text), where)
+
+
+def _identify(load, where: str) -> TokenizerInfo:
     try:
         from tokenizers import Tokenizer
     except ModuleNotFoundError:
         raise VocabError("vocabularies need the `tokenizers` package (pip install tokenizers)") from None
-    if not path.is_file():
-        raise VocabError(f"tokenizer {path}: expected a Hugging Face tokenizer.json, found nothing")
     try:
-        tokenizer = Tokenizer.from_file(str(path))
+        tokenizer = load(Tokenizer)
     except Exception as exc:  # tokenizers raises a bare Exception for unreadable files
-        raise VocabError(f"tokenizer {path}: expected a Hugging Face tokenizer.json, could not load it ({exc})") from None
+        raise VocabError(f"tokenizer {where}: expected a Hugging Face tokenizer.json, could not load it ({exc})") from None
     size = tokenizer.get_vocab_size(with_added_tokens=True)
     table = "\n".join(str(tokenizer.id_to_token(i)) for i in range(size))
-    return TokenizerInfo(tokenizer, str(path), hashlib.sha256(table.encode()).hexdigest(), size)
+    return TokenizerInfo(tokenizer, where, hashlib.sha256(table.encode()).hexdigest(), size)
 
 
 def read_lines(paths: Iterable) -> list[str]:

@@ -14,17 +14,21 @@ from rtvla_edge.vocab.vocabulary import Vocabulary, load_vocabulary
 VOCAB_NAME = "vocab.json"
 
 
-def vocabulary_for_export(vocab_path, tokenizer_path, config) -> Vocabulary:
+def vocabulary_for_export(vocab_path, tokenizer_path, config, tokenizer_json: str | None = None) -> Vocabulary:
     """Load `vocab_path` and check it against the tokenizer it claims and the student it prunes:
-    same tokenizer (hash), every id within the tokenizer and the decoder, prompt and stop ids kept."""
-    from rtvla_edge.vocab.build import load_tokenizer
+    same tokenizer (hash), every id within the tokenizer and the decoder, prompt and stop ids kept.
+    The tokenizer is `tokenizer_path`, else the checkpoint's own (`tokenizer_json`, as an import stores it)."""
+    from rtvla_edge.vocab.build import load_tokenizer, tokenizer_from_json
 
     vocab = load_vocabulary(vocab_path)
-    if tokenizer_path is None:
+    if tokenizer_path is not None:
+        tokenizer = load_tokenizer(tokenizer_path)
+    elif tokenizer_json is not None:
+        tokenizer = tokenizer_from_json(tokenizer_json, "the checkpoint's tokenizer")
+    else:
         raise VocabError(f"--vocab {vocab_path}: needs --tokenizer, the tokenizer it was built with "
                          f"(sha256 {vocab.tokenizer_sha256[:16]}), to check that its ids mean the same tokens")
-    tokenizer = load_tokenizer(tokenizer_path)
-    vocab.check_tokenizer(tokenizer.sha256, tokenizer.size, str(tokenizer_path))
+    vocab.check_tokenizer(tokenizer.sha256, tokenizer.size, tokenizer.path)
     vocab.check_within(config.decoder.vocab_size, "model's decoder")
     vocab.check_keeps(config.language.prompt_ids, config.language.stop_ids)
     return vocab

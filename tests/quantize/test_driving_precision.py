@@ -19,7 +19,7 @@ import pytest
 
 from rtvla_edge.errors import CalibrationError, InputError
 from rtvla_edge.quantize.calibration import CALIBRATION_SEED, calibration_feeds, calibration_source
-from rtvla_edge.quantize.driving import cpu_int8_support, driving_errors, quantize_driving_int8
+from rtvla_edge.quantize.driving import cpu_int8_support, driving_errors, quantize_driving_int8, weight_range_for
 from rtvla_edge.quantize.fp16 import convert_fp16
 from rtvla_edge.runtime.preprocess import Preprocessor
 from rtvla_edge.scenes import ego_state, synthetic_frame
@@ -79,7 +79,9 @@ def test_int8_graph_is_u8s8_qdq_that_onnxruntime_runs_as_integer_kernels(int8, t
     options.optimized_model_filepath = str(tmp_path / "optimized.onnx")
     ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     fused = Counter(n.op_type for n in onnx.load(tmp_path / "optimized.onnx").graph.node)
-    assert fused["MatMulIntegerToFloat"] + fused["QLinearConv"] + fused["QGemm"] >= recipe["nodes_int8"] // 2, fused
+    assert fused["MatMulIntegerToFloat"] + fused["QGemm"] == recipe["nodes_int8"], fused  # each an integer kernel
+    with_bias = [n for n in model.graph.node if n.op_type == "MatMulIntegerToFloat" and len(n.input) == 7]
+    assert recipe["bias_fused_matmuls"] == len(with_bias) > 0
     assert recipe["per_channel"] and recipe["activations"].startswith("uint8") and recipe["weights"].startswith("int8")
 
 
@@ -138,6 +140,18 @@ def test_cpu_detection_names_the_int8_path_each_cpu_kind_gets():
     amx = cpu_int8_support(sapphire)
     assert amx["int8_fast_path"] == "amx" and amx["amx_bf16"] and amx["avx512_vnni"]
     assert cpu_int8_support(set())["int8_fast_path"] == "none"
+    assert weight_range_for(cpu_int8_support(epyc_avx2)) and not weight_range_for(amx)
+
+
+def test_reduce_range_keeps_int8_weights_in_7_bits_for_cpus_without_vnni(tiny_bundle, manifest, reference, tmp_path):
+    out = tmp_path / "driving.onnx"
+    calibration = calibration_feeds(manifest, images_dir=None, samples=4)
+    recipe = quantize_driving_int8(tiny_bundle / "driving.onnx", out, calibration, reference_feeds=reference[:2],
+                                   reduce_range=True)
+    weights = [onnx.numpy_helper.to_array(t) for t in onnx.load(out).graph.initializer
+               if t.data_type == onnx.TensorProto.INT8]
+    assert weights and max(int(np.abs(w).max()) for w in weights) <= 64
+    assert recipe["reduce_range"] and "7-bit" in recipe["weights"]
 
 
 # --- fp16 ---------------------------------------------------------------------------------------
