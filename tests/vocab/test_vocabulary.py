@@ -159,3 +159,15 @@ def test_outside_steps_counts_the_unrestricted_argmax_outside_the_set():
     found = outside_steps(logits, [0, 1, 2])
     assert found == {"steps": 6, "outside": 2, "share": pytest.approx(2 / 6),
                      "first": [{"sample": 0, "step": 1, "id": 4}, {"sample": 1, "step": 0, "id": 5}]}
+
+
+def test_export_checks_against_the_checkpoints_own_tokenizer(tokenizer, tokenizer_path, other_tokenizer, tmp_path):
+    from rtvla_edge.profiles import load_profile
+    from rtvla_edge.vocab import vocabulary_for_export
+
+    config = load_profile("rtvla-tiny").config
+    path = build(tokenizer).save(tmp_path / "v.json")
+    vocab = vocabulary_for_export(path, None, config, tokenizer_json=tokenizer_path.read_text())
+    assert vocab.sha256 == load_vocabulary(path).sha256
+    with pytest.raises(VocabTokenizerError, match=r"found \w{16} in the checkpoint's tokenizer; rebuild"):
+        vocabulary_for_export(path, None, config, tokenizer_json=other_tokenizer.read_text())
