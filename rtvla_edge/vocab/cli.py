@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import click
 
 
@@ -82,8 +84,7 @@ def vocab_build(files, from_text, data_dir, tokenizer, output, profile, add_ids,
                              source=source)
     if held_out:
         cov = coverage(vocab, source_sequences(held_out, info), info)
-        vocab = type(vocab)(vocab.ids, vocab.tokenizer_sha256, vocab.tokenizer_size, vocab.kept, vocab.source,
-                            {"inputs": describe_inputs(held_out), **cov})
+        vocab = dataclasses.replace(vocab, coverage={"inputs": describe_inputs(held_out), **cov})
     path = vocab.save(output, force=force)
     result = {"vocab": str(path), "size": len(vocab), "ids_sha256": vocab.sha256, "kept": vocab.kept,
               "source": vocab.source, "coverage": vocab.coverage}
