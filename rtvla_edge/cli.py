@@ -20,6 +20,7 @@ import click
 import rtvla_edge
 from rtvla_edge.errors import ParityError, RtvlaError
 from rtvla_edge.quantize.cli import precision_option, quantize_cmd, quantize_options, run_quantized
+from rtvla_edge.vocab.cli import vocab_group
 
 # Kept in step with rtvla_edge.bundle.OPSETS (a test checks), without importing the torch side here.
 EXPORT_OPSETS = (18, 19, 20, 21, 22, 23)
@@ -190,11 +191,13 @@ def info_cmd(checkpoint: str, profile: str | None, as_json: bool) -> None:
               help="Fuse the student's EVA-02 RoPE into onnxruntime's RotaryEmbedding (faster; onnxruntime-only graph).")
 @click.option("--sign", "sign_key", type=click.Path(dir_okay=False),
               help="Sign the bundle with this Ed25519 private key (rtvla-edge keygen); writes manifest.sig.")
+@click.option("--vocab", type=click.Path(dir_okay=False),
+              help="A vocabulary (rtvla-edge vocab build) pruning the decoder's table to its ids; needs --tokenizer.")
 @precision_option
 @quantize_options
 @json_option
-def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, sign_key, precision,
-               as_json, **quantize) -> None:
+def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, force, fuse_rope, sign_key, vocab,
+               precision, as_json, **quantize) -> None:
     """Export a checkpoint to a verified deployment bundle (ONNX graphs + manifest).
 
     The bundle appears only if every graph exported, passed onnx.checker and passed parity
@@ -208,6 +211,7 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
     rtvla-edge export ckpt.pt -o bundle --sign signing.key
     rtvla-edge export ckpt.pt -o bundle-int8 --precision int8 --calibrate-images frames/
     rtvla-edge export ckpt.pt -o bundle-auto --precision auto --max-path-error 0.1
+    rtvla-edge export ckpt.pt -o bundle --tokenizer tokenizer.json --vocab vocab.json --precision int4
     """
     from rtvla_edge.bundle import export_bundle
     from rtvla_edge.parity import format_report
@@ -215,13 +219,15 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
     if precision != "fp32":
         return run_quantized(checkpoint=checkpoint, output=output, precision=precision, force=force, as_json=as_json,
                              progress=progress, emit=emit, profile=profile, images=images, samples=samples,
-                             opset=opset, tokenizer=tokenizer, fuse_rope=fuse_rope, sign=sign_key, **quantize)
+                             opset=opset, tokenizer=tokenizer, fuse_rope=fuse_rope, sign=sign_key, vocab=vocab,
+                             **quantize)
     given = [f"--{k.replace('_', '-')}" for k, v in quantize.items()
              if v is not None and k not in ("calibration_samples", "target", "trained_judge")]
     if given:
         raise click.UsageError(f"{', '.join(given)} apply to a reduced precision; this export is --precision fp32")
     result = export_bundle(checkpoint, output, profile=profile, opset=opset, images=images, tokenizer=tokenizer,
-                           samples=samples, force=force, fuse_rope=fuse_rope, sign=sign_key, progress=progress)
+                           samples=samples, force=force, fuse_rope=fuse_rope, sign=sign_key, vocab=vocab,
+                           progress=progress)
     files = result.manifest["files"]
     sizes = {name: (result.bundle / name).stat().st_size for name in files}
     data = {"bundle": str(result.bundle), "seconds": round(result.seconds, 2), "bytes": sizes,
@@ -514,9 +520,11 @@ def demo_cmd(budget, as_json) -> None:
               help="A loss weight or the KL temperature: gt, vision, query, waypoint, language_gt, kl, temperature.")
 @click.option("--seed", default=0, show_default=True, type=SEED_RANGE, help="Student and projection init, batch order.")
 @click.option("--resume", is_flag=True, help="Continue the run saved at OUTPUT (and OUTPUT.state).")
+@click.option("--vocab", type=click.Path(dir_okay=False),
+              help="Train the language stages over this vocabulary's ids only, as a bundle exported with it decodes.")
 @json_option
 def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, batch, checkpoint_every, rollout_tokens,
-                weights, seed, resume, as_json) -> None:
+                weights, seed, resume, vocab, as_json) -> None:
     """Distil a student from a frozen teacher (driving, then language, then on-policy).
 
     Progress goes to stderr; the checkpoint is rewritten atomically every --checkpoint-every
@@ -534,7 +542,8 @@ def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, ba
 
     options = TrainOptions(steps=steps, lr=lr, batch=batch, checkpoint_every=checkpoint_every, seed=seed,
                            rollout_tokens=rollout_tokens, weights=parse_weights(weights))
-    result = distill_files(teacher, student_profile, data_dir, output, stage, options, resume=resume, progress=progress)
+    result = distill_files(teacher, student_profile, data_dir, output, stage, options, resume=resume, vocab_path=vocab,
+                           progress=progress)
     last = {}
     for record in result.history:
         last[record.stage] = {"step": record.step, "loss": record.loss, **record.terms}
@@ -578,6 +587,7 @@ from rtvla_edge.signing.cli import keygen_cmd, sign_cmd  # noqa: E402 (registere
 main.add_command(keygen_cmd)
 main.add_command(sign_cmd)
 main.add_command(quantize_cmd)
+main.add_command(vocab_group)
 
 
 def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:

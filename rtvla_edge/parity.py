@@ -101,6 +101,9 @@ class ParityReport:
     # Manifest fields the runtime acts on (preprocessing, camera) that differ from the checkpoint's
     # config: the graphs may agree with torch and the car still drive on other pixels.
     manifest_mismatches: list[str] = field(default_factory=list)
+    # A pruned vocabulary: its size and how often the full head's unrestricted argmax fell outside
+    # it along the compared trajectory (reported, not a failure: the cost of pruning).
+    vocab: dict | None = None
 
     @property
     def passed(self) -> bool:
@@ -122,6 +125,7 @@ class ParityReport:
             "outputs": [asdict(o) for o in self.outputs],
             "checks": {k: asdict(v) for k, v in self.checks.items()},
             "manifest_mismatches": list(self.manifest_mismatches),
+            "vocab": self.vocab,
             "failures": self.failures(),
         }
 
@@ -133,6 +137,8 @@ class ParityReport:
             "max_abs": {o.name: o.max_abs for o in self.outputs},
             "max_error_m": {o.name: o.max_error_m for o in self.outputs if o.max_error_m is not None},
             "checks": {k: v.equal for k, v in self.checks.items()},
+            **({"vocab": {k: v for k, v in self.vocab["unrestricted_argmax"].items() if k != "first"}}
+               if self.vocab else {}),
         }
 
 
@@ -149,5 +155,9 @@ def format_report(report: ParityReport) -> str:
     for name, check in report.checks.items():
         verdict = "ok" if check.equal else f"FAIL at sample {check.first_mismatch[0]}, step {check.first_mismatch[1]}"
         lines.append(f"{name}: {check.samples} x {check.compared} tokens {verdict}")
+    if report.vocab:
+        out = report.vocab["unrestricted_argmax"]
+        lines.append(f"vocabulary ({report.vocab['size']} ids): the full head's unrestricted argmax fell outside it "
+                     f"at {out['outside']} of {out['steps']} steps ({out['share']:.1%})")
     lines.append("PASS" if report.passed else "FAIL: " + "; ".join(report.failures()))
     return "\n".join(lines)

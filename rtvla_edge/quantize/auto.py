@@ -57,7 +57,7 @@ def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_
     scratch = out.parent / f".{out.name}.auto-{uuid.uuid4().hex[:8]}"
     scratch.mkdir()
     try:
-        export_options = {k: options.pop(k) for k in ("opset", "tokenizer", "fuse_rope") if k in options}
+        export_options = {k: options.pop(k) for k in ("opset", "tokenizer", "fuse_rope", "vocab") if k in options}
         if source is None:
             source = scratch / "fp32"
             export_bundle(checkpoint, source, profile=options.get("profile"), images=options.get("images"),

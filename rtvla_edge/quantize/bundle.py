@@ -169,7 +169,7 @@ def export_quantized(checkpoint: str | Path, out: str | Path, *, precision: str,
     _check_target_precisions(GRAPH_PRECISION.get(precision, {}), options.get("target", "cpu"))
     out = Path(out)
     check_output_dir(out, force)
-    export_options = {k: options.pop(k) for k in ("opset", "tokenizer", "fuse_rope") if k in options}
+    export_options = {k: options.pop(k) for k in ("opset", "tokenizer", "fuse_rope", "vocab") if k in options}
     fp32_dir = out.parent / f".{out.name}.fp32-{uuid.uuid4().hex[:8]}"
     try:
         export_bundle(checkpoint, fp32_dir, profile=options.get("profile"), images=options.get("images"),

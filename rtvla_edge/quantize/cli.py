@@ -71,7 +71,7 @@ def run_quantized(*, source=None, checkpoint, output, precision, force, as_json,
                 result = export_quantized(checkpoint, output, precision=precision, force=force, progress=progress,
                                           **options)
             else:
-                for option in ("opset", "tokenizer", "fuse_rope"):
+                for option in ("opset", "tokenizer", "fuse_rope", "vocab"):
                     options.pop(option, None)
                 result = quantize_bundle(source, output, precision=precision, checkpoint=checkpoint, force=force,
                                          progress=progress, **options)

@@ -27,7 +27,9 @@ def driving_figures(expected: dict, found: dict) -> dict:
 
 def teacher_forced_logits(language: LanguageRunner, latents: np.ndarray, tokens: np.ndarray) -> np.ndarray:
     """(B, T, V) logits of the bundle's decoder when it is fed the reference's tokens: step t sees
-    [latents; prompt; tokens[:, :t]] through the KV cache, exactly as greedy decoding would."""
+    [latents; prompt; tokens[:, :t]] through the KV cache, exactly as greedy decoding would.
+    A pruned-vocabulary bundle reads positions and its V is the kept ids (`language.graph_ids`)."""
+    tokens = language.graph_ids(tokens, "reference tokens")
     kv = language.kv
     batch = latents.shape[0]
     kv.reserve(batch, latents.shape[1] + len(language.prompt_ids) + tokens.shape[1])
@@ -67,8 +69,11 @@ def student_figures(model, bundle: Bundle, samples: int, images=None, tokens: in
     latents = language.latents(expected["visual_tokens"])
     figures["resampler"] = {"latents_cosine_min": token_cosine(reference_latents, latents)["min"]}
 
-    reference = model.explain(visual, tokens, return_logits=True, stop_ids=())
-    ref_tokens, ref_logits = reference.tokens.numpy(), reference.step_logits.numpy()
+    # A pruned-vocabulary bundle is judged against its contract: the fp32 head restricted to its ids.
+    kept = None if language.vocab_ids is None else torch.from_numpy(language.vocab_ids)
+    reference = model.explain(visual, tokens, return_logits=True, stop_ids=(), keep_ids=kept)
+    ref_logits = reference.step_logits if kept is None else reference.step_logits[..., kept]
+    ref_tokens, ref_logits = reference.tokens.numpy(), ref_logits.numpy()
     greedy = language.generate(expected["visual_tokens"], tokens, stop_ids=())
     forced = teacher_forced_logits(language, latents, ref_tokens)
     figures["decoder"] = language_figures(ref_tokens, ref_logits, greedy.tokens, forced, clear_margin)
