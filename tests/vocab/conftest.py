@@ -66,13 +66,14 @@ def student(tiny_ckpt):
 
 
 @pytest.fixture(scope="session")
-def visual_tokens(student):
+def visual_tokens(student, tiny_bundle):
     import torch
 
     from rtvla_edge.parity_runs import driving_feed
+    from rtvla_edge.runtime.manifest import open_bundle
 
-    with torch.no_grad():
-        feed = driving_feed(student.cfg, SAMPLES, None)
+    with torch.no_grad():  # preprocessed as the bundle's manifest says, as parity does
+        feed = driving_feed(open_bundle(tiny_bundle), SAMPLES, None)
         return student(**{k: torch.from_numpy(v) for k, v in feed.items()})["visual_tokens"]
 
 

@@ -17,7 +17,7 @@ import torch
 from rtvla_edge.errors import ExportError, InputError, VocabError, VocabTokenizerError
 from rtvla_edge.exporters.decoder import lm_head
 from rtvla_edge.parity import format_report
-from rtvla_edge.parity_runs import PARITY_TOKENS, driving_feed
+from rtvla_edge.parity_runs import PARITY_TOKENS
 from rtvla_edge.runtime.language import KVDecoder, LanguageRunner, greedy
 from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.vocab import Vocabulary, outside_steps
