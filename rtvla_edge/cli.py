@@ -274,56 +274,6 @@ def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, provide
              + "".join(f"; wrote {path}" for path in (summary.video, summary.jsonl) if path))
 
 
-def _frames_option(ctx, param, value):
-    from rtvla_edge.explain import parse_frames
-
-    try:
-        return None if value is None else parse_frames(value)
-    except RtvlaError as exc:
-        raise click.BadParameter(str(exc)) from None
-
-
-@main.command("explain")
-@click.argument("log_dir", type=click.Path())
-@click.option("--bundle", required=True, type=click.Path(), help="The bundle that drove (or one to compare).")
-@click.option("--frames", callback=_frames_option, metavar="IDS",
-              help="Frame ids to explain, as logged, e.g. 3,5,10-12 [default: every frame].")
-@click.option("--max-tokens", type=click.IntRange(min=1), help="Tokens per commentary [default: the bundle's].")
-@providers_option
-@downgrade_option
-@json_option
-def explain_cmd(log_dir, bundle, frames, max_tokens, providers, allow_downgrade, as_json) -> None:
-    """Explain logged frames offline: commentary from the language branch (paper Sec. 4.5).
-
-    Re-runs the driving graph on each frame of a recorder dump to recover its visual tokens, then
-    decodes greedily. Text needs a bundle with a tokenizer; token ids are always shown.
-    `replay_error_m` is how far the re-computed path is from the logged one (0 for the same
-    frame, bundle and provider).
-
-    \b
-    rtvla-edge explain incident-log/ --bundle bundle
-    rtvla-edge explain incident-log/ --bundle bundle --frames 120-140 --max-tokens 40 --json
-    """
-    from rtvla_edge.explain import explain_log
-
-    results = [r.to_json() for r in explain_log(log_dir, bundle, frames=frames, max_new_tokens=max_tokens,
-                                                 providers=providers, allow_downgrade=allow_downgrade,
-                                                 progress=progress)]
-    lines = []
-    for r in results:
-        (x1, y1), (x2, y2) = r["target_points"]
-        lines.append(f"frame {r['frame_id']}  t={r['timestamp']:.3f} s  {r['speed_mps']:.1f} m/s  "
-                     f"target points ({x1:.1f}, {y1:.1f}) ({x2:.1f}, {y2:.1f}) m")
-        if r["text"] is not None:
-            lines.append(f"  {r['text']!r}")
-        lines.append(f"  tokens ({len(r['tokens'])}): {r['tokens']}")
-        per_token = f", {r['decode_ms_per_token']:.2f} ms/token" if r["decode_ms_per_token"] is not None else ""
-        replay = f", replay error {r['replay_error_m']:.3g} m" if r["replay_error_m"] is not None else ""
-        lines.append(f"  prefill {r['prefill_ms']:.1f} ms{per_token}{replay}")
-    emit({"log": str(log_dir), "bundle": str(bundle), "frames": results}, as_json,
-         "\n".join(lines) or f"{log_dir}: no frame to explain")
-
-
 @main.command("profile")
 @click.argument("bundle", type=click.Path(file_okay=False))
 @click.option("--teacher", type=click.Path(file_okay=False),
@@ -499,6 +449,11 @@ def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset
 
     return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *map(fmt, rows)])
 
+
+# Commands whose bodies live in their subpackage (imported last: they use the options above).
+from rtvla_edge.fleet.cli import explain_cmd  # noqa: E402
+
+main.add_command(explain_cmd)
 
 if __name__ == "__main__":
     sys.exit(main())

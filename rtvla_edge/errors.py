@@ -118,3 +118,25 @@ class OutputWriteError(RtvlaError):
 
     Nothing is left behind: outputs are written next to the target and renamed into place.
     """
+
+
+# --- fleet (jobs over many logs or samples, in-process or on Ray) -------------------------------
+class FleetError(RtvlaError):
+    """A fleet job (`explain` over many logs, `distill-data --teacher-targets`) cannot start or go on."""
+
+
+class EngineUnavailableError(FleetError):
+    """`--engine ray` without Ray installed (the `fleet` extra), or a Ray cluster that cannot be reached."""
+
+
+class ResultsFileError(FleetError):
+    """A results file is not one a fleet job wrote, is held by another run, or cannot be written."""
+
+
+class WorkerMismatchError(FleetError):
+    """A worker read another bundle or teacher than the driver did (a cluster node with other files)."""
+
+
+class TeacherTargetsError(DistillDataError):
+    """Teacher targets are missing or malformed, or were made by another teacher, from other data,
+    for another student size or at another KL temperature."""

@@ -92,7 +92,7 @@ def explain_log(log_dir: str | os.PathLike, bundle_dir: str | os.PathLike, *,
         explanation = explain_frame(runner, language, entry.image, entry.speed, entry.target_points,
                                     max_new_tokens=max_new_tokens)
         results.append(LoggedExplanation(entry.frame_id, entry.timestamp, entry.speed, entry.target_points,
-                                         explanation, _replay_error(entry, explanation.plan)))
+                                         explanation, replay_error(entry.plan.get("path"), explanation.plan)))
         if progress:
             progress(f"explain: frame {entry.frame_id} ({i}/{len(entries)}): {len(explanation.tokens)} tokens")
     return results
@@ -125,8 +125,8 @@ def select_frames(entries: list[LogEntry], spans: list[tuple[int, int]] | None) 
     return [e for e in entries if any(first <= e.frame_id <= last for first, last in spans)]
 
 
-def _replay_error(entry: LogEntry, plan: Plan) -> float | None:
-    logged = entry.plan.get("path")
+def replay_error(logged: object, plan: Plan) -> float | None:
+    """max |re-computed path - logged path| in metres; None when the log holds no path of this shape."""
     if not isinstance(logged, np.ndarray) or logged.shape != plan.path.shape:
         return None
     return float(np.abs(plan.path.astype(np.float64) - logged).max())

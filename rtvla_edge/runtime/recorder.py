@@ -208,6 +208,39 @@ class Recorder:
 
 def load_log(directory: str | os.PathLike) -> RecordedLog:
     """Read a log written by `Recorder.dump`, checking it against the format it claims."""
+    index = read_log_index(directory)
+    entries = [LogEntry(frame_id=f.frame_id, timestamp=f.timestamp, speed=f.speed, target_points=f.target_points,
+                        plan=f.plan, image=read_frame_image(f)) for f in index.frames]
+    return RecordedLog(entries=entries, fps=index.fps, created=index.created, jpeg_quality=index.jpeg_quality)
+
+
+@dataclass(frozen=True)
+class LoggedFrame:
+    """One frame's entry in a log, its image not yet decoded (`read_frame_image`)."""
+
+    frame_id: int
+    timestamp: float
+    speed: float
+    target_points: np.ndarray  # (2, 2) float64
+    plan: dict[str, PlanValue]
+    image_file: Path  # inside the log directory, checked to exist
+    where: str  # "<log.json>: frames[i]", for messages
+
+
+@dataclass(frozen=True)
+class LogIndex:
+    """A log's `log.json`, checked, without decoding any frame: what a fleet job needs to plan work."""
+
+    root: Path
+    index_file: Path
+    frames: list[LoggedFrame]  # oldest first
+    fps: float
+    created: str
+    jpeg_quality: int
+
+
+def read_log_index(directory: str | os.PathLike) -> LogIndex:
+    """Check a log's index and that every frame file it names lies inside the log and exists."""
     root = Path(directory)
     log_file = root / LOG_FILE
     if not root.is_dir():
@@ -229,9 +262,23 @@ def load_log(directory: str | os.PathLike) -> RecordedLog:
     created = _field(header, "created", str, log_file)
     jpeg_quality = _field(header, "jpeg_quality", int, log_file)
     frames = _field(header, "frames", list, log_file)
-
     entries = [_load_entry(root, log_file, i, raw) for i, raw in enumerate(frames)]
-    return RecordedLog(entries=entries, fps=float(fps), created=created, jpeg_quality=jpeg_quality)
+    return LogIndex(root=root, index_file=log_file, frames=entries, fps=float(fps), created=created,
+                    jpeg_quality=jpeg_quality)
+
+
+def read_frame_image(frame: LoggedFrame) -> np.ndarray:
+    """The frame's BGR image, decoded from its JPEG file."""
+    return decode_frame(frame.image_file.read_bytes(), frame.image_file, frame.where)
+
+
+def decode_frame(data: bytes, path: Path, where: str) -> np.ndarray:
+    """JPEG bytes of a logged frame -> (H, W, 3) uint8 BGR; a typed error if they do not decode."""
+    array = np.frombuffer(data, np.uint8)
+    image = cv2.imdecode(array, cv2.IMREAD_COLOR) if array.size else None
+    if image is None:
+        raise LogFormatError(f"{where}.image: {path} is not a readable JPEG image")
+    return image
 
 
 # --- writing ------------------------------------------------------------------------------------
@@ -279,7 +326,7 @@ def _fsync_directory(path: Path) -> None:
 
 
 # --- reading ------------------------------------------------------------------------------------
-def _load_entry(root: Path, log_file: Path, index: int, raw: object) -> LogEntry:
+def _load_entry(root: Path, log_file: Path, index: int, raw: object) -> LoggedFrame:
     where = f"{log_file}: frames[{index}]"
     if not isinstance(raw, dict):
         raise LogFormatError(f"{where}: expected an object, found {type(raw).__name__}")
@@ -310,28 +357,25 @@ def _load_entry(root: Path, log_file: Path, index: int, raw: object) -> LogEntry
             )
         plan[key] = value
 
-    return LogEntry(
+    return LoggedFrame(
         frame_id=frame_id,
         timestamp=float(timestamp),
         speed=float(speed),
         target_points=target_points,
         plan=plan,
-        image=_read_image(root, image_name, where),
+        image_file=_image_file(root, image_name, where),
+        where=where,
     )
 
 
-def _read_image(root: Path, name: str, where: str) -> np.ndarray:
+def _image_file(root: Path, name: str, where: str) -> Path:
     path = root / name
     resolved_root = root.resolve()
     if Path(name).is_absolute() or not path.resolve().is_relative_to(resolved_root):
         raise LogFormatError(f"{where}.image: {name!r} escapes the log directory {root}; expected a path inside it")
     if not path.is_file():
         raise LogFormatError(f"{where}.image: {path} is missing; expected the frame's JPEG file")
-    data = np.frombuffer(path.read_bytes(), np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if image is None:
-        raise LogFormatError(f"{where}.image: {path} is not a readable JPEG image")
-    return image
+    return path
 
 
 def _field(obj: dict, name: str, types: type | tuple[type, ...], where: object):
