@@ -22,6 +22,7 @@ cannot leave half its rows behind; the writer drops any row it already holds (`r
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Callable, Iterator
 
@@ -101,16 +102,11 @@ def _ray(items, worker_cls, worker_kwargs, options: EngineOptions, progress) -> 
         context = ray.data.DataContext.get_current()
         context.enable_progress_bars = False  # our summary says what happened; Ray's bars would fill stderr
         dataset = ray.data.from_items(items, override_num_blocks=math.ceil(len(items) / options.batch_size))
-        mapped = dataset.map_batches(
-            worker_cls,
-            fn_constructor_kwargs={"threads": options.threads, **worker_kwargs},
-            batch_size=options.batch_size,
-            batch_format="numpy",
-            compute=ray.data.ActorPoolStrategy(size=options.workers),
-            num_cpus=options.threads,
-            max_restarts=-1,
-            max_task_retries=MAX_TASK_RETRIES,
-        )
+        with warnings.catch_warnings():
+            # Ray 2.60-2.63 take max_restarts/max_task_retries only as `ray_remote_args` and warn that
+            # those go away in 2.64 (pyproject pins below it); the warning says nothing to our users.
+            warnings.filterwarnings("ignore", message="`ray_remote_args` is deprecated")
+            mapped = _map(ray, dataset, worker_cls, worker_kwargs, options)
         if progress:
             progress(f"ray: {len(items)} items on {options.workers} worker(s) x {options.threads} thread(s), "
                      f"cluster {ray.cluster_resources().get('CPU', 0):g} CPUs")
@@ -121,6 +117,19 @@ def _ray(items, worker_cls, worker_kwargs, options: EngineOptions, progress) -> 
     finally:
         if started:
             ray.shutdown()
+
+
+def _map(ray, dataset, worker_cls, worker_kwargs, options: EngineOptions):
+    return dataset.map_batches(
+        worker_cls,
+        fn_constructor_kwargs={"threads": options.threads, **worker_kwargs},
+        batch_size=options.batch_size,
+        batch_format="numpy",
+        compute=ray.data.ActorPoolStrategy(size=options.workers),
+        num_cpus=options.threads,
+        max_restarts=-1,
+        max_task_retries=MAX_TASK_RETRIES,
+    )
 
 
 def _connect(ray, address: str | None) -> bool:

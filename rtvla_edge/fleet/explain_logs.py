@@ -50,11 +50,13 @@ def explain_logs(log_dirs: Sequence[str | os.PathLike], bundle: str | os.PathLik
                  engine: EngineOptions = EngineOptions(), frames: list[tuple[int, int]] | None = None,
                  max_new_tokens: int | None = None, providers: tuple[str, ...] = ("cpu",),
                  allow_downgrade: bool = False, retry_failed: bool = False, progress: Callable[[str], None] | None = None,
-                 on_rows: Callable[[list[dict]], None] | None = None) -> FleetSummary:
+                 on_rows: Callable[[list[dict]], None] | None = None,
+                 worker: type[FrameExplainer] = FrameExplainer) -> FleetSummary:
     """Explain the selected frames of every log into `out`, skipping those it already holds.
 
     `on_rows` sees each batch of rows just after they are on disk (a progress hook; raising from it
-    stops the run cleanly, as an interrupt would).
+    stops the run cleanly, as an interrupt would). `worker` is the worker class, a FrameExplainer
+    or a subclass of it (one that post-processes rows, or one that dies on purpose in a test).
     """
     if not log_dirs:
         raise InputError("explain: expected at least one LOG_DIR")
@@ -83,7 +85,7 @@ def explain_logs(log_dirs: Sequence[str | os.PathLike], bundle: str | os.PathLik
                          "providers": tuple(providers), "allow_downgrade": allow_downgrade}
         done = failed = 0
         pending = set(planned)
-        for batch in run_batches(items, FrameExplainer, worker_kwargs, engine, progress):
+        for batch in run_batches(items, worker, worker_kwargs, engine, progress):
             rows = [json.loads(str(row)) for row in batch["row"]]
             written = results.append(rows)
             pending.difference_update(row["key"] for row in rows)

@@ -1,0 +1,82 @@
+"""The Ray engine on a local 2-CPU Ray: the local engine's rows, through a killed actor and an interrupt.
+
+One Ray start for the whole test session (it takes seconds on 2 cores); few, small runs.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+
+import pytest
+
+from rtvla_edge.fleet import EngineOptions, explain_logs
+from rtvla_edge.fleet.explainer import FrameExplainer
+from tests.fleet.conftest import MAX_TOKENS, assert_same_rows, read_rows
+
+ray = pytest.importorskip("ray", reason='Ray is the optional "fleet" extra: pip install "rtvla-edge[fleet]"')
+pytest.importorskip("ray.data", reason="Ray Data (ray[data]) is not installed")
+
+RAY = EngineOptions(engine="ray", workers=2, threads=1, batch_size=2)
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def local_rows(fleet_logs, tiny_bundle, tmp_path_factory):
+    out = tmp_path_factory.mktemp("local") / "results.jsonl"
+    explain_logs(fleet_logs, tiny_bundle, out, engine=EngineOptions(threads=1, batch_size=2),
+                 max_new_tokens=MAX_TOKENS)
+    return read_rows(out)
+
+
+def test_ray_rows_equal_the_local_engines_row_for_row(local_ray, local_rows, fleet_logs, tiny_bundle, tmp_path):
+    out = tmp_path / "results.jsonl"
+    summary = explain_logs(fleet_logs, tiny_bundle, out, engine=RAY, max_new_tokens=MAX_TOKENS)
+    assert (summary.done, summary.skipped, summary.failed) == (8, 0, 0)
+    rows = read_rows(out)
+    assert_same_rows(rows, local_rows)
+    assert len({r["worker"] for r in rows}) == 2  # both actors did work
+
+
+def test_a_killed_actor_is_replaced_and_its_batch_retried(local_ray, local_rows, fleet_logs, tiny_bundle, tmp_path):
+    marker = tmp_path / "killed"
+
+    class DiesOnce(FrameExplainer):
+        """Kills its own actor (ray.kill, restart allowed) in the middle of its first batch, once per test."""
+
+        def __call__(self, batch):
+            if not marker.exists():
+                marker.write_text(self.worker)
+                ray.kill(ray.get_runtime_context().current_actor, no_restart=False)
+                time.sleep(60)  # the kill lands before this returns
+            return super().__call__(batch)
+
+    out = tmp_path / "results.jsonl"
+    summary = explain_logs(fleet_logs, tiny_bundle, out, engine=RAY, max_new_tokens=MAX_TOKENS, worker=DiesOnce)
+    assert marker.exists()
+    assert (summary.done, summary.failed) == (8, 0)
+    assert_same_rows(read_rows(out), local_rows)  # nothing lost, nothing twice
+
+
+def test_a_rerun_after_an_interrupted_ray_run_does_only_the_rest(local_ray, local_rows, fleet_logs, tiny_bundle,
+                                                                tmp_path):
+    out = tmp_path / "results.jsonl"
+
+    def stop(rows):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        explain_logs(fleet_logs, tiny_bundle, out, engine=RAY, max_new_tokens=MAX_TOKENS, on_rows=stop)
+    first = len(read_rows(out))
+    assert 0 < first < 8
+    shutil.copy(out, tmp_path / "after-interrupt.jsonl")
+    rest = explain_logs(fleet_logs, tiny_bundle, out, engine=RAY, max_new_tokens=MAX_TOKENS)
+    assert (rest.done, rest.skipped) == (8 - first, first)
+    assert_same_rows(read_rows(out), local_rows)
