@@ -237,9 +237,13 @@ downgrade_option = click.option(
 @providers_option
 @downgrade_option
 @click.option("--force", is_flag=True, help="Replace existing output files.")
+@click.option("--record", type=click.Path(file_okay=False), metavar="LOG_DIR",
+              help="Also write a recorder dump for `rtvla-edge explain` (the model then sees each frame's JPEG).")
+@click.option("--record-max-frames", default=2000, show_default=True, type=click.IntRange(1),
+              help="The recorder's bound: a longer input keeps its last frames.")
 @json_option
 def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, providers, allow_downgrade, force,
-              as_json) -> None:
+              record, record_max_frames, as_json) -> None:
     """Drive a bundle over a video or a folder of frames (open loop): plans per frame, annotated video.
 
     Every frame gets the same ego speed and target points. One line per frame on stdout (JSON with
@@ -248,6 +252,7 @@ def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, provide
     \b
     rtvla-edge drive run.mp4 --bundle bundle -o annotated.mp4
     rtvla-edge drive frames/ --bundle bundle --json --speed 8 > plans.jsonl
+    rtvla-edge drive run.mp4 --bundle bundle --record incident-log/   # then: rtvla-edge explain incident-log/
     """
     from rtvla_edge.drive import drive
 
@@ -266,12 +271,14 @@ def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, provide
 
     summary = drive(input_path, bundle, video=out, jsonl=jsonl, force=force, speed=speed,
                     target_points=((x1, y1), (x2, y2)), fps=fps, providers=providers,
-                    allow_downgrade=allow_downgrade, on_frame=show, progress=progress)
+                    allow_downgrade=allow_downgrade, on_frame=show, progress=progress, record=record,
+                    record_max_frames=record_max_frames)
     latency = summary.latency_ms
     progress(f"drive: {summary.frames} frames in {summary.seconds:.1f} s on {', '.join(summary.providers)}; "
              f"latency p50 {latency['p50_ms']:.1f} / p99 {latency['p99_ms']:.1f} / max {latency['max_ms']:.1f} ms; "
              f"{summary.deadline_misses} over the {summary.deadline_ms:g} ms deadline"
-             + "".join(f"; wrote {path}" for path in (summary.video, summary.jsonl) if path))
+             + "".join(f"; wrote {path}" for path in (summary.video, summary.jsonl, summary.log) if path)
+             + (f" (its first {summary.log_dropped} frames dropped: --record-max-frames)" if summary.log_dropped else ""))
 
 
 @main.command("profile")

@@ -5,6 +5,12 @@ Every frame goes through `DrivingRunner.step` with a constant ego speed and fixe
 frame, not a closed-loop drive. Results: one record per frame (`on_frame`, and a JSON-lines file),
 an annotated video (`overlay.annotate`), and a summary of the runner's timing.
 
+`record`: also write a recorder dump (`runtime.recorder`), the input of `rtvla-edge explain`, so
+fleet-style logs can be made from any footage. As on the car (`carla_agent`), the model then drives
+on each frame's JPEG round trip, the pixels the log will give back, so explaining the log replays
+its plans exactly (`replay_error_m` 0). The recorder is a bounded ring buffer: a longer input keeps
+its last `record_max_frames` frames, and the summary says how many earlier ones it dropped.
+
 Torch-free: numpy, opencv, onnxruntime and the runtime package only.
 """
 
@@ -24,7 +30,9 @@ import numpy as np
 from rtvla_edge.config import CameraConfig
 from rtvla_edge.errors import ImageFolderError, OutputWriteError, VideoReadError
 from rtvla_edge.runtime.driving import DrivingRunner, Plan, check_speed, check_target_points
+from rtvla_edge.runtime.carla_agent import JPEG_QUALITY, as_recorded
 from rtvla_edge.runtime.overlay import annotate
+from rtvla_edge.runtime.recorder import Recorder
 from rtvla_edge.scenes import IMAGE_SUFFIXES
 
 DEFAULT_SPEED_MPS = 5.0
@@ -32,6 +40,7 @@ DEFAULT_TARGET_POINTS = ((10.0, 0.0), (30.0, 0.0))  # straight ahead, ego frame 
 DEFAULT_FOLDER_FPS = 20.0  # CARLA's rate; a folder of frames has no rate of its own
 VIDEO_FOURCC = "mp4v"
 PROGRESS_EVERY = 100  # frames
+DEFAULT_RECORD_FRAMES = 2000  # 100 s at 20 fps, ~0.3 GB of JPEGs at 1024 x 512
 
 
 @dataclass
@@ -56,6 +65,8 @@ class DriveSummary:
     providers: list[str]  # onnxruntime providers the driving session runs on
     video: str | None
     jsonl: str | None
+    log: str | None = None  # the recorder dump, when asked for
+    log_dropped: int = 0  # frames older than the recorder's bound, not in the log
 
 
 def open_frames(path: str | os.PathLike, fps: float | None = None) -> FrameSource:
@@ -204,13 +215,18 @@ def drive(input_path: str | os.PathLike, bundle_dir: str | os.PathLike, *, video
           jsonl: str | os.PathLike | None = None, force: bool = False, speed: float = DEFAULT_SPEED_MPS,
           target_points=DEFAULT_TARGET_POINTS, fps: float | None = None, providers: tuple[str, ...] = ("cpu",),
           allow_downgrade: bool = False, on_frame: Callable[[dict], None] | None = None,
-          progress: Callable[[str], None] | None = None) -> DriveSummary:
+          progress: Callable[[str], None] | None = None, record: str | os.PathLike | None = None,
+          record_max_frames: int = DEFAULT_RECORD_FRAMES) -> DriveSummary:
     """Run every frame of `input_path` through the bundle; write what was asked for.
 
     Outputs appear only when the whole input was processed: a failure leaves no partial file.
     """
     speed = check_speed(speed)  # before anything is opened: a bad argument fails fast
     target_points = check_target_points(np.asarray(target_points, dtype=np.float64))
+    log_dir = Path(record) if record is not None else None  # `record` is reused below for each frame's record
+    recorder = Recorder(max_frames=record_max_frames, jpeg_quality=JPEG_QUALITY) if log_dir is not None else None
+    if log_dir is not None and log_dir.exists() and not (log_dir.is_dir() and not any(log_dir.iterdir())):
+        raise OutputWriteError(f"--record {log_dir}: exists and is not an empty directory; a log is never overwritten")
     source = open_frames(input_path, fps)
     runner = DrivingRunner(bundle_dir, providers=providers, allow_downgrade=allow_downgrade)
     camera = CameraConfig(**runner.bundle.manifest["camera"])
@@ -230,7 +246,14 @@ def drive(input_path: str | os.PathLike, bundle_dir: str | os.PathLike, *, video
                      f"speed {speed:g} m/s, target points {target_points.tolist()}")
         count = 0
         for count, (name, frame) in enumerate(source.frames, start=1):
-            plan = runner.step(frame, speed, target_points)
+            seen = as_recorded(frame) if recorder is not None else frame
+            plan = runner.step(seen, speed, target_points)
+            if recorder is not None:
+                recorder.record(frame, frame_id=count - 1, timestamp=(count - 1) / source.fps, speed=speed,
+                                target_points=target_points,
+                                plan={"path": plan.path, "speed_waypoints": plan.speed_waypoints,
+                                      "latency_ms": plan.latency_ms, "inference_ms": plan.inference_ms,
+                                      "deadline_missed": plan.deadline_missed, "source": name})
             record = frame_record(count - 1, name, plan, speed, target_points)
             if jsonl_out:
                 jsonl_out.write(record)
@@ -243,6 +266,8 @@ def drive(input_path: str | os.PathLike, bundle_dir: str | os.PathLike, *, video
                                          target_points=target_points))
             if progress and count % PROGRESS_EVERY == 0:
                 progress(f"drive: {count} frames, {count / (time.perf_counter() - start):.1f} frames/s")
+        if recorder is not None:
+            recorder.dump(log_dir)  # atomic, like the other outputs; before them, so a failed dump leaves none
         for output in outputs:
             output.close(commit=True)
         committed = True
@@ -259,4 +284,6 @@ def drive(input_path: str | os.PathLike, bundle_dir: str | os.PathLike, *, video
         latency_ms=asdict(stats.latency), inference_ms=asdict(stats.inference),
         providers=list(runner.status.in_use),
         video=str(video) if video is not None else None, jsonl=str(jsonl) if jsonl is not None else None,
+        log=str(log_dir) if log_dir is not None else None,
+        log_dropped=max(0, count - len(recorder)) if recorder is not None else 0,
     )
