@@ -223,6 +223,11 @@ providers_option = click.option(
 downgrade_option = click.option(
     "--allow-downgrade", is_flag=True, help="Run on the next provider when a requested one does not load (logged).")
 
+# Commands whose bodies live in their subpackage: imported here, after the shared options they use.
+from rtvla_edge.fleet.cli import engine_from, engine_options, explain_cmd  # noqa: E402
+
+main.add_command(explain_cmd)
+
 
 @main.command("drive")
 @click.argument("input_path", metavar="INPUT", type=click.Path())
@@ -388,9 +393,11 @@ def demo_cmd(budget, as_json) -> None:
               help="A loss weight or the KL temperature: gt, vision, query, waypoint, language_gt, kl, temperature.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Student and projection init, batch order.")
 @click.option("--resume", is_flag=True, help="Continue the run saved at OUTPUT (and OUTPUT.state).")
+@click.option("--teacher-targets", type=click.Path(file_okay=False), metavar="OUT",
+              help="Stored teacher targets (`distill-data --teacher-targets`): stages 1 and 2 read them, no teacher forward.")
 @json_option
 def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, batch, checkpoint_every, rollout_tokens,
-                weights, seed, resume, as_json) -> None:
+                weights, seed, resume, teacher_targets, as_json) -> None:
     """Distil a student from a frozen teacher (driving, then language, then on-policy).
 
     Progress goes to stderr; the checkpoint is rewritten atomically every --checkpoint-every
@@ -408,7 +415,8 @@ def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, ba
 
     options = TrainOptions(steps=steps, lr=lr, batch=batch, checkpoint_every=checkpoint_every, seed=seed,
                            rollout_tokens=rollout_tokens, weights=parse_weights(weights))
-    result = distill_files(teacher, student_profile, data_dir, output, stage, options, resume=resume, progress=progress)
+    result = distill_files(teacher, student_profile, data_dir, output, stage, options, resume=resume,
+                           teacher_targets=teacher_targets, progress=progress)
     last = {}
     for record in result.history:
         last[record.stage] = {"step": record.step, "loss": record.loss, **record.terms}
@@ -420,31 +428,55 @@ def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, ba
 
 
 @main.command("distill-data")
-@click.option("--synthetic", "samples", required=True, type=click.IntRange(1), help="Number of synthetic samples to write.")
-@click.option("-o", "--output", required=True, type=click.Path(file_okay=False), help="New data folder.")
+@click.option("--synthetic", "samples", type=click.IntRange(1), help="Number of synthetic samples to write.")
+@click.option("-o", "--output", type=click.Path(file_okay=False), help="New data folder (with --synthetic).")
 @click.option("--student-profile", default="rtvla-small", show_default=True, metavar="NAME_OR_TOML")
 @click.option("--teacher-profile", default="simlingo", show_default=True, metavar="NAME_OR_TOML")
 @click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--teacher", type=click.Path(dir_okay=False), help="With --teacher-targets: the frozen teacher's checkpoint.")
+@click.option("--data", "data_dir", type=click.Path(file_okay=False), help="With --teacher-targets: the data folder.")
+@click.option("--teacher-targets", type=click.Path(file_okay=False), metavar="OUT",
+              help="Run the teacher once per sample of --data and store its targets in this new folder.")
+@click.option("--top-k", default=64, show_default=True, type=click.IntRange(1),
+              help="Teacher logits kept per answer token (with their log-sum-exp); >= the vocabulary keeps whole rows.")
+@click.option("--temperature", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="The KL temperature the targets are for (`distill --weight temperature=...`).")
+@engine_options
 @json_option
-def distill_data_cmd(samples, output, student_profile, teacher_profile, seed, as_json) -> None:
-    """Write a synthetic distillation data folder (frames, ego state, waypoints, commentary).
+def distill_data_cmd(samples, output, student_profile, teacher_profile, seed, teacher, data_dir, teacher_targets, top_k,
+                     temperature, engine, address, workers, threads, batch_size, as_json) -> None:
+    """Write a synthetic distillation data folder, or the teacher's targets for one.
 
-    Images are stored at the student's and the teacher's input sizes, so the folder fits that pair.
+    --synthetic N -o DIR: frames, ego state, waypoints, commentary; images stored at the student's
+    and the teacher's input sizes, so the folder fits that pair. --teacher T.pt --data DIR
+    --teacher-targets OUT: the frozen teacher run once per sample (here or on Ray), stored for
+    `distill --teacher-targets OUT`.
 
     \b
     rtvla-edge distill-data --synthetic 64 -o data --student-profile rtvla-tiny --teacher-profile simlingo-tiny
+    rtvla-edge distill-data --teacher teacher.pt --data data --teacher-targets targets --student-profile rtvla-tiny
+    rtvla-edge distill-data --teacher teacher.pt --data data --teacher-targets targets --engine ray --workers 4
     """
+    if teacher_targets is not None:
+        from rtvla_edge.fleet.cli import run_teacher_targets
+
+        if samples is not None or output is not None:
+            raise click.UsageError("--teacher-targets works on an existing --data folder; --synthetic/-o make one")
+        return run_teacher_targets(teacher, data_dir, teacher_targets, student_profile, top_k, temperature,
+                                   engine_from(engine, address, workers, threads, batch_size), as_json)
+    if samples is None or output is None:
+        raise click.UsageError("give --synthetic N -o DIR (a data folder) or --teacher, --data and --teacher-targets")
     from rtvla_edge.distill.data import SyntheticData, write_folder
     from rtvla_edge.distill.trainer import check_pair
     from rtvla_edge.profiles import load_profile
 
-    student, teacher = load_profile(student_profile), load_profile(teacher_profile)
-    check_pair(student.config, teacher.config, student_profile, teacher_profile)
-    data = SyntheticData(samples, student.config, teacher.config, seed=seed)
-    path = write_folder(output, data, source=f"synthetic seed {seed} for {student.name} / {teacher.name}")
+    student, teacher_cfg = load_profile(student_profile), load_profile(teacher_profile)
+    check_pair(student.config, teacher_cfg.config, student_profile, teacher_profile)
+    data = SyntheticData(samples, student.config, teacher_cfg.config, seed=seed)
+    path = write_folder(output, data, source=f"synthetic seed {seed} for {student.name} / {teacher_cfg.name}")
     result = {"data": str(path), "samples": samples, "student_hw": list(student.config.preprocess.resize_hw),
-              "teacher_hw": list(teacher.config.preprocess.resize_hw)}
-    emit(result, as_json, f"wrote {path}: {samples} synthetic samples for {student.name} / {teacher.name}")
+              "teacher_hw": list(teacher_cfg.config.preprocess.resize_hw)}
+    emit(result, as_json, f"wrote {path}: {samples} synthetic samples for {student.name} / {teacher_cfg.name}")
 
 
 def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset()) -> str:
@@ -456,11 +488,6 @@ def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset
 
     return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *map(fmt, rows)])
 
-
-# Commands whose bodies live in their subpackage (imported last: they use the options above).
-from rtvla_edge.fleet.cli import explain_cmd  # noqa: E402
-
-main.add_command(explain_cmd)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -144,7 +144,11 @@ class SyntheticData(Sequence):
 
 # --- batches ---------------------------------------------------------------------------------------
 def collate(samples: Sequence[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
-    """Stack samples into a batch; commentary is cut or padded to the longest answer in the batch."""
+    """Stack samples into a batch; commentary is cut or padded to the longest answer in the batch.
+
+    Keys beyond the sample contract (stored teacher targets, `targets.py`) are stacked too; those
+    indexed by answer token (`teacher_answer_*`) are cut or padded along it like the commentary.
+    """
     longest = max(int(s["commentary_mask"].sum()) for s in samples)
     batch = {key: torch.from_numpy(np.stack([s[key] for s in samples])) for key in STACKED_KEYS}
     ids = np.full((len(samples), longest), PAD_ID, np.int64)
@@ -153,6 +157,11 @@ def collate(samples: Sequence[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]
         n = int(s["commentary_mask"].sum())
         ids[row, :n], mask[row, :n] = s["commentary_ids"][:n], True
     batch["commentary_ids"], batch["commentary_mask"] = torch.from_numpy(ids), torch.from_numpy(mask)
+    for key in samples[0].keys() - set(KEYS):
+        rows = [s[key] for s in samples]
+        if key.startswith("teacher_answer_"):  # padding is never read: every loss masks it out
+            rows = [np.pad(r[:longest], [(0, longest - min(len(r), longest))] + [(0, 0)] * (r.ndim - 1)) for r in rows]
+        batch[key] = torch.from_numpy(np.stack(rows))
     return batch
 
 

@@ -126,6 +126,21 @@ def kl_loss(student_logits, teacher_logits, temperature: float) -> torch.Tensor:
     return temperature ** 2 * kl / student_logits.shape[0]
 
 
+def sparse_kl_loss(student_logits, teacher_ids, teacher_logits, teacher_lse, temperature: float) -> torch.Tensor:
+    """L_kl with the teacher known on a support K_i per row (stored top-k targets, `targets.py`).
+
+    student_logits (|M|, V); teacher_ids (|M|, k) int64; teacher_logits (|M|, k) the raw Z^T at
+    those ids; teacher_lse (|M|,) logsumexp(Z^T_i / tau) over the whole row. Then
+    log P^T_i(v) = Z^T_iv / tau - lse_i is exact, and each kept term P^T (log P^T - log P^S) is the
+    one `kl_loss` sums; the teacher's mass outside K_i is left out. With K_i the whole vocabulary
+    this is `kl_loss` (the same terms, summed in another order).
+    """
+    log_p_teacher = teacher_logits / temperature - teacher_lse[:, None]  # (|M|, k)
+    log_p_student = F.log_softmax(student_logits / temperature, dim=-1).gather(1, teacher_ids)  # (|M|, k)
+    kl = (log_p_teacher.exp() * (log_p_teacher - log_p_student)).sum()
+    return temperature ** 2 * kl / student_logits.shape[0]
+
+
 def driving_loss(student: DrivingFeatures, teacher: DrivingFeatures, gt_path, gt_speed_waypoints,
                  w: LossWeights) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_driving = lambda_g L_gt + lambda_v L_vision + lambda_q L_query + lambda_w L_waypoint.
@@ -157,8 +172,11 @@ def language_loss(student: TextStates, teacher: TextStates,
     spans = align_answer_spans(student.target_mask, teacher.target_mask)
     row_of = student.target_mask.flatten().cumsum(0) - 1  # flat (sample, position) -> its row in `rows`
     aligned = rows[row_of[spans.batch * student.target_mask.shape[1] + spans.student]]  # (|M|, V)
-    terms = {"language_gt": language_gt_loss(rows, student.targets[batch, positions]),
-             "kl": kl_loss(aligned, teacher.logits_at(spans.batch, spans.teacher), w.temperature)}
+    if hasattr(teacher, "kl_from"):  # stored targets (`targets.CachedTeacherText`) compute their own KL
+        kl = teacher.kl_from(aligned, spans.batch, spans.teacher, w.temperature)
+    else:
+        kl = kl_loss(aligned, teacher.logits_at(spans.batch, spans.teacher), w.temperature)
+    terms = {"language_gt": language_gt_loss(rows, student.targets[batch, positions]), "kl": kl}
     total = w.language_gt * terms["language_gt"] + w.kl * terms["kl"]
     return total, {k: v.detach() for k, v in terms.items()}
 

@@ -1,5 +1,6 @@
 """The loss one training step computes, per stage: (student, teacher, phi, batch, options) -> (loss, terms).
 
+Stages 1 and 2 read the teacher's stored targets instead when the batch carries them (`targets.py`).
 The teacher runs without gradients in every stage; so does whatever a stage keeps frozen, which
 both saves the memory of its activations and guarantees it cannot receive a gradient.
 """
@@ -17,6 +18,7 @@ from rtvla_edge.distill.features import (
 )
 from rtvla_edge.distill.losses import aligned_kl_loss, driving_loss, language_loss
 from rtvla_edge.distill.schedule import TrainOptions
+from rtvla_edge.distill.targets import CachedTeacherText, cached_driving_features
 from rtvla_edge.models.decoder import greedy_generate
 
 Terms = dict[str, torch.Tensor]
@@ -27,7 +29,10 @@ def driving_step(student, teacher, projections, batch, options: TrainOptions) ->
     out = student(batch["image"], batch["speed"], batch["target_points"])
     visual, queries = projections(out["visual_tokens"], out["query_outputs"])
     mine = DrivingFeatures(out["path"], out["speed_waypoints"], visual, queries)
-    theirs = teacher_driving_features(teacher, batch["teacher_image"], batch["speed"], batch["target_points"])
+    if "teacher_queries" in batch:  # stored teacher targets (`targets.py`): no teacher forward
+        theirs = cached_driving_features(batch)
+    else:
+        theirs = teacher_driving_features(teacher, batch["teacher_image"], batch["speed"], batch["target_points"])
     return driving_loss(mine, theirs, batch["path"], batch["speed_waypoints"], options.weights)
 
 
@@ -35,7 +40,11 @@ def language_step(student, teacher, projections, batch, options: TrainOptions) -
     """Stage 2: L_language, both models teacher-forced on the ground-truth commentary."""
     answer, mask = batch["commentary_ids"], batch["commentary_mask"]
     mine = student_text_states(student, frozen_visual_tokens(student, batch["image"]), answer, mask)
-    theirs = teacher_text_states(teacher, batch["teacher_image"], batch["speed"], batch["target_points"], answer, mask)
+    if "teacher_answer_ids" in batch:  # stored teacher targets
+        theirs = CachedTeacherText(batch)
+    else:
+        theirs = teacher_text_states(teacher, batch["teacher_image"], batch["speed"], batch["target_points"], answer,
+                                     mask)
     return language_loss(mine, theirs, options.weights)
 
 

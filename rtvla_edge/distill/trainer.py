@@ -94,9 +94,14 @@ def distill(student, teacher, data: Sequence[dict], output, stages: Sequence[str
 
 
 def distill_files(teacher_path, student_profile: str, data_dir, output, stage: str, options: TrainOptions, *,
-                  resume: bool = False, progress: Callable[[str], None] | None = None) -> DistillResult:
+                  resume: bool = False, teacher_targets=None,
+                  progress: Callable[[str], None] | None = None) -> DistillResult:
     """`rtvla-edge distill`: load and check the teacher, the data and (with `resume`) the run to
-    continue, or start a seeded random student of `student_profile`; then `distill`."""
+    continue, or start a seeded random student of `student_profile`; then `distill`.
+
+    `teacher_targets`: a folder from `distill-data --teacher-targets`, read instead of running the
+    teacher in stages 1 and 2; refused unless made by this teacher file, from this data folder,
+    for this student's visual token count and at this run's KL temperature."""
     from rtvla_edge.checkpoint import load_checkpoint
     from rtvla_edge.models import init_random
     from rtvla_edge.profiles import load_profile
@@ -109,6 +114,8 @@ def distill_files(teacher_path, student_profile: str, data_dir, output, stage: s
     check_pair(profile.config, teacher.config, student_profile, teacher_path)
     data = DataFolder(data_dir)
     check_data(data, profile.config, teacher.config, str(data_dir))
+    if teacher_targets is not None:
+        data = with_teacher_targets(data, teacher_targets, teacher_path, data_dir, profile.config, options)
     state = None
     if resume:
         state = load_state(state_path(output))
@@ -120,9 +127,29 @@ def distill_files(teacher_path, student_profile: str, data_dir, output, stage: s
         student = loaded.model
     else:
         student = init_random(profile.config, seed=options.seed)
-    metadata = {"profile": profile.name, "profile_source": profile.source, "teacher": str(teacher_path)}
+    metadata = {"profile": profile.name, "profile_source": profile.source, "teacher": str(teacher_path),
+                **({"teacher_targets": str(teacher_targets)} if teacher_targets is not None else {})}
     return distill(student, teacher.model, data, output, stage_plan(stage), options, metadata=metadata,
                    resume=state, progress=progress)
+
+
+def with_teacher_targets(data: DataFolder, targets_dir, teacher_path, data_dir, student: StudentConfig,
+                         options: TrainOptions):
+    """`data` with each sample's stored teacher targets, once they are shown to belong to this run."""
+    from rtvla_edge.distill.targets import TeacherTargets, WithTargets, data_sha256
+    from rtvla_edge.runtime.manifest import sha256_file
+
+    targets = TeacherTargets(targets_dir)
+    targets.check(teacher_sha256=sha256_file(Path(teacher_path)), data_sha256=data_sha256(data_dir),
+                  student_tokens=visual_token_count(student), temperature=options.weights.temperature,
+                  teacher=str(teacher_path), data=str(data_dir))
+    return WithTargets(data, targets)
+
+
+def visual_token_count(student: StudentConfig) -> int:
+    """N_s: the student's visual tokens, one per patch (what L_vision pools V^T to)."""
+    h, w = student.grid_hw
+    return h * w
 
 
 def check_pair(student, teacher, student_name, teacher_name) -> None:

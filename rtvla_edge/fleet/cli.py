@@ -118,3 +118,17 @@ def _explain_one(log_dir, bundle, frames, max_tokens, providers, allow_downgrade
         lines.append(f"  prefill {r['prefill_ms']:.1f} ms{per_token}{replay}")
     emit({"log": str(log_dir), "bundle": str(bundle), "frames": results}, as_json,
          "\n".join(lines) or f"{log_dir}: no frame to explain")
+
+
+def run_teacher_targets(teacher, data_dir, out, student_profile, top_k, temperature, engine, as_json) -> None:
+    """The body of `distill-data --teacher-targets` (its options live with the command in rtvla_edge.cli)."""
+    from rtvla_edge.fleet.teacher_targets import teacher_targets
+
+    if teacher is None or data_dir is None:
+        raise click.UsageError("--teacher-targets needs --teacher T.pt and --data DIR")
+    summary = teacher_targets(teacher, data_dir, out, student_profile, engine=engine, top_k=top_k,
+                              temperature=temperature, progress=progress)
+    emit(summary.to_json(), as_json,
+         f"wrote {summary.directory}: teacher targets for {summary.samples} samples in {summary.seconds:.1f} s "
+         f"({summary.engine} engine, {summary.workers} worker(s)); top {summary.top_k} logits keep "
+         f"{summary.kept_mass['mean']:.4f} of the teacher's probability on average (min {summary.kept_mass['min']:.4f})")

@@ -8,6 +8,8 @@ from __future__ import annotations
 import shutil
 import time
 
+import numpy as np
+
 import pytest
 
 from rtvla_edge.fleet import EngineOptions, explain_logs
@@ -80,3 +82,24 @@ def test_a_rerun_after_an_interrupted_ray_run_does_only_the_rest(local_ray, loca
     rest = explain_logs(fleet_logs, tiny_bundle, out, engine=RAY, max_new_tokens=MAX_TOKENS)
     assert (rest.done, rest.skipped) == (8 - first, first)
     assert_same_rows(read_rows(out), local_rows)
+
+
+def test_teacher_targets_on_ray_equal_the_local_engines(local_ray, tmp_path):
+    from rtvla_edge.checkpoint import init_checkpoint
+    from rtvla_edge.distill.data import SyntheticData, write_folder
+    from rtvla_edge.distill.targets import KEYS, TeacherTargets
+    from rtvla_edge.fleet.teacher_targets import teacher_targets
+    from rtvla_edge.profiles import load_profile
+
+    data = write_folder(tmp_path / "data", SyntheticData(6, load_profile("rtvla-tiny").config,
+                                                        load_profile("simlingo-tiny").config), source="test")
+    init_checkpoint("simlingo-tiny", tmp_path / "teacher.pt", seed=1)
+    made = {}
+    for name, engine in (("local", EngineOptions(threads=1, batch_size=2)), ("ray", RAY)):
+        summary = teacher_targets(tmp_path / "teacher.pt", data, tmp_path / name, "rtvla-tiny", engine=engine, top_k=16)
+        assert summary.samples == 6
+        made[name] = TeacherTargets(tmp_path / name)
+    for i in range(6):
+        local, remote = made["local"][i], made["ray"][i]
+        for key in KEYS:
+            assert np.array_equal(local[key], remote[key]), (i, key)
