@@ -16,5 +16,7 @@
 from rtvla_edge.fleet.engine import ENGINES, EngineOptions, run_batches
 from rtvla_edge.fleet.explain_logs import FleetSummary, explain_logs
 from rtvla_edge.fleet.results import ResultsFile
+from rtvla_edge.fleet.teacher_targets import TargetsSummary, teacher_targets
 
-__all__ = ["ENGINES", "EngineOptions", "FleetSummary", "ResultsFile", "explain_logs", "run_batches"]
+__all__ = ["ENGINES", "EngineOptions", "FleetSummary", "ResultsFile", "TargetsSummary", "explain_logs",
+           "run_batches", "teacher_targets"]
