@@ -123,3 +123,29 @@ def test_cli_fleet_form(fleet_logs, tiny_bundle, tmp_path, monkeypatch):
     with pytest.raises(EngineUnavailableError):
         from rtvla_edge.fleet.engine import import_ray
         import_ray()
+
+
+def test_the_explain_job_runs_without_torch(fleet_logs, tiny_bundle, tmp_path):
+    """A node that only explains needs the runtime install (no torch, no onnx), as a vehicle image."""
+    import subprocess
+    import textwrap
+    from pathlib import Path
+
+    script = textwrap.dedent("""
+        import importlib.abc, sys
+
+        class Blocker(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in {"torch", "onnx", "onnxscript", "timm", "torchvision", "ray"}:
+                    raise ModuleNotFoundError(f"No module named {name!r} (blocked)")
+
+        sys.meta_path.insert(0, Blocker())
+        from rtvla_edge.fleet import EngineOptions, explain_logs
+        summary = explain_logs(sys.argv[3:], sys.argv[1], sys.argv[2], engine=EngineOptions(threads=1), max_new_tokens=2)
+        print(summary.done)
+    """)
+    done = subprocess.run([sys.executable, "-c", script, str(tiny_bundle), str(tmp_path / "r.jsonl"),
+                           str(fleet_logs[1])], cwd=Path(__file__).resolve().parents[2], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["2"]
