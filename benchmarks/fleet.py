@@ -200,6 +200,11 @@ def main() -> None:
     print(f"  Ray's per-frame overhead (ray 1x2 - local 1x2, marginal): {explain['ray_overhead_ms_per_frame']} ms")
     print(f"  per worker: {memory['worker_rss_growth_mb']} MB RSS for a bundle of {memory['bundle_files_mb']} MB; "
           f"the driver appends {record['driver_append_rows_per_s']} rows/s")
+    per_core = explain["local 1x1"]["frames_per_s_marginal"]
+    print(f"  expected on N machines of C cores, 1-thread workers: about N x C x {per_core:.2f} frames/s (frames are "
+          f"independent, each worker holds its own sessions), until the driver's {record['driver_append_rows_per_s']} "
+          f"rows/s or the shared storage feeding every frame's JPEG to the workers is the limit; memory per "
+          f"node C x {memory['worker_rss_growth_mb']:.0f} MB")
     d = distill
     print(f"\ndistillation stage 1, {d['student']} from {d['teacher']}, batch {d['batch']}, {d['steps']} steps, "
           f"{d['torch_threads']} torch threads (median step after the first):")

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rtvla_edge.errors import InputError, LogFormatError
 from rtvla_edge.explain import select_frames
 from rtvla_edge.runtime.recorder import LoggedFrame, LogIndex, read_log_index
 
@@ -37,13 +38,19 @@ class PlannedLog:
 def plan_log(directory: str | os.PathLike, spans: list[tuple[int, int]] | None = None) -> PlannedLog:
     """Check a log's index, hash its content and pick the frames in `spans` (all when None)."""
     index = read_log_index(directory)
-    digest = hashlib.sha256(index.index_file.read_bytes())
-    frame_hashes = []
-    for frame in index.frames:
-        frame_hash = hashlib.sha256(frame.image_file.read_bytes())
-        frame_hashes.append(frame_hash.hexdigest())
-        digest.update(frame_hash.digest())
-    chosen = {id(f) for f in select_frames(index.frames, spans)}
+    try:
+        digest = hashlib.sha256(index.index_file.read_bytes())
+        frame_hashes = []
+        for frame in index.frames:
+            frame_hash = hashlib.sha256(frame.image_file.read_bytes())
+            frame_hashes.append(frame_hash.hexdigest())
+            digest.update(frame_hash.digest())
+    except OSError as exc:
+        raise LogFormatError(f"{directory}: could not read the log to hash it ({exc})") from None
+    try:
+        chosen = {id(f) for f in select_frames(index.frames, spans)}
+    except InputError as exc:
+        raise InputError(f"{directory}: {exc}") from None
     return PlannedLog(index, digest.hexdigest(), frame_hashes,
                       [i for i, f in enumerate(index.frames) if id(f) in chosen])
 

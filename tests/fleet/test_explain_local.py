@@ -149,3 +149,11 @@ def test_the_explain_job_runs_without_torch(fleet_logs, tiny_bundle, tmp_path):
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == ["2"]
+
+
+def test_frames_that_a_log_lacks_name_the_log(fleet_logs, tiny_bundle, tmp_path):
+    from rtvla_edge.errors import InputError
+
+    with pytest.raises(InputError, match=r"log1: --frames: no logged frame has id 20 \(the log holds frames 0-10\)"):
+        explain_logs(fleet_logs, tiny_bundle, tmp_path / "r.jsonl", engine=LOCAL, frames=[(20, 20)])
+    assert not (tmp_path / "r.jsonl").exists()

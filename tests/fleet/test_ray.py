@@ -47,6 +47,13 @@ def test_ray_rows_equal_the_local_engines_row_for_row(local_ray, local_rows, fle
     assert len({r["worker"] for r in rows}) == 2  # both actors did work
 
 
+def test_a_pool_larger_than_the_cluster_is_refused_before_it_waits(local_ray, fleet_logs, tiny_bundle, tmp_path):
+    from rtvla_edge.errors import FleetError
+
+    with pytest.raises(FleetError, match=r"--workers 3 x --threads-per-worker 1 = 3 CPUs, but the Ray cluster has 2"):
+        explain_logs(fleet_logs, tiny_bundle, tmp_path / "r.jsonl", engine=EngineOptions(engine="ray", workers=3))
+
+
 def test_a_killed_actor_is_replaced_and_its_batch_retried(local_ray, local_rows, fleet_logs, tiny_bundle, tmp_path):
     marker = tmp_path / "killed"
 
