@@ -297,6 +297,11 @@ providers_option = click.option(
 downgrade_option = click.option(
     "--allow-downgrade", is_flag=True, help="Run on the next provider when a requested one does not load (logged).")
 
+# Commands whose bodies live in their subpackage: imported here, after the shared options they use.
+from rtvla_edge.fleet.cli import engine_from, engine_options, explain_cmd  # noqa: E402
+
+main.add_command(explain_cmd)
+
 
 @main.command("drive")
 @click.argument("input_path", metavar="INPUT", type=click.Path())
@@ -311,9 +316,13 @@ downgrade_option = click.option(
 @providers_option
 @downgrade_option
 @click.option("--force", is_flag=True, help="Replace existing output files.")
+@click.option("--record", type=click.Path(file_okay=False), metavar="LOG_DIR",
+              help="Also write a recorder dump for `rtvla-edge explain` (the model then sees each frame's JPEG).")
+@click.option("--record-max-frames", default=2000, show_default=True, type=click.IntRange(1),
+              help="The recorder's bound: a longer input keeps its last frames.")
 @json_option
 def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, providers, allow_downgrade, force,
-              as_json) -> None:
+              record, record_max_frames, as_json) -> None:
     """Drive a bundle over a video or a folder of frames (open loop): plans per frame, annotated video.
 
     Every frame gets the same ego speed and target points. One line per frame on stdout (JSON with
@@ -322,6 +331,7 @@ def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, provide
     \b
     rtvla-edge drive run.mp4 --bundle bundle -o annotated.mp4
     rtvla-edge drive frames/ --bundle bundle --json --speed 8 > plans.jsonl
+    rtvla-edge drive run.mp4 --bundle bundle --record incident-log/   # then: rtvla-edge explain incident-log/
     """
     from rtvla_edge.drive import drive
 
@@ -340,62 +350,14 @@ def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, provide
 
     summary = drive(input_path, bundle, video=out, jsonl=jsonl, force=force, speed=speed,
                     target_points=((x1, y1), (x2, y2)), fps=fps, providers=providers,
-                    allow_downgrade=allow_downgrade, on_frame=show, progress=progress)
+                    allow_downgrade=allow_downgrade, on_frame=show, progress=progress, record=record,
+                    record_max_frames=record_max_frames)
     latency = summary.latency_ms
     progress(f"drive: {summary.frames} frames in {summary.seconds:.1f} s on {', '.join(summary.providers)}; "
              f"latency p50 {latency['p50_ms']:.1f} / p99 {latency['p99_ms']:.1f} / max {latency['max_ms']:.1f} ms; "
              f"{summary.deadline_misses} over the {summary.deadline_ms:g} ms deadline"
-             + "".join(f"; wrote {path}" for path in (summary.video, summary.jsonl) if path))
-
-
-def _frames_option(ctx, param, value):
-    from rtvla_edge.explain import parse_frames
-
-    try:
-        return None if value is None else parse_frames(value)
-    except RtvlaError as exc:
-        raise click.BadParameter(str(exc)) from None
-
-
-@main.command("explain")
-@click.argument("log_dir", type=click.Path())
-@click.option("--bundle", required=True, type=click.Path(), help="The bundle that drove (or one to compare).")
-@click.option("--frames", callback=_frames_option, metavar="IDS",
-              help="Frame ids to explain, as logged, e.g. 3,5,10-12 [default: every frame].")
-@click.option("--max-tokens", type=click.IntRange(min=1), help="Tokens per commentary [default: the bundle's].")
-@providers_option
-@downgrade_option
-@json_option
-def explain_cmd(log_dir, bundle, frames, max_tokens, providers, allow_downgrade, as_json) -> None:
-    """Explain logged frames offline: commentary from the language branch (paper Sec. 4.5).
-
-    Re-runs the driving graph on each frame of a recorder dump to recover its visual tokens, then
-    decodes greedily. Text needs a bundle with a tokenizer; token ids are always shown.
-    `replay_error_m` is how far the re-computed path is from the logged one (0 for the same
-    frame, bundle and provider).
-
-    \b
-    rtvla-edge explain incident-log/ --bundle bundle
-    rtvla-edge explain incident-log/ --bundle bundle --frames 120-140 --max-tokens 40 --json
-    """
-    from rtvla_edge.explain import explain_log
-
-    results = [r.to_json() for r in explain_log(log_dir, bundle, frames=frames, max_new_tokens=max_tokens,
-                                                 providers=providers, allow_downgrade=allow_downgrade,
-                                                 progress=progress)]
-    lines = []
-    for r in results:
-        (x1, y1), (x2, y2) = r["target_points"]
-        lines.append(f"frame {r['frame_id']}  t={r['timestamp']:.3f} s  {r['speed_mps']:.1f} m/s  "
-                     f"target points ({x1:.1f}, {y1:.1f}) ({x2:.1f}, {y2:.1f}) m")
-        if r["text"] is not None:
-            lines.append(f"  {r['text']!r}")
-        lines.append(f"  tokens ({len(r['tokens'])}): {r['tokens']}")
-        per_token = f", {r['decode_ms_per_token']:.2f} ms/token" if r["decode_ms_per_token"] is not None else ""
-        replay = f", replay error {r['replay_error_m']:.3g} m" if r["replay_error_m"] is not None else ""
-        lines.append(f"  prefill {r['prefill_ms']:.1f} ms{per_token}{replay}")
-    emit({"log": str(log_dir), "bundle": str(bundle), "frames": results}, as_json,
-         "\n".join(lines) or f"{log_dir}: no frame to explain")
+             + "".join(f"; wrote {path}" for path in (summary.video, summary.jsonl, summary.log) if path)
+             + (f" (its first {summary.log_dropped} frames dropped: --record-max-frames)" if summary.log_dropped else ""))
 
 
 @main.command("profile")
@@ -522,9 +484,11 @@ def demo_cmd(budget, as_json) -> None:
 @click.option("--resume", is_flag=True, help="Continue the run saved at OUTPUT (and OUTPUT.state).")
 @click.option("--vocab", type=click.Path(dir_okay=False),
               help="Train the language stages over this vocabulary's ids only, as a bundle exported with it decodes.")
+@click.option("--teacher-targets", type=click.Path(file_okay=False), metavar="OUT",
+              help="Stored teacher targets (`distill-data --teacher-targets`): stages 1 and 2 read them, no teacher forward.")
 @json_option
 def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, batch, checkpoint_every, rollout_tokens,
-                weights, seed, resume, vocab, as_json) -> None:
+                weights, seed, resume, vocab, teacher_targets, as_json) -> None:
     """Distil a student from a frozen teacher (driving, then language, then on-policy).
 
     Progress goes to stderr; the checkpoint is rewritten atomically every --checkpoint-every
@@ -543,7 +507,7 @@ def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, ba
     options = TrainOptions(steps=steps, lr=lr, batch=batch, checkpoint_every=checkpoint_every, seed=seed,
                            rollout_tokens=rollout_tokens, weights=parse_weights(weights))
     result = distill_files(teacher, student_profile, data_dir, output, stage, options, resume=resume, vocab_path=vocab,
-                           progress=progress)
+                           teacher_targets=teacher_targets, progress=progress)
     last = {}
     for record in result.history:
         last[record.stage] = {"step": record.step, "loss": record.loss, **record.terms}
@@ -555,31 +519,55 @@ def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, ba
 
 
 @main.command("distill-data")
-@click.option("--synthetic", "samples", required=True, type=click.IntRange(1), help="Number of synthetic samples to write.")
-@click.option("-o", "--output", required=True, type=click.Path(file_okay=False), help="New data folder.")
+@click.option("--synthetic", "samples", type=click.IntRange(1), help="Number of synthetic samples to write.")
+@click.option("-o", "--output", type=click.Path(file_okay=False), help="New data folder (with --synthetic).")
 @click.option("--student-profile", default="rtvla-small", show_default=True, metavar="NAME_OR_TOML")
 @click.option("--teacher-profile", default="simlingo", show_default=True, metavar="NAME_OR_TOML")
 @click.option("--seed", default=0, show_default=True, type=SEED_RANGE)
+@click.option("--teacher", type=click.Path(dir_okay=False), help="With --teacher-targets: the frozen teacher's checkpoint.")
+@click.option("--data", "data_dir", type=click.Path(file_okay=False), help="With --teacher-targets: the data folder.")
+@click.option("--teacher-targets", type=click.Path(file_okay=False), metavar="OUT",
+              help="Run the teacher once per sample of --data and store its targets in this new folder.")
+@click.option("--top-k", default=64, show_default=True, type=click.IntRange(1),
+              help="Teacher logits kept per answer token (with their log-sum-exp); >= the vocabulary keeps whole rows.")
+@click.option("--temperature", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="The KL temperature the targets are for (`distill --weight temperature=...`).")
+@engine_options
 @json_option
-def distill_data_cmd(samples, output, student_profile, teacher_profile, seed, as_json) -> None:
-    """Write a synthetic distillation data folder (frames, ego state, waypoints, commentary).
+def distill_data_cmd(samples, output, student_profile, teacher_profile, seed, teacher, data_dir, teacher_targets, top_k,
+                     temperature, engine, address, workers, threads, batch_size, as_json) -> None:
+    """Write a synthetic distillation data folder, or the teacher's targets for one.
 
-    Images are stored at the student's and the teacher's input sizes, so the folder fits that pair.
+    --synthetic N -o DIR: frames, ego state, waypoints, commentary; images stored at the student's
+    and the teacher's input sizes, so the folder fits that pair. --teacher T.pt --data DIR
+    --teacher-targets OUT: the frozen teacher run once per sample (here or on Ray), stored for
+    `distill --teacher-targets OUT`.
 
     \b
     rtvla-edge distill-data --synthetic 64 -o data --student-profile rtvla-tiny --teacher-profile simlingo-tiny
+    rtvla-edge distill-data --teacher teacher.pt --data data --teacher-targets targets --student-profile rtvla-tiny
+    rtvla-edge distill-data --teacher teacher.pt --data data --teacher-targets targets --engine ray --workers 4
     """
+    if teacher_targets is not None:
+        from rtvla_edge.fleet.cli import run_teacher_targets
+
+        if samples is not None or output is not None:
+            raise click.UsageError("--teacher-targets works on an existing --data folder; --synthetic/-o make one")
+        return run_teacher_targets(teacher, data_dir, teacher_targets, student_profile, top_k, temperature,
+                                   engine_from(engine, address, workers, threads, batch_size), as_json)
+    if samples is None or output is None:
+        raise click.UsageError("give --synthetic N -o DIR (a data folder) or --teacher, --data and --teacher-targets")
     from rtvla_edge.distill.data import SyntheticData, write_folder
     from rtvla_edge.distill.trainer import check_pair
     from rtvla_edge.profiles import load_profile
 
-    student, teacher = load_profile(student_profile), load_profile(teacher_profile)
-    check_pair(student.config, teacher.config, student_profile, teacher_profile)
-    data = SyntheticData(samples, student.config, teacher.config, seed=seed)
-    path = write_folder(output, data, source=f"synthetic seed {seed} for {student.name} / {teacher.name}")
+    student, teacher_cfg = load_profile(student_profile), load_profile(teacher_profile)
+    check_pair(student.config, teacher_cfg.config, student_profile, teacher_profile)
+    data = SyntheticData(samples, student.config, teacher_cfg.config, seed=seed)
+    path = write_folder(output, data, source=f"synthetic seed {seed} for {student.name} / {teacher_cfg.name}")
     result = {"data": str(path), "samples": samples, "student_hw": list(student.config.preprocess.resize_hw),
-              "teacher_hw": list(teacher.config.preprocess.resize_hw)}
-    emit(result, as_json, f"wrote {path}: {samples} synthetic samples for {student.name} / {teacher.name}")
+              "teacher_hw": list(teacher_cfg.config.preprocess.resize_hw)}
+    emit(result, as_json, f"wrote {path}: {samples} synthetic samples for {student.name} / {teacher_cfg.name}")
 
 
 from rtvla_edge.signing.cli import keygen_cmd, sign_cmd  # noqa: E402 (registered after the group exists)

@@ -25,7 +25,7 @@ from rtvla_edge.distill.restrict import VocabRestriction
 from rtvla_edge.distill.schedule import TrainOptions, set_trainable, stage_plan
 from rtvla_edge.distill.state import check_matches, load_state, save_state, state_path
 from rtvla_edge.distill.steps import STEP_LOSSES
-from rtvla_edge.errors import CheckpointError, ConfigError
+from rtvla_edge.errors import CheckpointError, ConfigError, TeacherTargetsError
 
 # Options a resumed stage must keep for its loss trajectory to continue unchanged.
 TRAJECTORY_OPTIONS = ("lr", "batch", "seed", "rollout_tokens", "weights", "vocab_sha256")
@@ -100,11 +100,15 @@ def distill(student, teacher, data: Sequence[dict], output, stages: Sequence[str
 
 
 def distill_files(teacher_path, student_profile: str, data_dir, output, stage: str, options: TrainOptions, *,
-                  resume: bool = False, vocab_path=None,
+                  resume: bool = False, vocab_path=None, teacher_targets=None,
                   progress: Callable[[str], None] | None = None) -> DistillResult:
     """`rtvla-edge distill`: load and check the teacher, the data, the vocabulary (`vocab_path`)
     and (with `resume`) the run to continue, or start a seeded random student of
-    `student_profile`; then `distill`."""
+    `student_profile`; then `distill`.
+
+    `teacher_targets`: a folder from `distill-data --teacher-targets`, read instead of running the
+    teacher in stages 1 and 2; refused unless made by this teacher file, from this data folder,
+    for this student's visual token count and at this run's KL temperature."""
     from rtvla_edge.checkpoint import load_checkpoint
     from rtvla_edge.models import init_random
     from rtvla_edge.profiles import load_profile
@@ -126,6 +130,14 @@ def distill_files(teacher_path, student_profile: str, data_dir, output, stage: s
         vocab.check_keeps(profile.config.language.prompt_ids, profile.config.language.stop_ids)
         VocabRestriction(vocab.ids, profile.config.decoder.vocab_size, vocab.where).check_data(data, str(data_dir))
         options = dataclasses.replace(options, vocab_sha256=vocab.sha256)
+    if teacher_targets is not None and vocab is not None:
+        # Stored targets keep the teacher's top-k over the whole vocabulary with its log-sum-exp;
+        # the restricted softmax --vocab trains on needs the log-sum-exp over the kept ids instead.
+        raise TeacherTargetsError(f"--teacher-targets {teacher_targets} with --vocab {vocab_path}: the stored "
+                                  "targets normalise over the full vocabulary, not the kept ids; train with one "
+                                  "or the other")
+    if teacher_targets is not None:
+        data = with_teacher_targets(data, teacher_targets, teacher_path, data_dir, profile.config, options)
     state = None
     if resume:
         state = load_state(state_path(output))
@@ -137,11 +149,31 @@ def distill_files(teacher_path, student_profile: str, data_dir, output, stage: s
         student = loaded.model
     else:
         student = init_random(profile.config, seed=options.seed)
-    metadata = {"profile": profile.name, "profile_source": profile.source, "teacher": str(teacher_path)}
+    metadata = {"profile": profile.name, "profile_source": profile.source, "teacher": str(teacher_path),
+                **({"teacher_targets": str(teacher_targets)} if teacher_targets is not None else {})}
     if vocab is not None:
         metadata["vocab"] = {"size": len(vocab), "ids_sha256": vocab.sha256, "file": str(vocab_path)}
     return distill(student, teacher.model, data, output, stage_plan(stage), options, metadata=metadata,
                    resume=state, vocab=vocab, progress=progress)
+
+
+def with_teacher_targets(data: DataFolder, targets_dir, teacher_path, data_dir, student: StudentConfig,
+                         options: TrainOptions):
+    """`data` with each sample's stored teacher targets, once they are shown to belong to this run."""
+    from rtvla_edge.distill.targets import TeacherTargets, WithTargets, data_sha256
+    from rtvla_edge.runtime.manifest import sha256_file
+
+    targets = TeacherTargets(targets_dir)
+    targets.check(teacher_sha256=sha256_file(Path(teacher_path)), data_sha256=data_sha256(data_dir),
+                  student_tokens=visual_token_count(student), temperature=options.weights.temperature,
+                  teacher=str(teacher_path), data=str(data_dir))
+    return WithTargets(data, targets)
+
+
+def visual_token_count(student: StudentConfig) -> int:
+    """N_s: the student's visual tokens, one per patch (what L_vision pools V^T to)."""
+    h, w = student.grid_hw
+    return h * w
 
 
 def check_pair(student, teacher, student_name, teacher_name) -> None:
