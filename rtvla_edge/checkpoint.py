@@ -363,13 +363,14 @@ def _load_into_model(path: Path, config: ModelConfig, state_dict: dict):
     """Check keys, shapes and finiteness against the architecture, then load (strict).
 
     The checks run against a meta-device build (no memory, no random init), so a wrong file fails
-    fast even for the 939M teacher; only a checkpoint that passes them pays for a real build. (The
-    real build cannot be skipped by assigning the weights into the meta model: both models have
-    non-persistent buffers, RoPE tables and pixel statistics, that only their __init__ computes.)
+    fast even for the 939M teacher; only a checkpoint that passes them pays for a real build, and
+    that build skips the random init the load overwrites (`models.build_for_loading`). (Assigning
+    the weights into the meta model itself would not do: both models have non-persistent buffers,
+    RoPE tables and pixel statistics, that only their __init__ computes.)
     """
     import torch
 
-    from rtvla_edge.models import build_model
+    from rtvla_edge.models import build_for_loading, build_model
 
     with torch.device("meta"):
         expected = build_model(config).state_dict()  # names, shapes and dtypes; no storage
@@ -399,20 +400,34 @@ def _load_into_model(path: Path, config: ModelConfig, state_dict: dict):
                                      f"{_listed(wrong_kind)}")
     non_finite = []
     for k, v in state_dict.items():
-        if v.is_floating_point():
-            bad = int((~torch.isfinite(v)).sum())
-            if bad:
-                non_finite.append(f"{k} ({bad} of {v.numel()} elements)")
+        bad = _non_finite_count(v)
+        if bad:
+            non_finite.append(f"{k} ({bad} of {v.numel()} elements)")
     if non_finite:
         raise NonFiniteWeightsError(
             f"checkpoint {path}: expected finite weights, found NaN/Inf in {len(non_finite)} tensor(s): "
             f"{_listed(non_finite)}"
         )
     # Floating tensors of another precision (a bf16 training checkpoint) become the model's dtype
-    # (fp32, a lossless widening for bf16/fp16); that is the one conversion made.
-    model = build_model(config)
-    model.load_state_dict(state_dict, strict=True)
+    # (fp32, a lossless widening for bf16/fp16); that is the one conversion made. The loaded tensors
+    # become the parameters (assign): no second copy of the weights, and no random init to overwrite.
+    model = build_for_loading(config)
+    model.load_state_dict({k: v.to(expected[k].dtype) for k, v in state_dict.items()}, strict=True, assign=True)
     return model.eval()
+
+
+def _non_finite_count(tensor) -> int:
+    """NaN/Inf elements of a tensor (0 for integer tensors).
+
+    A tensor's sum is NaN or Inf whenever one element is, so one reduction clears a finite tensor
+    (all of them, in a loadable checkpoint) without the temporaries of an element-wise test; only
+    a non-finite sum, from a bad element or an overflowing sum of huge finite ones, pays for the count.
+    """
+    import torch
+
+    if not tensor.is_floating_point() or bool(torch.isfinite(tensor.sum())):
+        return 0
+    return int((~torch.isfinite(tensor)).sum())
 
 
 def _listed(items: list[str]) -> str:

@@ -384,34 +384,6 @@ def profile_cmd(bundle, teacher, teacher_profile, checkpoint, provider, warmup, 
     emit(report, as_json, render_text(report))
 
 
-@main.command("demo")
-@click.option("--budget", default=300.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
-              help="Seconds the whole demo may take; profiling gets what init, export and validate leave.")
-@json_option
-def demo_cmd(budget, as_json) -> None:
-    """Init, export, validate and profile the default student against the true-size SimLingo teacher.
-
-    Seeded random weights (untrained): rtvla-small and simlingo at their real sizes, cached under
-    $RTVLA_EDGE_CACHE/demo (default ~/.cache/rtvla-edge/demo), so a second run starts at profiling.
-    Prints the Table-1-shaped comparison and what it chose to fit the budget.
-
-    \b
-    rtvla-edge demo
-    rtvla-edge demo --json > demo.json
-    """
-    from rtvla_edge.demo import run_demo
-    from rtvla_edge.profiling.progress import ProgressBar
-    from rtvla_edge.profiling.report import render_text
-
-    report = run_demo(budget_s=budget, progress=progress, bar=ProgressBar())
-    demo = report["demo"]
-    lines = [f"demo: {'cold' if demo['cold'] else 'warm'} run, {demo['wall_s']:.0f} s of a {demo['budget_s']:.0f} s budget; "
-             f"cache {demo['cache']}"]
-    lines += [f"  {step:<28} {seconds:7.1f} s" for step, seconds in demo["steps_s"].items()]
-    lines += [f"  chose: {choice}" for choice in demo["choices"]]
-    emit(report, as_json, "\n".join(lines) + "\n\n" + render_text(report))
-
-
 @main.command("distill")
 @click.option("--teacher", required=True, type=click.Path(dir_okay=False), help="The frozen teacher's checkpoint.")
 @click.option("--student-profile", default="rtvla-small", show_default=True, metavar="NAME_OR_TOML",
@@ -499,6 +471,10 @@ def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset
 
     return "\n".join([fmt(header), fmt(["-" * w for w in widths]), *map(fmt, rows)])
 
+
+from rtvla_edge.demo.cli import demo_cmd  # noqa: E402  (commands of subpackages join after `main` exists)
+
+main.add_command(demo_cmd)
 
 if __name__ == "__main__":
     sys.exit(main())

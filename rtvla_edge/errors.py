@@ -83,6 +83,11 @@ class ParityError(RtvlaError):
         self.report = report
 
 
+# --- machine resources ---------------------------------------------------------------------------
+class ResourceError(RtvlaError):
+    """The machine lacks the free disk or memory a job needs; refused before anything was written."""
+
+
 # --- distillation ------------------------------------------------------------------------------
 class DistillDataError(RtvlaError):
     """A distillation data folder is missing, malformed, or made for other model resolutions."""

@@ -20,6 +20,10 @@ from rtvla_edge.runtime.session import SessionConfig, open_session
 from rtvla_edge.scenes import scene_feeds
 
 PARITY_TOKENS = 32
+# Parity is checked, not timed, so its sessions do not spin: a spinning worker waits for its peers
+# by burning the core they need, which on a shared machine (another job on one of two cores)
+# turns every parallel section into a wait for a descheduled thread.
+PARITY_SESSIONS = SessionConfig(spin=False)
 
 
 def driving_feed(config, samples: int, images) -> dict[str, np.ndarray]:
@@ -34,7 +38,7 @@ def driving_feed(config, samples: int, images) -> dict[str, np.ndarray]:
 
 
 def student_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=None,
-                   tokens: int = PARITY_TOKENS, session_config: SessionConfig = SessionConfig()) -> ParityReport:
+                   tokens: int = PARITY_TOKENS, session_config: SessionConfig = PARITY_SESSIONS) -> ParityReport:
     feed = driving_feed(model.cfg, samples, images)
     with torch.no_grad():
         expected = model(**{k: torch.from_numpy(v) for k, v in feed.items()})
@@ -73,8 +77,15 @@ def _agreeing_steps(a: np.ndarray, b: np.ndarray) -> int:
 
 
 def teacher_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=None,
-                   tokens: int = PARITY_TOKENS, session_config: SessionConfig = SessionConfig()) -> ParityReport:
-    """The teacher's bundle, run by `TeacherRunner` as the profiling harness runs it, against the checkpoint."""
+                   tokens: int = PARITY_TOKENS, session_config: SessionConfig = PARITY_SESSIONS) -> ParityReport:
+    """The teacher's bundle, run by `TeacherRunner` as the profiling harness runs it, against the checkpoint.
+
+    Every mode runs on one scene, so each side computes its vision prefix once and feeds it to
+    every mode: the prefix graph's outputs are compared first, and the modes then start from
+    exactly those (torch: its own prefix). Both are deterministic, so every comparison is the one a
+    fresh prefix per mode would make, for one vision pass per side instead of three (torch) and
+    five (onnxruntime): InternViT over two 448x448 tiles is the bulk of a true-size frame.
+    """
     from rtvla_edge.models.decoder import greedy_generate
     from rtvla_edge.runtime.teacher import TeacherRunner
 
@@ -96,16 +107,16 @@ def teacher_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=N
         model.prompt_ids(inputs["speed"], commentary=False).numpy(), found["driving_ids"])
 
     with torch.no_grad():
-        expected = model(**inputs)
-    driving = runner.driving(**feed)
+        expected = model(**inputs, prefix=prefix)
+    driving = runner.driving_from_prefix(found)
     outputs += [compare(name, expected[name].numpy(), getattr(driving, name), tol, metres=True)
                 for name in ("path", "speed_waypoints")]
 
     # Commentary with stop ids disabled: torch vs the KV-cached bundle, and KV-cached vs SimLingo's
     # full recomputation at every step (as shipped), both in onnxruntime.
     reference = greedy_generate(model.llm, prefix, commentary_ids, tokens, stop_ids=(), use_cache=True, return_logits=True)
-    cached = runner.explain(**feed, max_new_tokens=tokens, use_cache=True, stop_ids=(), return_logits=True)
-    shipped = runner.explain(**feed, max_new_tokens=tokens, use_cache=False, stop_ids=(), return_logits=True)
+    cached = runner.explain_from_prefix(found, max_new_tokens=tokens, use_cache=True, stop_ids=(), return_logits=True)
+    shipped = runner.explain_from_prefix(found, max_new_tokens=tokens, use_cache=False, stop_ids=(), return_logits=True)
     checks["greedy tokens (onnxruntime vs torch)"] = compare_tokens(reference.tokens.numpy(), cached.tokens)
     agree = _agreeing_steps(reference.tokens.numpy(), cached.tokens)
     outputs.append(compare("logits", reference.step_logits[:, :agree].numpy(), cached.step_logits[:, :agree], tol))
@@ -116,8 +127,9 @@ def teacher_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=N
                         getattr(cached, name), tol, metres=True) for name in ("path", "speed_waypoints")]
 
     # The waypoint pass after "{commentary} Waypoints:", with the checkpoint's stop ids as explain uses them.
-    generation, waypoints = model.explain(**inputs, max_new_tokens=tokens, use_cache=True)
-    explained = runner.explain(**feed, max_new_tokens=tokens, use_cache=True, stop_ids=model.cfg.language.stop_ids)
+    generation, waypoints = model.explain(**inputs, max_new_tokens=tokens, use_cache=True, prefix=prefix)
+    explained = runner.explain_from_prefix(found, max_new_tokens=tokens, use_cache=True,
+                                           stop_ids=model.cfg.language.stop_ids)
     checks["commentary tokens (onnxruntime vs torch explain)"] = compare_tokens(generation.tokens.numpy(), explained.tokens)
     outputs += [compare(f"{name} after commentary", waypoints[name].numpy(), getattr(explained, name), tol, metres=True)
                 for name in ("path", "speed_waypoints")]

@@ -27,7 +27,8 @@ from torch import nn
 
 from rtvla_edge.config import TeacherConfig
 from rtvla_edge.exporters.decoder import DecoderGraph, decoder_example, decoder_spec
-from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec, export_graph
+from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec
+from rtvla_edge.exporters.side_by_side import ForkedExport, export_jobs
 from rtvla_edge.exporters.student import EGO
 from rtvla_edge.models.teacher import (
     DIGIT_IDS,
@@ -143,18 +144,25 @@ def waypoint_heads_spec(cfg: TeacherConfig) -> GraphSpec:
 
 
 def export_teacher(teacher, directory: Path, opset: int, metadata_props: dict[str, str], progress) -> list[GraphSpec]:
-    """Write the three teacher graphs into `directory`; returns their specs (for the manifest)."""
+    """Write the three teacher graphs into `directory`; returns their specs (for the manifest).
+
+    The prefix and heads graphs are exported in a forked child while this process exports the
+    decoder (`exporters.side_by_side`): on 2 cores the export takes about as long as the
+    decoder's alone.
+    """
     cfg: TeacherConfig = teacher.cfg
     example = teacher.example_inputs(batch=2)
     queries = torch.randn(2, teacher.num_queries, cfg.llm.transformer.hidden, generator=torch.Generator().manual_seed(0))
-    specs = []
-    for module, spec, args in (
-        (PrefixGraph(teacher), prefix_spec(cfg), (example["image"], example["speed"], example["target_points"])),
-        (DecoderGraph(teacher.llm, with_hidden=True), decoder_spec(cfg.llm, with_hidden=True), decoder_example(cfg.llm)),
-        (WaypointHeadsGraph(teacher), waypoint_heads_spec(cfg), (queries,)),
-    ):
-        progress(f"export {spec.file}")
-        export_graph(module, args, [t.name for t in spec.inputs], spec, directory, opset,
-                     {**metadata_props, "rtvla_edge.graph": spec.name})
-        specs.append(spec)
-    return specs
+    prefix = (PrefixGraph(teacher), prefix_spec(cfg), (example["image"], example["speed"], example["target_points"]))
+    decoder = (DecoderGraph(teacher.llm, with_hidden=True), decoder_spec(cfg.llm, with_hidden=True),
+               decoder_example(cfg.llm))
+    heads = (WaypointHeadsGraph(teacher), waypoint_heads_spec(cfg), (queries,))
+    progress(f"export {prefix[1].file} and {heads[1].file} (a child process) beside {decoder[1].file}")
+    child = ForkedExport([prefix, heads], directory, opset, metadata_props)
+    try:
+        export_jobs([decoder], directory, opset, metadata_props)
+        progress(f"{decoder[1].file} done; waiting for {prefix[1].file} and {heads[1].file}")
+        child.join()
+    finally:
+        child.kill()
+    return [prefix[1], decoder[1], heads[1]]

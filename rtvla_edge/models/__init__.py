@@ -38,3 +38,32 @@ def init_random(config: ModelConfig, seed: int):
             if param.ndim == 2 and name != "embed_tokens.weight" and not name.startswith("lm_head"):
                 param.normal_(0.0, 2.0 / param.shape[1] ** 0.5)
     return model
+
+
+def build_for_loading(config: ModelConfig):
+    """`build_model` without drawing the random weights a load overwrites at once.
+
+    The constructors initialise every weight twice (torch's default, then `init_small_normal`):
+    for the 939M-parameter teacher that is ~1.9G random draws for nothing when a checkpoint is
+    loaded next. Here torch.nn.init's in-place initialisers do nothing during the build, so
+    parameters hold uninitialised memory until `load_state_dict(strict=True)` fills every one of
+    them; non-persistent buffers (RoPE tables, pixel statistics) are computed by the constructors as
+    usual, since they come from tensor arithmetic, not torch.nn.init.
+    """
+    import torch
+
+    init = torch.nn.init
+    names = [name for name in dir(init) if name.endswith("_") and not name.startswith("_")
+             and callable(getattr(init, name))]
+    saved = {name: getattr(init, name) for name in names}
+    for name in names:
+        setattr(init, name, _keep_tensor)
+    try:
+        return build_model(config)
+    finally:
+        for name, fn in saved.items():
+            setattr(init, name, fn)
+
+
+def _keep_tensor(tensor, *args, **kwargs):
+    return tensor

@@ -162,9 +162,14 @@ class SimLingoTeacher(nn.Module):
             "speed_waypoints": torch.cumsum(self.speed_wps_head(speed_q), dim=1),
         }
 
-    def forward(self, image: torch.Tensor, speed: torch.Tensor, target_points: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Vision-only mode: one pass over [prefix; speed text; driving prompt; queries]."""
-        prefix = self.prefix_embeds(image, target_points)
+    def forward(self, image: torch.Tensor, speed: torch.Tensor, target_points: torch.Tensor,
+                prefix: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Vision-only mode: one pass over [prefix; speed text; driving prompt; queries].
+
+        prefix: `prefix_embeds(image, target_points)` when the caller has it already (parity runs
+        every mode on one scene, and the vision encoder is most of a frame's cost).
+        """
+        prefix = self.prefix_embeds(image, target_points) if prefix is None else prefix
         ids = self.prompt_ids(speed, commentary=False)
         x = torch.cat([prefix, self.llm.embed_tokens(ids), self.query_embeds(ids.shape[0])], dim=1)  # (B, S, hidden)
         hidden, _ = self.llm.hidden_states(x)
@@ -172,16 +177,17 @@ class SimLingoTeacher(nn.Module):
 
     @torch.no_grad()
     def explain(self, image: torch.Tensor, speed: torch.Tensor, target_points: torch.Tensor,
-                max_new_tokens: int, use_cache: bool,
-                return_logits: bool = False) -> tuple[Generation, dict[str, torch.Tensor]]:
+                max_new_tokens: int, use_cache: bool, return_logits: bool = False,
+                prefix: torch.Tensor | None = None) -> tuple[Generation, dict[str, torch.Tensor]]:
         """Greedy commentary, then the waypoint pass after "{commentary} Waypoints:".
 
         use_cache=False is SimLingo as shipped: every step and the waypoint pass re-run the whole
         sequence. use_cache=True decodes against the KV cache and feeds the waypoint pass only what
         the cache lacks. Commentary tokens enter the waypoint pass as generated: a sample that stopped
         early carries its repeated stop id, which keeps the batch rectangular without a padding mask.
+        prefix: as in `forward`.
         """
-        prefix = self.prefix_embeds(image, target_points)
+        prefix = self.prefix_embeds(image, target_points) if prefix is None else prefix
         prompt = self.prompt_ids(speed, commentary=True)
         generation = greedy_generate(self.llm, prefix, prompt, max_new_tokens, self.cfg.language.stop_ids,
                                      use_cache=use_cache, return_logits=return_logits)

@@ -24,7 +24,8 @@ class Artefacts:
     checkpoint: Path
     bundle: Path
     built: tuple[str, ...]  # what this call had to make: "checkpoint", "bundle"
-    seconds: dict[str, float]  # per step made
+    seconds: dict[str, float]  # per step made, wall
+    cpu_seconds: dict[str, float]  # per step made, this process's CPU time (all its threads)
 
 
 def artefact_dir(profile: str, seed: int, root: Path | None = None) -> Path:
@@ -41,18 +42,18 @@ def cached_artefacts(profile: str, seed: int = 0, *, root: Path | None = None, s
     directory = artefact_dir(profile, seed, root)
     directory.mkdir(parents=True, exist_ok=True)
     checkpoint, bundle = directory / "ckpt.pt", directory / "bundle"
-    built, seconds = [], {}
+    built, seconds, cpu_seconds = [], {}, {}
     if not checkpoint.is_file():
         progress(f"init {profile} (seed {seed}) -> {checkpoint}")
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         init_checkpoint(profile, checkpoint, seed=seed)
         built.append("checkpoint")
-        seconds["init"] = time.perf_counter() - start
+        seconds["init"], cpu_seconds["init"] = time.perf_counter() - start, time.process_time() - cpu
     if not (bundle / "manifest.json").is_file():
         progress(f"export {profile} -> {bundle}")
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         extra = {} if parity_tokens is None else {"parity_tokens": parity_tokens}
         export_bundle(checkpoint, bundle, tokenizer=tokenizer, samples=samples, force=True, progress=progress, **extra)
         built.append("bundle")
-        seconds["export"] = time.perf_counter() - start
-    return Artefacts(checkpoint, bundle, tuple(built), seconds)
+        seconds["export"], cpu_seconds["export"] = time.perf_counter() - start, time.process_time() - cpu
+    return Artefacts(checkpoint, bundle, tuple(built), seconds, cpu_seconds)

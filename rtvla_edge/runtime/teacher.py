@@ -11,6 +11,7 @@ their timings differ by the decoding strategy alone.
 
 from __future__ import annotations
 
+import dataclasses
 import numbers
 import time
 from dataclasses import dataclass
@@ -60,6 +61,11 @@ def check_speed(speed: np.ndarray, integer_digits: int) -> None:
                          f"0.1, found {np.asarray(speed).reshape(-1).tolist()}")
 
 
+def _check_steps(steps) -> None:
+    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
+        raise InputError(f"max_new_tokens: expected an int >= 0, found {steps!r}")
+
+
 class TeacherRunner:
     def __init__(self, bundle: Bundle, session_config: SessionConfig = SessionConfig()):
         self.bundle = bundle
@@ -86,14 +92,20 @@ class TeacherRunner:
         """Vision-only mode: [prefix; speed text; "Predict the waypoints."; queries] -> waypoints."""
         start = time.perf_counter()
         prefix = self.prefix(image, speed, target_points)
-        after_prefix = time.perf_counter()
+        prefix_ms = (time.perf_counter() - start) * 1e3
+        return dataclasses.replace(self.driving_from_prefix(prefix), prefix_ms=prefix_ms)
+
+    def driving_from_prefix(self, prefix: dict[str, np.ndarray]) -> Driving:
+        """`driving` after the prefix graph: for a caller that runs several modes on one frame and
+        has `prefix(...)` already (the vision encoder is most of a frame). prefix_ms is 0."""
+        start = time.perf_counter()
         batch = prefix["prefix_embeds"].shape[0]
         hidden = self._query_pass(prefix, prefix["driving_ids"], prefix["prefix_embeds"], self.kv.empty_cache(batch))
         after_decoder = time.perf_counter()
         path, speed_waypoints = self.heads.run(None, {"query_hidden_states": hidden})
         end = time.perf_counter()
-        return Driving(path, speed_waypoints, prefix_ms=(after_prefix - start) * 1e3,
-                       decoder_ms=(after_decoder - after_prefix) * 1e3, heads_ms=(end - after_decoder) * 1e3)
+        return Driving(path, speed_waypoints, prefix_ms=0.0,
+                       decoder_ms=(after_decoder - start) * 1e3, heads_ms=(end - after_decoder) * 1e3)
 
     def explain(self, image: np.ndarray, speed: np.ndarray, target_points: np.ndarray, max_new_tokens: int | None,
                 use_cache: bool, stop_ids: tuple[int, ...] | None = None, return_logits: bool = False) -> Explanation:
@@ -101,13 +113,20 @@ class TeacherRunner:
 
         max_new_tokens None: the bundle's limit; stop_ids None: the bundle's, () to disable stopping.
         """
-        stop_ids = self.stop_ids if stop_ids is None else tuple(stop_ids)
         steps = self.max_new_tokens if max_new_tokens is None else max_new_tokens
-        if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
-            raise InputError(f"max_new_tokens: expected an int >= 0, found {steps!r}")
+        _check_steps(steps)  # before the prefix runs
         start = time.perf_counter()
         prefix = self.prefix(image, speed, target_points)
         prefix_ms = (time.perf_counter() - start) * 1e3
+        explanation = self.explain_from_prefix(prefix, steps, use_cache, stop_ids, return_logits)
+        return dataclasses.replace(explanation, prefix_ms=prefix_ms)
+
+    def explain_from_prefix(self, prefix: dict[str, np.ndarray], max_new_tokens: int | None, use_cache: bool,
+                            stop_ids: tuple[int, ...] | None = None, return_logits: bool = False) -> Explanation:
+        """`explain` after the prefix graph (see `driving_from_prefix`); prefix_ms is 0."""
+        stop_ids = self.stop_ids if stop_ids is None else tuple(stop_ids)
+        steps = self.max_new_tokens if max_new_tokens is None else max_new_tokens
+        _check_steps(steps)
         batch = prefix["prefix_embeds"].shape[0]
         # The next pass feeds `embeds` and `ids` after `cache`.
         cache, embeds, ids = self.kv.empty_cache(batch), prefix["prefix_embeds"], prefix["commentary_ids"]
@@ -133,7 +152,7 @@ class TeacherRunner:
         path, speed_waypoints = self.heads.run(None, {"query_hidden_states": hidden})
         return Explanation(
             tokens=result.tokens, path=path, speed_waypoints=speed_waypoints, stop_ids=stop_ids,
-            prefix_ms=prefix_ms, prefill_ms=result.first_ms, token_ms=result.token_ms,
+            prefix_ms=0.0, prefill_ms=result.first_ms, token_ms=result.token_ms,
             waypoints_ms=(time.perf_counter() - t0) * 1e3, step_logits=result.step_logits,
         )
 

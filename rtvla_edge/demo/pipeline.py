@@ -1,0 +1,180 @@
+"""`rtvla-edge demo`: the whole toolchain on the default student and the true-size SimLingo teacher.
+
+    student lane (a child process):  init rtvla-small, seed 0 ──export──> bundle ──validate──┐
+    teacher lane (this process):     init simlingo,    seed 0 ──export──> bundle ────────────┴──profile──> Table 1
+
+The two lanes run side by side: export is mostly single-threaded (torch.export tracing, onnxscript
+rewrites, onnx.checker), so on a 2-core machine the student's whole lane fits beside the
+teacher's export. Profiling starts only when both lanes are done, so nothing of ours runs while it
+times. Checkpoints and bundles are cached (`profiling.cache`), so only the first run pays for init
+and export.
+
+Profiling gets the budget the lanes leave: the student modes are cheap; the teacher's are not
+(SimLingo is ~1.9 TFLOP per vision-only frame, and as shipped it re-runs the whole sequence for
+every commentary token), so the demo chooses the commentary length and each teacher mode's time
+budget from the time left, and prints what it chose. The teacher is always `simlingo` at its real
+size: a tiny teacher would make the speedups meaningless.
+
+Table 1's student rows are `STUDENTS`: the lane builds and validates each; the first is profiled
+in full. A reduced-precision row (an int8 or int4 bundle derived from the fp32 one) is one more
+entry there plus its bundles handed to the profile harness's per-bundle rows.
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+from rtvla_edge.errors import ExportError, ParityError
+from rtvla_edge.profiling.cache import artefact_dir, cached_artefacts
+from rtvla_edge.profiling.harness import ProfileOptions, run_profile
+from rtvla_edge.profiling.stamp import CpuContention
+from rtvla_edge.profiling.targets import cache_root
+
+
+@dataclass(frozen=True)
+class DemoModel:
+    profile: str
+    seed: int = 0
+
+
+STUDENTS = (DemoModel("rtvla-small"),)
+TEACHER = DemoModel("simlingo")
+STUDENT_ITERS, STUDENT_WARMUP = 20, 3
+# Student modes, eager baseline, machine limits twice and the teacher's shared warm-up take about
+# this long on a 2-core machine; the rest of the budget is split over the three teacher modes.
+PROFILE_RESERVE_S = 75.0
+# Commentary length: SimLingo's commentaries are one short sentence (~10-20 tokens); fewer when the
+# time left could not fit one as-shipped frame, which re-runs the sequence once per token.
+LONG_TOKENS, SHORT_TOKENS, LONG_TOKENS_NEEDS_S = 16, 8, 150.0
+# The true-size teacher's parity re-runs its 0.5B decoder once per compared token (the
+# KV-vs-recompute check); the demo compares 8 and says so in the bundle's parity report.
+# `rtvla-edge export` keeps 32.
+TEACHER_PARITY_TOKENS = 8
+
+
+def demo_root() -> Path:
+    return cache_root() / "demo"
+
+
+def missing_artefacts(root: Path | None = None) -> set[str]:
+    """What a run must still make: "student checkpoint", "teacher bundle", ..."""
+    missing = set()
+    for lane, model in [("student", s) for s in STUDENTS] + [("teacher", TEACHER)]:
+        directory = artefact_dir(model.profile, model.seed, root)
+        if not (directory / "ckpt.pt").is_file():
+            missing.add(f"{lane} checkpoint")
+        if not (directory / "bundle" / "manifest.json").is_file():
+            missing.add(f"{lane} bundle")
+    return missing
+
+
+def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None, plan=None) -> dict:
+    """Both lanes, then profiling; the report carries the plan (`demo.costs.Estimate`) and what it cost."""
+    start = time.perf_counter()
+    contention = CpuContention().start()
+    root = demo_root()
+    missing = missing_artefacts(root)
+    # spawn, not fork: the child must not inherit this process's torch and onnxruntime thread pools.
+    with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+        student_lane = pool.submit(build_students, STUDENTS, root)
+        teacher = cached_artefacts(TEACHER.profile, TEACHER.seed, root=root, parity_tokens=TEACHER_PARITY_TOKENS,
+                                   progress=progress)
+        teacher_done = time.perf_counter() - start
+        progress("teacher lane done; waiting for the student lane" if not student_lane.done() else "both lanes done")
+        try:
+            students = student_lane.result()
+        except BrokenProcessPool:
+            raise ExportError("demo: the student lane's process died before it finished (killed for memory?); "
+                              "its cached artefacts are complete or absent, so a rerun resumes") from None
+    steps = {f"student {name}": s for student in students for name, s in student["seconds"].items()}
+    steps.update({f"teacher {name}": s for name, s in teacher.seconds.items()})
+    steps_cpu = {f"student {name}": s for student in students for name, s in student["cpu_seconds"].items()}
+    steps_cpu.update({f"teacher {name}": s for name, s in teacher.cpu_seconds.items()})
+    lanes_s = time.perf_counter() - start
+
+    left = budget_s - lanes_s
+    tokens = LONG_TOKENS if left >= LONG_TOKENS_NEEDS_S else SHORT_TOKENS
+    teacher_budget = max(1.0, (left - PROFILE_RESERVE_S) / 3)
+    choices = [
+        f"{left:.0f} s left for profiling after init/export/validate" if left > 0 else
+        f"init/export/validate took {lanes_s:.0f} s, over the {budget_s:.0f} s budget: profiling at its minimum "
+        f"(a warm run, with everything cached, starts here)",
+        f"student: {STUDENT_WARMUP} warm-up + {STUDENT_ITERS} timed runs per mode",
+        f"commentary: {tokens} tokens per vision+language run (stop ids disabled)",
+        f"teacher export: parity over {TEACHER_PARITY_TOKENS} greedy tokens (rtvla-edge export compares 32)",
+        f"teacher: {teacher_budget:.0f} s per mode (at least one timed run each; fewer runs than "
+        f"{STUDENT_ITERS} are reported as such)",
+    ]
+    first = students[0]
+    t0, cpu = time.perf_counter(), time.process_time()
+    report = run_profile(ProfileOptions(
+        bundle=first["bundle"], teacher=teacher.bundle, checkpoint=first["checkpoint"], warmup=STUDENT_WARMUP,
+        iters=STUDENT_ITERS, tokens=tokens, teacher_budget_s=teacher_budget,
+        notes=[f"demo: {choice}" for choice in choices]), progress=progress, bar=bar)
+    steps["profile"], steps_cpu["profile"] = time.perf_counter() - t0, time.process_time() - cpu
+    wall = time.perf_counter() - start
+    report["demo"] = {
+        "cold": bool(missing),
+        "built": {"student": [b for s in students for b in s["built"]], "teacher": list(teacher.built)},
+        "cache": str(root),
+        "budget_s": budget_s,
+        "wall_s": wall,
+        "steps_s": steps,
+        "steps_cpu_s": steps_cpu,  # CPU time of the step's process, all threads: what a busy machine does not inflate
+        "lanes_s": {"teacher": teacher_done, "student": max(sum(s["seconds"].values()) for s in students),
+                    "both": lanes_s},
+        "choices": choices,
+        "plan": plan.to_json() if plan is not None else None,
+        "actual": actual_costs(wall, missing, root, contention.stop(), max(s["peak_rss_bytes"] for s in students)),
+    }
+    return report
+
+
+def build_students(students: tuple[DemoModel, ...], root: Path) -> list[dict]:
+    """The student lane (in a child process): make or reuse each student's artefacts, validate the bundle."""
+    import torch
+
+    from rtvla_edge.bundle import validate_bundle
+
+    # Tracing is single-threaded anyway; the teacher lane has the other core and more arithmetic.
+    torch.set_num_threads(1)
+    results = []
+    for student in students:
+        artefacts = cached_artefacts(student.profile, student.seed, root=root, progress=_lane_progress)
+        seconds, cpu_seconds = dict(artefacts.seconds), dict(artefacts.cpu_seconds)
+        t0, cpu = time.perf_counter(), time.process_time()
+        _lane_progress(f"validate {artefacts.bundle} against {artefacts.checkpoint}")
+        validation = validate_bundle(artefacts.bundle, artefacts.checkpoint, samples=1, progress=_lane_progress)
+        seconds["validate"], cpu_seconds["validate"] = time.perf_counter() - t0, time.process_time() - cpu
+        if not validation.report.passed:
+            raise ParityError("demo: the student bundle failed validation: " + "; ".join(validation.report.failures()))
+        results.append({"checkpoint": str(artefacts.checkpoint), "bundle": str(artefacts.bundle),
+                        "built": list(artefacts.built), "seconds": seconds, "cpu_seconds": cpu_seconds,
+                        "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024})  # KiB on Linux
+    return results
+
+
+def _lane_progress(message: str) -> None:
+    print(f"[student lane] {message}", file=sys.stderr, flush=True)
+
+
+def actual_costs(wall_s: float, missing: set[str], root: Path, load: dict, student_peak: float) -> dict:
+    """What the run cost, in the plan's terms: wall, disk written, peak memory per lane, machine load."""
+    written = 0
+    if missing:
+        for lane, model in [("student", s) for s in STUDENTS] + [("teacher", TEACHER)]:
+            directory = artefact_dir(model.profile, model.seed, root)
+            for kind, path in (("checkpoint", directory / "ckpt.pt"), ("bundle", directory / "bundle")):
+                if f"{lane} {kind}" in missing:
+                    written += sum(p.stat().st_size for p in ([path] if path.is_file() else path.rglob("*"))
+                                   if p.is_file())
+    teacher_peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux reports KiB
+    return {"wall_s": wall_s, "disk_bytes": written, "peak_rss_teacher_lane_bytes": teacher_peak,
+            "peak_rss_student_lane_bytes": student_peak, "machine_load": load}

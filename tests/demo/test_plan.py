@@ -1,0 +1,59 @@
+"""`rtvla-edge demo`'s plan: what it finds cached, and its refusal before anything is written."""
+
+from __future__ import annotations
+
+from click.testing import CliRunner
+
+from rtvla_edge.cli import main
+from rtvla_edge.demo import costs
+from rtvla_edge.demo.pipeline import STUDENTS, TEACHER, missing_artefacts
+from rtvla_edge.profiling.cache import artefact_dir
+
+ALL = {"student checkpoint", "student bundle", "teacher checkpoint", "teacher bundle"}
+
+
+def test_missing_artefacts_follow_the_cache(tmp_path):
+    assert missing_artefacts(tmp_path) == ALL
+    student = artefact_dir(STUDENTS[0].profile, STUDENTS[0].seed, tmp_path)
+    student.mkdir(parents=True)
+    (student / "ckpt.pt").write_bytes(b"")
+    assert missing_artefacts(tmp_path) == ALL - {"student checkpoint"}
+    (student / "bundle").mkdir()  # a bundle directory without its manifest is no bundle
+    assert missing_artefacts(tmp_path) == ALL - {"student checkpoint"}
+    (student / "bundle" / "manifest.json").write_text("{}")
+    teacher = artefact_dir(TEACHER.profile, TEACHER.seed, tmp_path)
+    teacher.mkdir(parents=True)
+    (teacher / "ckpt.pt").write_bytes(b"")
+    assert missing_artefacts(tmp_path) == {"teacher bundle"}
+
+
+def test_demo_refuses_a_full_disk_before_writing_anything(tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("RTVLA_EDGE_CACHE", str(cache))
+    monkeypatch.setattr(costs, "free_disk_bytes", lambda path: 1e9)
+    result = CliRunner().invoke(main, ["demo"])
+    assert result.exit_code == 1, result.output
+    assert "error: demo: needs 8.6 GB of free disk under " in result.output
+    assert "found 1.0 GB free (set RTVLA_EDGE_CACHE to a roomier filesystem)" in result.output
+    assert not cache.exists()
+
+
+def test_demo_refuses_too_little_memory(tmp_path, monkeypatch):
+    monkeypatch.setenv("RTVLA_EDGE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(costs, "available_memory_bytes", lambda: 2e9)
+    result = CliRunner().invoke(main, ["demo", "--plan"])
+    assert result.exit_code == 1, result.output
+    assert "GB of memory at its peak (measured on Intel Xeon" in result.output
+    assert "found 2.0 GB available (MemAvailable)" in result.output
+
+
+def test_demo_plan_prints_the_cost_and_stops(tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("RTVLA_EDGE_CACHE", str(cache))
+    monkeypatch.setattr(costs, "free_disk_bytes", lambda path: 1e12)
+    monkeypatch.setattr(costs, "available_memory_bytes", lambda: 1e12)
+    result = CliRunner().invoke(main, ["demo", "--plan"])
+    assert result.exit_code == 0, result.output
+    assert result.output.startswith("demo plan: about ")
+    assert "8.6 GB of disk" in result.output and "teacher lane: init ~" in result.output
+    assert not cache.exists()
