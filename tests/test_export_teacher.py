@@ -185,3 +185,30 @@ def test_external_data_path_is_hashed_and_passes_parity(tmp_path, teacher_ckpt, 
     assert data.stat().st_mode == (bundle / "decoder.onnx").stat().st_mode  # not onnx's owner-only 0600
     onnx.checker.check_model(str(bundle / "decoder.onnx"), full_check=True)
     open_bundle(bundle)  # the hashes and the graph's own external-data locations verify
+
+
+@pytest.mark.parametrize("part, failing", [
+    # The vision tower: caught at the prefix graph, whose output every mode then starts from.
+    ("vision_model", {"prefix_embeds"}),
+    # The decoder: the prefix agrees, and every mode downstream of the shared prefix disagrees.
+    ("llm", {"path", "speed_waypoints", "logits"}),
+])
+def test_parity_from_one_shared_prefix_still_catches_a_wrong_part(teacher_export, teacher_ckpt, part, failing):
+    """teacher_parity runs the prefix once per side and feeds it to every mode: a bundle that
+    disagrees with the checkpoint in any part must still fail where that part acts."""
+    import copy
+
+    from rtvla_edge.parity_runs import teacher_parity
+    from rtvla_edge.profiles import load_profile
+
+    model = copy.deepcopy(teacher_ckpt[1])
+    with torch.no_grad():
+        for param in getattr(model, part).parameters():
+            param.add_(torch.randn_like(param) * 0.05, alpha=1.0)
+    report = teacher_parity(model, open_bundle(teacher_export.bundle), load_profile("simlingo-tiny").tolerance("fp32"),
+                            samples=1, tokens=4)
+    assert not report.passed
+    failed = {o.name for o in report.outputs if not o.passed}
+    assert failing <= failed, failed
+    if part == "llm":
+        assert "prefix_embeds" not in failed and "query_embeds" not in failed

@@ -62,6 +62,7 @@ class Reference:
     peak_rss_cold_bytes: float  # both lanes together at their peak, on a cold run
     peak_rss_warm_bytes: float  # profiling alone (everything cached)
     teacher_parameters: int  # the teacher's size when the peaks were measured
+    others_cpu_share: float = 0.0  # how busy the reference machine was with other work during the run
 
 
 @dataclass
@@ -145,10 +146,13 @@ def estimate(reference: Reference, probe: Probe, missing: set[str], sizes: dict[
     peak = (reference.peak_rss_cold_bytes if missing else reference.peak_rss_warm_bytes) \
         * sizes["teacher"] / reference.teacher_parameters
     notes = []
-    if probe.others_cpu_share and probe.others_cpu_share > 0.05:
-        notes.append(f"other processes use {probe.others_cpu_share:.0%} of this machine's CPU now; the estimate "
-                     f"assumes an idle machine, and phases run up to {1 / max(0.05, 1 - probe.others_cpu_share):.1f}x "
-                     f"longer while that lasts")
+    now, then = probe.others_cpu_share or 0.0, reference.others_cpu_share
+    if abs(now - then) > 0.05:
+        # A phase gets about the share of the machine others leave it: scale by the ratio of shares left.
+        factor = max(0.05, 1 - then) / max(0.05, 1 - now)
+        notes.append(f"other processes use {now:.0%} of this machine's CPU now, {then:.0%} during the reference "
+                     f"run: phases run about {factor:.1f}x {'longer' if factor > 1 else 'as long'} while that lasts "
+                     f"(not included above)")
     if build_s + profile_min_s > budget_s:
         notes.append(f"init/export alone are expected to take {build_s:.0f} s: over the {budget_s:.0f} s budget "
                      f"once profiling's minimum ({profile_min_s:.0f} s) is added")

@@ -86,10 +86,17 @@ def test_memory_scales_with_the_teacher():
     assert plan.peak_rss_bytes == 16 * GB
 
 
-def test_busy_machine_is_reported_beside_the_estimate():
+def test_a_busier_machine_than_the_reference_is_reported_beside_the_estimate():
     busy = Probe(python_mops=40.0, gemm_gflops=200.0, others_cpu_share=0.5)
     plan = estimate(REFERENCE, busy, COLD, SIZES, budget_s=300.0)
-    assert any("other processes use 50% of this machine's CPU" in note and "2.0x" in note for note in plan.notes)
+    assert plan.notes == ["other processes use 50% of this machine's CPU now, 0% during the reference run: phases "
+                          "run about 2.0x longer while that lasts (not included above)"]
+    assert plan.total_s == 300.0  # the figures themselves stay the reference's, scaled by speed only
+
+
+def test_a_load_like_the_reference_runs_is_not_a_note():
+    same = Probe(python_mops=40.0, gemm_gflops=200.0, others_cpu_share=0.03)
+    assert estimate(REFERENCE, same, COLD, SIZES, budget_s=300.0).notes == []
 
 
 def test_refuses_without_enough_disk_and_names_both_figures(tmp_path):
