@@ -48,7 +48,7 @@ class Phase:
     name: str  # as `run_demo` names its steps: "teacher export", ...
     seconds: float  # wall time on the reference machine
     scales_with: str  # "python" (single-threaded tracing) or "gemm" (arithmetic on every core)
-    artefact: str  # the cached artefact whose absence makes this phase run: "<model> checkpoint|bundle"
+    artefact: str | None  # the cached artefact whose absence makes it run ("<model> checkpoint|bundle"); None: always
     lane: str  # "student" or "teacher": the two lanes run side by side, one per core
 
 
@@ -135,7 +135,8 @@ def estimate(reference: Reference, probe: Probe, missing: set[str], sizes: dict[
     """
     speed = {"python": reference.probe.python_mops / probe.python_mops,
              "gemm": reference.probe.gemm_gflops / probe.gemm_gflops}
-    phases = {p.name: p.seconds * speed[p.scales_with] for p in reference.phases if p.artefact in missing}
+    phases = {p.name: p.seconds * speed[p.scales_with] for p in reference.phases
+              if p.artefact is None or p.artefact in missing}
     lanes = {lane: sum(s for p in reference.phases if p.lane == lane and p.name in phases
                        for s in [phases[p.name]]) for lane in ("student", "teacher")}
     build_s = max(lanes.values())

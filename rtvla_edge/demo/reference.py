@@ -16,7 +16,7 @@ REFERENCE = Reference(
     phases=(
         Phase("student init", 4.8, "gemm", "student checkpoint", "student"),
         Phase("student export", 146.7, "python", "student bundle", "student"),
-        Phase("student validate", 45.0, "gemm", "student bundle", "student"),
+        Phase("student validate", 45.0, "gemm", None, "student"),  # every run, warm ones too
         Phase("teacher init", 41.5, "gemm", "teacher checkpoint", "teacher"),
         Phase("teacher export", 416.2, "python", "teacher bundle", "teacher"),
     ),

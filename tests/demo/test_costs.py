@@ -26,7 +26,7 @@ REFERENCE = Reference(
     phases=(
         Phase("student init", 4.0, "gemm", "student checkpoint", "student"),
         Phase("student export", 30.0, "python", "student bundle", "student"),
-        Phase("student validate", 10.0, "gemm", "student bundle", "student"),
+        Phase("student validate", 10.0, "gemm", None, "student"),
         Phase("teacher init", 20.0, "gemm", "teacher checkpoint", "teacher"),
         Phase("teacher export", 100.0, "python", "teacher bundle", "teacher"),
     ),
@@ -67,16 +67,16 @@ def test_over_budget_says_so_and_profiling_keeps_its_minimum():
     assert any("over the 300 s budget" in note for note in plan.notes)
 
 
-def test_warm_run_builds_nothing_and_needs_no_disk():
+def test_warm_run_builds_nothing_needs_no_disk_and_still_validates():
     plan = estimate(REFERENCE, REFERENCE.probe, set(), SIZES, budget_s=300.0)
-    assert plan.phases == {} and plan.build_s == 0.0 and plan.disk_bytes == 0
-    assert plan.profile_s == 300.0
+    assert plan.phases == {"student validate": 10.0} and plan.build_s == 10.0 and plan.disk_bytes == 0
+    assert plan.profile_s == 290.0
     assert plan.peak_rss_bytes == 5 * GB
 
 
 def test_only_missing_artefacts_are_estimated_and_counted():
     plan = estimate(REFERENCE, REFERENCE.probe, {"teacher bundle"}, SIZES, budget_s=300.0)
-    assert plan.phases == {"teacher export": 100.0}
+    assert plan.phases == {"student validate": 10.0, "teacher export": 100.0}
     assert plan.disk_bytes == 4 * 1_000_000_000
     assert plan.peak_rss_bytes == 8 * GB  # an export holds the teacher in torch and onnxruntime
 
@@ -142,7 +142,7 @@ def test_plan_text_names_time_disk_memory_and_its_source():
 
 def test_plan_text_of_a_warm_run_says_nothing_is_built():
     lines = format_estimate(estimate(REFERENCE, REFERENCE.probe, set(), SIZES, budget_s=300.0)).splitlines()
-    assert lines[1:3] == ["  student lane (beside the teacher's, on the other core): cached, nothing to build",
+    assert lines[1:3] == ["  student lane (beside the teacher's, on the other core): validate ~10 s",
                           "  teacher lane: cached, nothing to build"]
 
 
