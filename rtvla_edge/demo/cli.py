@@ -47,6 +47,9 @@ def demo_cmd(budget, plan_only, as_json) -> None:
              f"cache {demo['cache']}"]
     lines += [f"  {step:<28} {seconds:7.1f} s  ({demo['steps_cpu_s'][step]:6.1f} CPU s)"
               for step, seconds in demo["steps_s"].items()]
+    lanes = demo["lanes_s"]
+    lines.append(f"  lanes side by side: teacher {lanes['teacher']:.1f} s, student {lanes['student']:.1f} s, "
+                 f"profiling started at {lanes['both']:.1f} s")
     lines += [f"  chose: {choice}" for choice in demo["choices"]]
     lines += render_costs(demo)
     emit(report, as_json, "\n".join(lines) + "\n\n" + render_text(report))
