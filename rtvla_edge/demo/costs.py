@@ -137,8 +137,8 @@ def estimate(reference: Reference, probe: Probe, missing: set[str], sizes: dict[
              "gemm": reference.probe.gemm_gflops / probe.gemm_gflops}
     phases = {p.name: p.seconds * speed[p.scales_with] for p in reference.phases
               if p.artefact is None or p.artefact in missing}
-    lanes = {lane: sum(s for p in reference.phases if p.lane == lane and p.name in phases
-                       for s in [phases[p.name]]) for lane in ("student", "teacher")}
+    lanes = {lane: sum(phases.get(p.name, 0.0) for p in reference.phases if p.lane == lane)
+             for lane in ("student", "teacher")}
     build_s = max(lanes.values())
     profile_min_s = reference.profile_min_s * speed["gemm"]
     profile_s = max(profile_min_s, budget_s - build_s)
@@ -152,8 +152,7 @@ def estimate(reference: Reference, probe: Probe, missing: set[str], sizes: dict[
         # A phase gets about the share of the machine others leave it: scale by the ratio of shares left.
         factor = max(0.05, 1 - then) / max(0.05, 1 - now)
         notes.append(f"other processes use {now:.0%} of this machine's CPU now, {then:.0%} during the reference "
-                     f"run: phases run about {factor:.1f}x {'longer' if factor > 1 else 'as long'} while that lasts "
-                     f"(not included above)")
+                     f"run: phases take about {factor:.1f}x as long while that lasts (not included above)")
     if build_s + profile_min_s > budget_s:
         notes.append(f"init/export alone are expected to take {build_s:.0f} s: over the {budget_s:.0f} s budget "
                      f"once profiling's minimum ({profile_min_s:.0f} s) is added")

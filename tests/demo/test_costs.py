@@ -90,7 +90,7 @@ def test_a_busier_machine_than_the_reference_is_reported_beside_the_estimate():
     busy = Probe(python_mops=40.0, gemm_gflops=200.0, others_cpu_share=0.5)
     plan = estimate(REFERENCE, busy, COLD, SIZES, budget_s=300.0)
     assert plan.notes == ["other processes use 50% of this machine's CPU now, 0% during the reference run: phases "
-                          "run about 2.0x longer while that lasts (not included above)"]
+                          "take about 2.0x as long while that lasts (not included above)"]
     assert plan.total_s == 300.0  # the figures themselves stay the reference's, scaled by speed only
 
 
