@@ -1,7 +1,8 @@
 """The cold-run figures `demo.costs.estimate` scales: one measured `rtvla-edge demo` run.
 
 Source: the cold run named in `stamp` (`RTVLA_EDGE_CACHE=<empty dir> rtvla-edge demo`), its
-per-step wall times and its peak RSS (`/usr/bin/time -v`). The probe is `costs.probe_machine` on
+per-step wall times and its peak RSS (`/usr/bin/time -v`); its output is
+benchmarks/results/demo-xeon-busy-lanes.txt. The probe is `costs.probe_machine` on
 the same machine. Re-measure and replace all of it together when a phase changes.
 """
 
