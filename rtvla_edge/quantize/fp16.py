@@ -46,9 +46,11 @@ def convert_fp16(fp32_model: Path, out_model: Path, *, keep_fp32_op_types=FP32_O
     kept_nodes = sorted(norms | residuals)
     converted = convert_float_to_float16(
         model, keep_io_types=True, op_block_list=list(keep_fp32_op_types), node_block_list=kept_nodes,
-        disable_shape_infer=model.ByteSize() >= 2**31,
     )
     drop_stale_initializer_types(converted)
+    if converted.ByteSize() >= 2**31:  # onnx's type inference cannot read it: say so instead of guessing
+        raise ExportError(f"{fp32_model.name}: over 2 GB as one protobuf; the fp16 pass needs onnx type inference")
+    round_trips = drop_cast_round_trips(converted)
     tmp = out_model.with_name(out_model.name + ".tmp")
     try:
         onnx.save(converted, tmp)
@@ -67,6 +69,7 @@ def convert_fp16(fp32_model: Path, out_model: Path, *, keep_fp32_op_types=FP32_O
         "kept_fp32_nodes": {"rms_norm": len(norms), "residual_add": len(residuals),
                             "by_op_type": sum(t in keep_fp32_op_types for t in op_types)},
         "io_dtypes": "unchanged (Casts inside the graph)",
+        "cast_round_trips_removed": round_trips,
         "why": "fp16 overflows in norms (mean of squares), softmax and the residual stream",
     }
 
@@ -128,4 +131,49 @@ def drop_stale_initializer_types(model: onnx.ModelProto) -> None:
              if v.name in dtypes and v.type.tensor_type.elem_type != dtypes[v.name]]
     for value in stale:
         model.graph.value_info.remove(value)
+
+
+def drop_cast_round_trips(model: onnx.ModelProto) -> int:
+    """Let fp32 nodes read each other's fp32 outputs directly; -> how many round trips were cut.
+
+    The converter handles every kept node on its own: it casts the node's inputs to fp32 and its
+    outputs back to fp16, so two adjacent kept nodes talk through Cast(fp16) -> Cast(fp32). Inside
+    an RMSNorm that rounds x^2 to fp16 between Pow and ReduceMean, which overflows for |x| > 256
+    (a trained SmolLM2's residual stream reaches 505: the norm came out inf/0 and every token was
+    wrong), and it stores the fp32 residual stream in fp16 between the Adds. Here a Cast(fp32) of a
+    Cast(fp16) of an fp32 tensor is replaced by that tensor; Casts nobody reads then are dropped.
+    """
+    producer = {out: node for node in model.graph.node for out in node.output}
+    to = {node.name: next(a.i for a in node.attribute if a.name == "to")
+          for node in model.graph.node if node.op_type == "Cast"}
+    floats = _float32_tensors(model)
+    source = {}
+    for node in model.graph.node:
+        inner = producer.get(node.input[0]) if node.op_type == "Cast" else None
+        if (inner is not None and inner.op_type == "Cast" and to[node.name] == onnx.TensorProto.FLOAT
+                and to[inner.name] == onnx.TensorProto.FLOAT16 and inner.input[0] in floats):
+            source[node.output[0]] = inner.input[0]
+    if not source:
+        return 0
+    outputs = {o.name for o in model.graph.output}  # a graph output keeps its Cast and its name
+    for node in model.graph.node:
+        for i, name in enumerate(node.input):
+            node.input[i] = source.get(name, name)
+    used = {name for node in model.graph.node for name in node.input} | outputs
+    dead = [n for n in model.graph.node if n.op_type == "Cast" and not any(o in used for o in n.output)]
+    while dead:
+        for node in dead:
+            model.graph.node.remove(node)
+        used = {name for node in model.graph.node for name in node.input} | outputs
+        dead = [n for n in model.graph.node if n.op_type == "Cast" and not any(o in used for o in n.output)]
+    return len(source)
+
+
+def _float32_tensors(model: onnx.ModelProto) -> set[str]:
+    """Names of the float32 tensors, by onnx's type inference (the converter's own value_info is
+    not trusted: see drop_stale_initializer_types)."""
+    inferred = onnx.shape_inference.infer_shapes(model)
+    values = list(inferred.graph.input) + list(inferred.graph.value_info) + list(inferred.graph.output)
+    floats = {v.name for v in values if v.type.tensor_type.elem_type == onnx.TensorProto.FLOAT}
+    return floats | {t.name for t in model.graph.initializer if t.data_type == onnx.TensorProto.FLOAT}
 

@@ -252,3 +252,36 @@ def test_bad_calibration_arguments_are_input_errors(manifest):
         calibration_feeds(manifest, images_dir=None, samples=0)
     with pytest.raises(InputError, match=r"calibration source: expected a bundle manifest \(dict\) or a student config, found str"):
         calibration_feeds("rtvla-tiny", images_dir=None, samples=1)
+
+
+def test_fp16_rms_norm_of_a_large_residual_stream_stays_finite(tmp_path):
+    """A trained decoder's residual stream reaches hundreds (SmolLM2: 505): x^2 must not pass
+    through fp16 between the norm's fp32 nodes (it did, via the converter's Cast round trips)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(16, 16)).astype(np.float32)
+    nodes = [
+        helper.make_node("Pow", ["x", "two"], ["sq"], name="pow"),
+        helper.make_node("ReduceMean", ["sq", "axes"], ["mean"], name="mean", keepdims=1),
+        helper.make_node("Add", ["mean", "eps"], ["var"], name="add_eps"),
+        helper.make_node("Sqrt", ["var"], ["std"], name="sqrt"),
+        helper.make_node("Reciprocal", ["std"], ["inv"], name="rsqrt"),
+        helper.make_node("Mul", ["x", "inv"], ["normed"], name="normalise"),
+        helper.make_node("Mul", ["normed", "gain"], ["scaled"], name="gain"),
+        helper.make_node("MatMul", ["scaled", "w"], ["y"], name="project"),
+    ]
+    initializers = [numpy_helper.from_array(np.array(2.0, np.float32), "two"),
+                    numpy_helper.from_array(np.array([-1], np.int64), "axes"),
+                    numpy_helper.from_array(np.array(1e-6, np.float32), "eps"),
+                    numpy_helper.from_array(np.ones(16, np.float32), "gain"), numpy_helper.from_array(w, "w")]
+    graph = helper.make_graph(nodes, "rms", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 16])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, 16])], initializers)
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), tmp_path / "rms.onnx")
+    recipe = convert_fp16(tmp_path / "rms.onnx", tmp_path / "rms16.onnx")
+    x = (rng.normal(size=(1, 4, 16)) * 500).astype(np.float32)
+    expected = ort.InferenceSession(str(tmp_path / "rms.onnx")).run(None, {"x": x})[0]
+    found = ort.InferenceSession(str(tmp_path / "rms16.onnx")).run(None, {"x": x})[0]
+    assert np.isfinite(found).all()
+    np.testing.assert_allclose(found, expected, rtol=1e-2, atol=1e-2 * np.abs(expected).max())
+    assert recipe["kept_fp32_nodes"]["rms_norm"] == 7 and recipe["cast_round_trips_removed"] > 0
