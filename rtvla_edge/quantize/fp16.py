@@ -14,7 +14,10 @@ bugs: LayerNorm overflow, softmax and norm outputs that come out all zero or NaN
   computed tensors one of which also feeds a normalisation (pre-norm blocks read the stream twice:
   the norm and the next residual Add).
 
-Graph inputs and outputs keep their dtypes, so runners, manifests and gates need no change.
+Kept nodes that feed each other exchange fp32 directly (`drop_cast_round_trips`): the converter
+alone would round every kept node's output to fp16 and back, which is the overflow this module
+exists to avoid. Graph inputs and outputs keep their dtypes, so runners, manifests and gates need
+no change.
 """
 
 from __future__ import annotations
