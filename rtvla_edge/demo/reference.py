@@ -2,7 +2,7 @@
 
 Source: the cold run named in `stamp` (`RTVLA_EDGE_CACHE=<empty dir> rtvla-edge demo`), its
 per-step wall times and its peak RSS (`/usr/bin/time -v`); its output is
-benchmarks/results/demo-xeon-busy-lanes.txt. The probe is `costs.probe_machine` on
+benchmarks/results/demo.txt. The probe is `costs.probe_machine` on
 the same machine. Re-measure and replace all of it together when a phase changes.
 """
 
@@ -10,23 +10,23 @@ from rtvla_edge.demo.costs import Phase, Probe, Reference
 
 REFERENCE = Reference(
     machine="Intel Xeon, 2 cores (AVX-512, AMX)",
-    stamp="cold run 2026-12-15T10:04Z, before the side-by-side teacher export; "
-          "other processes used 59% of the machine's CPU meanwhile, so these are busy-machine figures; "
-          "probe measured 10:22Z",
-    probe=Probe(python_mops=35.3, gemm_gflops=174.1),
+    stamp="cold run 2026-12-15T11:31Z, the side-by-side lanes and teacher export; "
+          "other processes used 1% of the machine's CPU meanwhile; probe measured at its start",
+    probe=Probe(python_mops=35.0, gemm_gflops=162.0),
     phases=(
-        Phase("student init", 4.8, "gemm", "student checkpoint", "student"),
-        Phase("student export", 146.7, "python", "student bundle", "student"),
-        Phase("student validate", 45.0, "gemm", None, "student"),  # every run, warm ones too
-        Phase("teacher init", 41.5, "gemm", "teacher checkpoint", "teacher"),
-        Phase("teacher export", 416.2, "python", "teacher bundle", "teacher"),
+        Phase("student init", 2.9, "gemm", "student checkpoint", "student"),
+        Phase("student export", 67.6, "python", "student bundle", "student"),
+        Phase("student validate", 9.9, "gemm", None, "student"),  # every run, warm ones too
+        Phase("teacher init", 24.5, "gemm", "teacher checkpoint", "teacher"),
+        Phase("teacher export", 162.5, "python", "teacher bundle", "teacher"),
     ),
-    profile_min_s=353.7,
-    # /usr/bin/time's maximum RSS of the run (the teacher lane; the student lane's child peaks at ~2 GB
-    # beside the teacher's init and export, not beside its parity peak). No warm run measured yet:
-    # the cold peak stands for it.
-    peak_rss_cold_bytes=10_282_496 * 1024,
-    peak_rss_warm_bytes=10_282_496 * 1024,
+    # What profiling took in that run: one timed teacher run per mode (10.3 s vision, 12.8 s
+    # KV-cached, 28.2 s as shipped) after one shared warm-up, the student's 20 per mode, the limits.
+    profile_min_s=106.8,
+    # /usr/bin/time's maximum RSS of the run (the teacher lane; the student lane's child peaked at
+    # ~2.9 GB beside it). No warm run measured yet: the cold peak stands for it.
+    peak_rss_cold_bytes=9_604_456 * 1024,
+    peak_rss_warm_bytes=9_604_456 * 1024,
     teacher_parameters=939_599_108,
-    others_cpu_share=0.59,
+    others_cpu_share=0.01,
 )
