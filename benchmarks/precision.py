@@ -71,8 +71,9 @@ def ungated_copy(fp32_dir: Path, out: Path, precision: str, report) -> None:
     import shutil
 
     from rtvla_edge.bundle import write_manifest
-    from rtvla_edge.quantize.bundle import _Calibration, convert_graph, copy_extras
+    from rtvla_edge.quantize.bundle import _Calibration, convert_graph, copy_extras, set_precision_metadata
     from rtvla_edge.quantize.precision import GRAPH_PRECISION
+    from rtvla_edge.runtime.binding import bind_graphs
 
     fp32 = open_bundle(fp32_dir)
     shutil.rmtree(out, ignore_errors=True)
@@ -85,8 +86,10 @@ def ungated_copy(fp32_dir: Path, out: Path, precision: str, report) -> None:
         entry["recipe"] = convert_graph(graph, graph_precision, fp32.root / entry["file"], out / entry["file"],
                                         calibration, {})
         entry["precision"] = graph_precision
+        set_precision_metadata(out / entry["file"], graph_precision)  # drops the fp32 manifest's digest
     manifest.update(precision=precision, files={}, parity={"passed": False, "kind": "ungated copy for timing"})
     (out / "gates.json").write_text(json.dumps(report.to_json(), indent=2))
+    bind_graphs(out, manifest)
     write_manifest(out, manifest)
 
 

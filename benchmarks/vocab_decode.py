@@ -91,7 +91,9 @@ def int4_bundle(source: Path) -> Path:
 
     from rtvla_edge.bundle import write_manifest
     from rtvla_edge.errors import BundleError
+    from rtvla_edge.quantize.bundle import set_precision_metadata
     from rtvla_edge.quantize.language import quantize_weights
+    from rtvla_edge.runtime.binding import bind_graphs
     from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
 
     out = source.with_name(source.name + "-int4-decoder")
@@ -113,6 +115,9 @@ def int4_bundle(source: Path) -> Path:
         "note": "decoder int4 for timing only, not gated (random weights fail the token gates)"})
     manifest["graphs"]["decoder"]["precision"] = "int4"
     manifest["files"] = {}  # rehash everything: write_manifest keeps the hashes it is given
+    for entry in manifest["graphs"].values():  # drop the source manifest's digest, then bind to this one
+        set_precision_metadata(out / entry["file"], entry.get("precision", "fp32"))
+    bind_graphs(out, manifest)
     write_manifest(out, manifest)
     return out
 
