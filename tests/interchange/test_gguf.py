@@ -18,50 +18,14 @@ from rtvla_edge.interchange import import_weights
 from rtvla_edge.models.decoder import greedy_generate
 from rtvla_edge.models.decoder_keys import unpermute_rope_rows
 from tests.interchange.gguf_files import llama_cpp_permute, smollm2_gguf, write_llama_gguf
+from tests.interchange.tiny import STUDENT_BASE
 
 gguf = pytest.importorskip("gguf", reason="GGUF import needs the gguf package (the test extra installs it)")
 transformers = pytest.importorskip("transformers", reason="the Llama reference needs transformers (test extra)")
 
-TINY_TOML = """
-name = "tiny-llama-student"
-[model]
-kind = "student"
-[model.preprocess]
-resize_hw = [28, 56]
-[model.vision]
-width = 32
-depth = 1
-heads = 2
-[model.driving]
-num_queries = 2
-state_mlp_hidden = 16
-head_hidden = 16
-[model.driving.transformer]
-hidden = 32
-layers = 1
-heads = 2
-kv_heads = 1
-ffn = 64
-[model.resampler]
-num_latents = 4
-depth = 1
-heads = 2
-dim_head = 8
-[model.decoder]
-vocab_size = 96
-tie_embeddings = false
-[model.decoder.transformer]
-hidden = 64
-layers = 2
-heads = 4
-kv_heads = 2
-ffn = 96
-rope_theta = 50000.0
-norm_eps = 1e-5
-[model.language]
-prompt_ids = [1, 2, 3]
-stop_ids = [0]
-"""
+TINY_TOML = STUDENT_BASE.format(
+    name="tiny-llama-student", vocab=96, tie="false", hidden=64, layers=2, heads=4, kv_heads=2, ffn=96,
+    theta=50000.0, eps=1e-5, bias="false", language="[model.language]\nprompt_ids = [1, 2, 3]\nstop_ids = [0]")
 
 
 @pytest.fixture(scope="module")
@@ -235,49 +199,11 @@ def _sha256(path):
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-SMALL_VISION_SMOLLM2 = """
-name = "smollm2-tiny-vision"
-[model]
-kind = "student"
-[model.preprocess]
-resize_hw = [28, 56]
-[model.vision]
-width = 32
-depth = 1
-heads = 2
-[model.driving]
-num_queries = 2
-state_mlp_hidden = 16
-head_hidden = 16
-[model.driving.transformer]
-hidden = 32
-layers = 1
-heads = 2
-kv_heads = 1
-ffn = 64
-[model.resampler]
-num_latents = 4
-depth = 1
-heads = 2
-dim_head = 8
-[model.decoder]
-vocab_size = 49152
-tie_embeddings = true
-[model.decoder.transformer]
-hidden = 576
-layers = 30
-heads = 9
-kv_heads = 3
-ffn = 1536
-rope_theta = 100000.0
-norm_eps = 1e-5
-[model.language]
-prompt_ids = [1, 4093, 198, 1780, 868, 260, 21693, 536, 1867, 47, 2, 198, 1, 520, 9531, 198]
-stop_ids = [2, 0]
-[tolerances.fp32]
-atol = 1e-4
-rtol = 1e-3
-"""
+SMALL_VISION_SMOLLM2 = STUDENT_BASE.format(  # SmolLM2-135M's decoder behind a tiny vision side
+    name="smollm2-tiny-vision", vocab=49152, tie="true", hidden=576, layers=30, heads=9, kv_heads=3, ffn=1536,
+    theta=100000.0, eps=1e-5, bias="false",
+    language="[model.language]\nprompt_ids = [1, 4093, 198, 1780, 868, 260, 21693, 536, 1867, 47, 2, 198, 1, 520, "
+             "9531, 198]\nstop_ids = [2, 0]")
 
 
 @needs_smollm2
