@@ -18,7 +18,7 @@ from rtvla_edge.interchange import import_weights
 from rtvla_edge.models.decoder import greedy_generate
 from rtvla_edge.models.decoder_keys import unpermute_rope_rows
 from tests.interchange.gguf_files import llama_cpp_permute, smollm2_gguf, write_llama_gguf
-from tests.interchange.tiny import STUDENT_BASE
+from tests.interchange.tiny import STUDENT_BASE, hf_greedy
 
 gguf = pytest.importorskip("gguf", reason="GGUF import needs the gguf package (the test extra installs it)")
 transformers = pytest.importorskip("transformers", reason="the Llama reference needs transformers (test extra)")
@@ -48,16 +48,6 @@ def tiny_files(tmp_path_factory, tiny_llama):
     (root / "student.toml").write_text(TINY_TOML)
     write_llama_gguf(root / "tiny.gguf", tiny_llama.state_dict(), tiny_llama.config)
     return root
-
-
-def hf_greedy(model, prompt: torch.Tensor, steps: int) -> torch.Tensor:
-    """Greedy by full recomputation with the transformers model (no generation config: no token is
-    suppressed as an eos)."""
-    ids = prompt
-    with torch.no_grad():
-        for _ in range(steps):
-            ids = torch.cat([ids, model(ids).logits[:, -1].argmax(-1, keepdim=True)], dim=1)
-    return ids[:, prompt.shape[1]:]
 
 
 def test_unpermute_inverts_llama_cpp_permute():
