@@ -61,21 +61,24 @@ def derived_bundles(fp32: Path, checkpoint: Path, rebuild: bool) -> tuple[dict[s
             except ParityError as exc:
                 failed[precision] = str(exc)
                 progress(f"{precision}: {exc}; timing an ungated copy of its graphs")
-                ungated_copy(fp32, out, precision, exc.report)
+                ungated_copy(fp32, out, precision, exc.report, checkpoint)
         bundles[precision] = out
     return bundles, failed
 
 
-def ungated_copy(fp32_dir: Path, out: Path, precision: str, report) -> None:
+def ungated_copy(fp32_dir: Path, out: Path, precision: str, report, checkpoint: Path) -> None:
     """The precision's graphs and a manifest, for timing only; gates.json holds the failed report."""
     import shutil
 
     from rtvla_edge.bundle import write_manifest
-    from rtvla_edge.quantize.bundle import _Calibration, convert_graph, copy_extras, set_precision_metadata
+    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.quantize.bundle import (DecoderSource, _Calibration, convert_graph, copy_extras, describe_graph,
+                                            set_precision_metadata)
     from rtvla_edge.quantize.precision import GRAPH_PRECISION
     from rtvla_edge.runtime.binding import bind_graphs
 
     fp32 = open_bundle(fp32_dir)
+    decoder = load_checkpoint(checkpoint).model.decoder
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
     copy_extras(fp32, out)
@@ -83,9 +86,9 @@ def ungated_copy(fp32_dir: Path, out: Path, precision: str, report) -> None:
     manifest = json.loads(json.dumps(fp32.manifest))
     for graph, graph_precision in GRAPH_PRECISION[precision].items():
         entry = manifest["graphs"][graph]
-        entry["recipe"] = convert_graph(graph, graph_precision, fp32.root / entry["file"], out / entry["file"],
-                                        calibration, {})
-        entry["precision"] = graph_precision
+        recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], out / entry["file"], calibration, {},
+                               decoder=DecoderSource.of(decoder, fp32))
+        describe_graph(entry, graph_precision, recipe)
         set_precision_metadata(out / entry["file"], graph_precision)  # drops the fp32 manifest's digest
     manifest.update(precision=precision, files={}, parity={"passed": False, "kind": "ungated copy for timing"})
     (out / "gates.json").write_text(json.dumps(report.to_json(), indent=2))

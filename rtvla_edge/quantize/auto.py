@@ -15,6 +15,7 @@ over 16 tokens, combined as prompt + 64 tokens), medians after warm-up, in one p
 
 from __future__ import annotations
 
+import copy
 import shutil
 import statistics
 import time
@@ -23,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rtvla_edge.quantize.bundle import (GRAPHS, _Calibration, _limits_profile, convert_graph, copy_extras, limits_for,
-                                       set_precision_metadata)
+from rtvla_edge.quantize.bundle import (GRAPHS, DecoderSource, _Calibration, _limits_profile, convert_graph,
+                                       copy_extras, describe_graph, limits_for, set_precision_metadata)
 from rtvla_edge.quantize.gates import METRICS, judge
 
 DECODE_TOKENS = 64  # the decoder's figure of merit: prefill + 64 tokens, as the speed goals count it
@@ -96,7 +97,7 @@ def measure_candidate(source: Path, directory: Path, precision: str, model, prof
                       converted: dict, *, samples: int, images, trained_judge: bool, progress) -> list[dict]:
     """One row per graph that `precision` changes: its figures, whether they pass, its speed.
 
-    `converted` maps (graph, graph precision) to a file already made for an earlier candidate
+    `converted` maps (graph, graph precision) to (file, recipe) already made for an earlier candidate
     (int4 reuses int8's driving graph and resampler instead of converting them again)."""
     from rtvla_edge.bundle import write_manifest
     from rtvla_edge.quantize.gate_runs import student_figures
@@ -108,16 +109,18 @@ def measure_candidate(source: Path, directory: Path, precision: str, model, prof
     directory.mkdir()
     copy_extras(fp32, directory)
     limits = limits_for(profile, precision)
-    manifest = dict(fp32.manifest, files={})
+    manifest = dict(copy.deepcopy(fp32.manifest), files={})
     graphs = {}
     for graph in GRAPHS:
-        entry = fp32.manifest["graphs"][graph]
+        entry = manifest["graphs"][graph]
         own = GRAPH_PRECISION[precision][graph]  # int4 bundles carry an int8 driving graph and resampler
-        if (graph, own) in converted:
-            shutil.copyfile(converted[graph, own], directory / entry["file"])
+        if (graph, own) not in converted:
+            recipe = convert_graph(graph, own, fp32.root / entry["file"], directory / entry["file"], calibration,
+                                   limits, decoder=DecoderSource.of(model.decoder, fp32))
+            converted[graph, own] = (directory / entry["file"], recipe)
         else:
-            convert_graph(graph, own, fp32.root / entry["file"], directory / entry["file"], calibration, limits)
-            converted[graph, own] = directory / entry["file"]
+            shutil.copyfile(converted[graph, own][0], directory / entry["file"])
+        describe_graph(entry, own, converted[graph, own][1])
         set_precision_metadata(directory / entry["file"], own)  # drops the digest of the manifest it came with
         graphs[graph] = own
     bind_graphs(directory, manifest)

@@ -131,9 +131,9 @@ def _derive_into(staging: Path, fp32, loaded, per_graph, limits_profile, calibra
         graph_precision = per_graph[graph]
         progress(f"{graph}: {graph_precision}")
         recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], staging / entry["file"],
-                               calibration, limits[graph])
+                               calibration, limits[graph], decoder=DecoderSource.of(loaded.model.decoder, fp32))
         set_precision_metadata(staging / entry["file"], graph_precision)
-        entry["precision"], entry["recipe"] = graph_precision, recipe
+        describe_graph(entry, graph_precision, recipe)
         if graph == "driving" and graph_precision == "int8":
             entry["calibration"] = calibration.source()
     manifest["precision"] = precision
@@ -235,9 +235,42 @@ def run_gates(model, bundle_dir: Path, per_graph: dict[str, str], limits: dict[s
     return GateReport(bundle_precision, samples, checks, figures, source, notes)
 
 
+@dataclass(frozen=True)
+class DecoderSource:
+    """What a reduced-precision decoder is rebuilt from (its fused graph is built from weights, not
+    derived from the traced fp32 graph): the checkpoint's decoder and the bundle's language contract."""
+
+    decoder: object  # rtvla_edge.models.decoder.Decoder
+    max_positions: int
+    kept_ids: tuple[int, ...] | None
+
+    @classmethod
+    def of(cls, decoder, fp32) -> "DecoderSource":
+        from rtvla_edge.vocab import bundle_vocabulary
+
+        vocab = bundle_vocabulary(fp32.root, fp32.language)
+        return cls(decoder, int(fp32.language["max_positions"]), None if vocab is None else tuple(vocab.ids))
+
+
+FUSED_ATTENTION = "GroupQueryAttention"
+FUSED_MASK = ("1 for every past and new position to attend to: ones, then zeros on the right only "
+              "(GroupQueryAttention attends to each sequence's first sum(mask) positions)")
+
+
+def describe_graph(entry: dict, precision: str, recipe: dict) -> None:
+    """A converted graph's manifest entry: its precision, recipe and, for a fused decoder, the attention
+    it runs and the narrower attention_mask it takes."""
+    entry["precision"], entry["recipe"] = precision, recipe
+    if "layout" in recipe:
+        entry["attention"] = FUSED_ATTENTION
+        entry["inputs"] = [{**t, "description": FUSED_MASK} if t["name"] == "attention_mask" else t
+                           for t in entry["inputs"]]
+
+
 def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration: "_Calibration",
-                  limits: dict) -> dict:
-    """Write `dst` as `src` at `precision`; returns the recipe the manifest records."""
+                  limits: dict, *, decoder: DecoderSource | None = None) -> dict:
+    """Write `dst` as `src` at `precision`; returns the recipe the manifest records. An int8/int4
+    decoder is rebuilt from `decoder` in the fused layout (quantize/language.quantize_decoder)."""
     if precision == "fp32":
         shutil.copyfile(src, dst)
         return {"precision": "fp32"}
@@ -253,11 +286,19 @@ def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration:
         feeds = calibration.feeds()
         return quantize_driving_int8(src, dst, feeds, reference_feeds=feeds[:SWEEP_REFERENCE_SAMPLES],
                                      max_path_error_m=limits.get("path_max_m"))
-    from rtvla_edge.quantize.language import quantize_weights
+    from rtvla_edge.quantize.language import quantize_decoder, quantize_weights
 
     bits = {"int8": 8, "int4": 4}[precision]
-    model = onnx.load(str(src))
-    recipe = quantize_weights(model, bits)
+    traced = onnx.load(str(src))
+    if graph == "decoder":
+        if decoder is None:
+            raise PrecisionError(f"decoder graph at {precision}: the fused graph is built from the checkpoint's "
+                                 f"decoder, and none was given")
+        opset = next(o.version for o in traced.opset_import if o.domain in ("", "ai.onnx"))
+        model, recipe = quantize_decoder(decoder.decoder, bits, max_positions=decoder.max_positions,
+                                         kept_ids=decoder.kept_ids, opset=opset)
+    else:
+        model, recipe = traced, quantize_weights(traced, bits)
     onnx.save_model(model, str(dst))
     return {"precision": precision, **recipe}
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 GGUF_NAME = "SmolLM2-135M-Instruct.Q4_1.gguf"
-RECIPE_VERSION = 1  # bump when a language recipe changes: cached figures of older recipes are ignored
+RECIPE_VERSION = 2  # bump when a language recipe changes: cached figures of older recipes are ignored
 PROMPTS = (  # driving questions in SmolLM2's chat format; the answers are the model's own
     "What should the driver do at a red traffic light?",
     "A pedestrian is crossing ahead. Describe what the car should do.",
@@ -107,7 +107,8 @@ def _measure(path: Path, cache: Path, precision: str, tokens: int, clear_margin:
 
     from rtvla_edge.exporters.decoder import decoder_spec
     from rtvla_edge.models.decoder import greedy_generate
-    from rtvla_edge.quantize.bundle import convert_graph
+    from rtvla_edge.bundle import MAX_POSITIONS
+    from rtvla_edge.quantize.bundle import DecoderSource, convert_graph
     from rtvla_edge.quantize.gate_runs import language_figures
     from rtvla_edge.runtime.language import KVDecoder, greedy
     from rtvla_edge.runtime.session import SessionConfig, session_options
@@ -118,7 +119,8 @@ def _measure(path: Path, cache: Path, precision: str, tokens: int, clear_margin:
     if precision == "fp32":
         candidate = fp32
     elif not candidate.is_file():
-        convert_graph("decoder", precision, fp32, candidate, calibration=None, limits={})
+        convert_graph("decoder", precision, fp32, candidate, calibration=None, limits={},
+                      decoder=DecoderSource(decoder, MAX_POSITIONS, None))
     session = ort.InferenceSession(str(candidate), session_options(SessionConfig()), providers=["CPUExecutionProvider"])
     kv = KVDecoder(session, decoder_spec(decoder.cfg, with_hidden=False).to_json())
     per_prompt = []

@@ -1,5 +1,8 @@
 """Weight-only quantization of the language graphs (decoder, resampler): onnx model -> onnx model.
 
+    decoder:   rebuilt in onnxruntime's fused decoder ops first (`quantize_decoder`,
+               `exporters/fused_decoder.py`), then its MatMuls quantized as below
+
     int8: every constant-weight MatMul as MatMulNBits, 8-bit, block 32, accuracy_level 4
     int4: the same at 4 bits
     both: the decoder's LM head too, and the token-embedding lookup served from the LM head's
@@ -159,6 +162,26 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
                       "attention scores and weighted values (activation x activation MatMuls)", "softmax",
                       "residual sums", "KV cache"],
     }
+
+
+DECODER_LAYOUT = "fused: GroupQueryAttention, SkipSimplifiedLayerNormalization"
+
+
+def quantize_decoder(decoder, bits: int, *, max_positions: int, kept_ids: tuple[int, ...] | None = None,
+                     opset: int = 18) -> tuple[onnx.ModelProto, dict]:
+    """A torch Decoder -> its fused graph with `bits`-bit MatMulNBits weights, and the recipe.
+
+    Why the fused graph at reduced precision: once the weights are 4-bit, a decode step of the traced
+    graph (~45 small ops a layer) spends more time dispatching ops than reading weights. Measured on
+    rtvla-small, 2 cores, one run: 2.89 ms/token traced vs 2.47 fused at the full vocabulary, and
+    0.86 ms fused with 8,192 kept ids (benchmarks/precision.py and vocab_decode.py time it in the
+    ladder's own bundles). The fp32 export stays traced: there the LM head's bytes dominate.
+    """
+    from rtvla_edge.exporters.fused_decoder import fused_decoder_graph
+
+    model = fused_decoder_graph(decoder, max_positions=max_positions, kept_ids=kept_ids, opset=opset)
+    recipe = quantize_weights(model, bits)
+    return model, {"layout": DECODER_LAYOUT, **recipe}
 
 
 def _share_embedding(model: onnx.ModelProto, table: str, head_weight: str, bits: int, block_size: int) -> str:

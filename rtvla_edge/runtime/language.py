@@ -80,6 +80,9 @@ class KVDecoder:
         self.past_names = [f"past_key_values.{i}.{kind}" for i in range(self.layers) for kind in ("key", "value")]
         self.present_names = [name.replace("past_key_values", "present") for name in self.past_names]
         self.device = kv_device(session)
+        # GroupQueryAttention (a fused reduced-precision decoder) takes several new positions after a
+        # past only for one sequence at a time; the traced graph takes any.
+        self.chunks_after_past = graph.get("attention", "traced") == "traced"
         self._ones = np.ones(0, np.int64)  # attention masks are contiguous views of this, never written
 
     def empty_cache(self, batch: int) -> KVCache:
@@ -107,6 +110,10 @@ class KVDecoder:
         """
         check_token_ids("input_ids", input_ids, self.vocab_size)
         batch, new = input_ids.shape[0], inputs_embeds.shape[1] + input_ids.shape[1]
+        if cache.length and new > 1 and batch > 1 and not self.chunks_after_past:
+            raise InputError(f"decoder step: {new} new positions after a past of {cache.length} for a batch of "
+                             f"{batch}; this bundle's decoder (GroupQueryAttention) takes several positions after "
+                             f"a past only for a batch of 1: feed one position at a time or one sequence at a time")
         total = cache.length + new
         binding = self.session.io_binding()
         binding.bind_cpu_input("input_ids", np.ascontiguousarray(input_ids, np.int64))

@@ -24,6 +24,9 @@ INTERPOLATION_NAMES = ("bicubic", "bilinear", "area")  # runtime.preprocess.INTE
 SHA256 = re.compile(r"[0-9a-f]{64}")
 MAX_IMAGE_SIDE = 16384  # px: no camera or model input of this project comes near it
 DECODER_DIMS = ("num_layers", "num_kv_heads", "head_dim", "hidden", "vocab_size")
+# How a decoder graph attends: absent = the traced ops (any 0/1 mask, any chunk after a past);
+# GroupQueryAttention = the fused graph of a reduced-precision bundle (runtime/language.py says what it refuses).
+DECODER_ATTENTION = ("traced", "GroupQueryAttention")
 
 
 class _Checker:
@@ -116,6 +119,8 @@ def _graph(c: _Checker, graph: object, field: str) -> None:
     if field == "graphs.decoder":
         for key in DECODER_DIMS:
             c.integer(c.get(graph, key, f"{field}.{key}"), f"{field}.{key}", 1)
+        if "attention" in graph:
+            c.string(graph["attention"], f"{field}.attention", choices=DECODER_ATTENTION)
     elif field == "graphs.prefix":  # the teacher's: the runtime refuses speeds it cannot spell
         text = c.section(c.get(graph, "speed_text", f"{field}.speed_text"), f"{field}.speed_text")
         c.integer(c.get(text, "integer_digits", f"{field}.speed_text.integer_digits"),

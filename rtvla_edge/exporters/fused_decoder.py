@@ -1,0 +1,160 @@
+"""The decoder graph in onnxruntime's fused decoder ops, built from the weights (not traced).
+
+    per layer:  [Skip]SimplifiedLayerNormalization -> MatMul(qkv packed) -> GroupQueryAttention
+                (rotary inside, KV appended inside) -> MatMul(o) -> SkipSimplifiedLayerNormalization
+                -> MatMul(gate), MatMul(up) -> Sigmoid, Mul, Mul -> MatMul(down)
+    after:      SkipSimplifiedLayerNormalization -> last position -> Gemm(transB=1) over the head
+
+Why build instead of trace: the traced graph spells attention as ~45 ops a layer (rotary halves,
+concat of the past, repeat of the KV heads, scores, mask, softmax), and at a decode step each of
+them is a kernel dispatch on a tensor of a few hundred floats: with 4-bit weights that dispatch
+overhead, not the weight bytes, decides the per-token time. onnxruntime's contrib ops do the same
+arithmetic in ~11 nodes a layer, the form onnxruntime-genai's model builder writes.
+
+Same I/O contract as the traced graph (`exporters/decoder.py`: names, dtypes, shapes, a pruned
+vocabulary's positions), with one restriction GroupQueryAttention brings: the keys a sequence
+attends to are its first `sum(attention_mask)` positions, i.e. the mask is ones, then (for a
+shorter sample of a batch) zeros on the right. The runners only ever pass all-ones masks.
+`position_ids` are the rotary positions, as in the traced graph.
+
+The weights stay fp32 MatMuls here: `quantize/language.py` turns them into MatMulNBits like any
+other graph's, and packs q/k/v (already packed here, as GroupQueryAttention takes them) and gate/up.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from rtvla_edge.exporters.decoder import decoder_spec
+
+MS_DOMAIN = "com.microsoft"
+
+
+def fused_decoder_graph(decoder, *, max_positions: int, kept_ids: tuple[int, ...] | None = None,
+                        opset: int = 18) -> onnx.ModelProto:
+    """The decoder (rtvla_edge.models.decoder.Decoder) as one fused ONNX graph; see the module docstring."""
+    cfg = decoder.cfg.transformer
+    builder = _Builder()
+    spec = decoder_spec(decoder.cfg, with_hidden=False, kept=None if kept_ids is None else len(kept_ids))
+    table = decoder.embed_tokens.weight.detach().float().numpy()
+    head = decoder.head_weight.detach().float().numpy()
+    if kept_ids is not None:
+        rows = np.asarray(kept_ids, np.int64)
+        table, head = table[rows], head[rows]
+    table_name = builder.weight("embed_tokens.weight", table)
+    head_name = table_name if decoder.lm_head is None else builder.weight("lm_head.weight", head)
+
+    # GroupQueryAttention's lengths: seqlens_k = keys per sequence - 1, total = the mask's width.
+    one = builder.constant("one", np.array([1], np.int64))
+    keys = builder.node("ReduceSum", ["attention_mask", one], keepdims=0)
+    seqlens = builder.node("Cast", [builder.node("Sub", [keys, one])], to=TensorProto.INT32)
+    width = builder.node("Gather", [builder.node("Shape", ["attention_mask"]), builder.constant("axis1", np.array(1, np.int64))])
+    total = builder.node("Cast", [width], to=TensorProto.INT32)
+    cos, sin = _rotary_tables(cfg.head_dim, cfg.rope_theta, max_positions)
+    cos_name, sin_name = builder.weight("rotary.cos", cos), builder.weight("rotary.sin", sin)
+
+    embedded = builder.node("Gather", [table_name, "input_ids"], axis=0)
+    x = builder.node("Concat", ["inputs_embeds", embedded], axis=1)
+    residual, pending = x, None  # pending: the last sub-layer's output, not yet added to the residual
+    presents = []
+    for i, layer in enumerate(decoder.stack.layers):
+        attn = layer.self_attn
+        normed, residual = builder.norm(residual, pending, layer.input_layernorm, f"layers.{i}.input_layernorm")
+        qkv_weight = np.concatenate([_t(attn.q_proj.weight), _t(attn.k_proj.weight), _t(attn.v_proj.weight)], axis=1)
+        qkv = builder.node("MatMul", [normed, builder.weight(f"layers.{i}.qkv_proj.weight", qkv_weight)])
+        if attn.q_proj.bias is not None:
+            bias = np.concatenate([_b(attn.q_proj.bias), _b(attn.k_proj.bias), _b(attn.v_proj.bias)])
+            qkv = builder.node("Add", [qkv, builder.weight(f"layers.{i}.qkv_proj.bias", bias)])
+        present_key, present_value = f"present.{i}.key", f"present.{i}.value"
+        context = builder.node(
+            "GroupQueryAttention",
+            [qkv, "", "", f"past_key_values.{i}.key", f"past_key_values.{i}.value", seqlens, total, cos_name, sin_name,
+             "position_ids"],
+            extra_outputs=[present_key, present_value], domain=MS_DOMAIN,
+            num_heads=cfg.heads, kv_num_heads=cfg.kv_heads, scale=float(cfg.head_dim ** -0.5),
+            do_rotary=1, rotary_interleaved=0, local_window_size=-1)
+        presents += [present_key, present_value]
+        pending = builder.node("MatMul", [context, builder.weight(f"layers.{i}.o_proj.weight", _t(attn.o_proj.weight))])
+        normed, residual = builder.norm(residual, pending, layer.post_attention_layernorm,
+                                        f"layers.{i}.post_attention_layernorm")
+        mlp = layer.mlp
+        gate = builder.node("MatMul", [normed, builder.weight(f"layers.{i}.gate_proj.weight", _t(mlp.gate_proj.weight))])
+        up = builder.node("MatMul", [normed, builder.weight(f"layers.{i}.up_proj.weight", _t(mlp.up_proj.weight))])
+        silu = builder.node("Mul", [gate, builder.node("Sigmoid", [gate])])
+        pending = builder.node("MatMul", [builder.node("Mul", [silu, up]),
+                                          builder.weight(f"layers.{i}.down_proj.weight", _t(mlp.down_proj.weight))])
+    hidden, _ = builder.norm(residual, pending, decoder.stack.norm, "norm")
+    # The last position only, as the traced graph: one vocabulary-wide row per call.
+    last = builder.node("Slice", [hidden, builder.constant("last_start", np.array([-1], np.int64)),
+                                  builder.constant("last_end", np.array([np.iinfo(np.int64).max], np.int64)),
+                                  builder.constant("axis1_list", np.array([1], np.int64))])
+    flat = builder.node("Reshape", [last, builder.constant("flat_shape", np.array([-1, cfg.hidden], np.int64))])
+    scores = builder.node("Gemm", [flat, head_name], transB=1)
+    logits_shape = builder.constant("logits_shape", np.array([-1, 1, head.shape[0]], np.int64))
+    builder.nodes.append(helper.make_node("Reshape", [scores, logits_shape], ["logits"], name="logits"))
+
+    inputs = [helper.make_tensor_value_info(t.name, _ONNX_TYPE[t.dtype], list(t.shape)) for t in spec.inputs]
+    outputs = [helper.make_tensor_value_info(t.name, _ONNX_TYPE[t.dtype], list(t.shape)) for t in spec.outputs]
+    graph = helper.make_graph(builder.nodes, "decoder", inputs, outputs, builder.initializers)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset), helper.make_opsetid(MS_DOMAIN, 1)],
+                              producer_name="rtvla-edge fused decoder")
+    model.ir_version = 9  # onnxruntime 1.32 reads up to 11; 9 keeps older runtimes able to load it
+    return model
+
+
+def _rotary_tables(head_dim: int, theta: float, positions: int) -> tuple[np.ndarray, np.ndarray]:
+    """(positions, head_dim / 2) cos and sin, computed as `models/layers.rope_cos_sin` does (fp32)."""
+    inv_freq = (1.0 / (theta ** (np.arange(0, head_dim, 2, dtype=np.float32) / head_dim))).astype(np.float32)
+    freqs = np.arange(positions, dtype=np.float32)[:, None] * inv_freq[None, :]
+    return np.cos(freqs).astype(np.float32), np.sin(freqs).astype(np.float32)
+
+
+def _t(weight) -> np.ndarray:
+    """A torch Linear weight (out, in) as the (in, out) matrix a MatMul multiplies by."""
+    return np.ascontiguousarray(weight.detach().float().numpy().T)
+
+
+def _b(bias) -> np.ndarray:
+    return bias.detach().float().numpy()
+
+
+_ONNX_TYPE = {"float32": TensorProto.FLOAT, "int64": TensorProto.INT64}
+
+
+class _Builder:
+    """Nodes and initializers under generated names, in topological order."""
+
+    def __init__(self):
+        self.nodes: list[onnx.NodeProto] = []
+        self.initializers: list[onnx.TensorProto] = []
+        self._count = 0
+
+    def weight(self, name: str, array: np.ndarray) -> str:
+        self.initializers.append(numpy_helper.from_array(np.ascontiguousarray(array), name))
+        return name
+
+    def constant(self, name: str, array: np.ndarray) -> str:
+        return self.weight(f"const.{name}", array)
+
+    def node(self, op: str, inputs: list[str], *, extra_outputs: list[str] = (), domain: str = "", **attrs) -> str:
+        self._count += 1
+        name = f"{op}_{self._count}"
+        output = f"{name}.out"
+        self.nodes.append(helper.make_node(op, inputs, [output, *extra_outputs], name=name, domain=domain, **attrs))
+        return output
+
+    def norm(self, residual: str, pending: str | None, norm, name: str) -> tuple[str, str]:
+        """RMSNorm of residual (+ pending, when a sub-layer's output waits to be added): (normed, new residual)."""
+        weight = self.weight(f"{name}.weight", norm.weight.detach().float().numpy())
+        if pending is None:
+            return self.node("SimplifiedLayerNormalization", [residual, weight], axis=-1, epsilon=float(norm.eps),
+                             stash_type=1), residual
+        self._count += 1
+        node = f"SkipSimplifiedLayerNormalization_{self._count}"
+        normed, summed = f"{node}.out", f"{node}.sum"
+        self.nodes.append(helper.make_node("SkipSimplifiedLayerNormalization", [residual, pending, weight],
+                                           [normed, "", "", summed], name=node, domain=MS_DOMAIN,
+                                           epsilon=float(norm.eps)))
+        return normed, summed

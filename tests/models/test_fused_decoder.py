@@ -1,0 +1,112 @@
+"""The fused decoder graph (GroupQueryAttention, skip-norms), built from weights: the same numbers as
+the torch decoder at fp32 for every shape the runners feed, and a typed refusal of the one shape
+GroupQueryAttention cannot take."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from rtvla_edge.config import DecoderConfig, TransformerConfig
+from rtvla_edge.errors import InputError
+from rtvla_edge.exporters.decoder import decoder_spec
+from rtvla_edge.exporters.fused_decoder import fused_decoder_graph
+from rtvla_edge.models.decoder import Decoder
+from rtvla_edge.runtime.language import KVDecoder
+
+VOCAB = 500
+ATOL = 2e-5  # fp32 against fp32: the same sums in another order
+
+
+def random_decoder(qkv_bias: bool, tied: bool, seed: int = 0) -> Decoder:
+    torch.manual_seed(seed)
+    cfg = DecoderConfig(TransformerConfig(hidden=64, layers=2, heads=4, kv_heads=2, ffn=96, rope_theta=10000.0,
+                                          qkv_bias=qkv_bias), vocab_size=VOCAB, tie_embeddings=tied)
+    decoder = Decoder(cfg).eval()
+    with torch.no_grad():
+        for p in decoder.parameters():  # non-trivial norms and biases too, not their init
+            p.copy_(torch.randn_like(p) * 0.3 + (1.0 if p.dim() == 1 and p.shape[0] == 64 else 0.0))
+    return decoder
+
+
+def fused(decoder: Decoder, kept_ids=None, attention: str = "GroupQueryAttention") -> KVDecoder:
+    model = fused_decoder_graph(decoder, max_positions=256, kept_ids=kept_ids)
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    graph = decoder_spec(decoder.cfg, with_hidden=False, kept=None if kept_ids is None else len(kept_ids)).to_json()
+    return KVDecoder(session, {**graph, "attention": attention})
+
+
+def assert_cache_equal(cache, past):
+    assert len(cache.values) == 2 * len(past)
+    for value, reference in zip(cache.values, [t for kv in past for t in kv]):
+        np.testing.assert_allclose(value.numpy(), reference.numpy(), atol=ATOL)
+
+
+@pytest.mark.parametrize("qkv_bias,tied", [(False, True), (True, False)])
+@pytest.mark.parametrize("batch,prefix,ids", [(2, 3, 4), (1, 0, 5), (2, 4, 0), (1, 1, 1)])
+def test_prefill_and_steps_match_the_torch_decoder(qkv_bias, tied, batch, prefix, ids):
+    decoder = random_decoder(qkv_bias, tied)
+    kv = fused(decoder)
+    gen = torch.Generator().manual_seed(1)
+    embeds = torch.randn(batch, prefix, 64, generator=gen)
+    prompt = torch.randint(0, VOCAB, (batch, ids), generator=gen)
+    with torch.no_grad():
+        reference, past = decoder(prompt, embeds)
+    outputs, cache = kv.step(prompt.numpy(), embeds.numpy(), kv.empty_cache(batch))
+    np.testing.assert_allclose(outputs["logits"], reference[:, -1].numpy(), atol=ATOL)
+    assert_cache_equal(cache, past)
+    for _ in range(3):  # decode steps: positions and the past come from the cache
+        token = reference[:, -1].argmax(-1, keepdim=True)
+        with torch.no_grad():
+            reference, past = decoder(token, past_key_values=past)
+        outputs, cache = kv.step(token.numpy(), kv.no_embeds(batch), cache)
+        np.testing.assert_allclose(outputs["logits"], reference[:, -1].numpy(), atol=ATOL)
+    assert cache.length == prefix + ids + 3
+    assert_cache_equal(cache, past)
+
+
+def test_several_positions_after_a_past_for_one_sequence():
+    decoder = random_decoder(False, True)
+    kv = fused(decoder)
+    prompt = torch.randint(0, VOCAB, (1, 6), generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        _, past = decoder(prompt[:, :2])
+        reference, _ = decoder(prompt[:, 2:], past_key_values=past)
+    _, cache = kv.step(prompt[:, :2].numpy(), kv.no_embeds(1), kv.empty_cache(1))
+    outputs, _ = kv.step(prompt[:, 2:].numpy(), kv.no_embeds(1), cache)
+    np.testing.assert_allclose(outputs["logits"], reference[:, -1].numpy(), atol=ATOL)
+
+
+def test_several_positions_after_a_past_for_a_batch_is_a_typed_error():
+    kv = fused(random_decoder(False, True))
+    _, cache = kv.step(np.zeros((2, 2), np.int64), kv.no_embeds(2), kv.empty_cache(2))
+    with pytest.raises(InputError) as err:
+        kv.step(np.zeros((2, 3), np.int64), kv.no_embeds(2), cache)
+    assert str(err.value) == (
+        "decoder step: 3 new positions after a past of 2 for a batch of 2; this bundle's decoder "
+        "(GroupQueryAttention) takes several positions after a past only for a batch of 1: feed one "
+        "position at a time or one sequence at a time")
+
+
+def test_a_pruned_head_gives_the_kept_columns_of_the_full_logits():
+    decoder = random_decoder(False, True)
+    kept = tuple(range(0, VOCAB, 7))
+    full, pruned = fused(decoder), fused(decoder, kept_ids=kept)
+    token_ids = np.array([[0, 7, 14]], np.int64)  # kept ids: positions 0, 1, 2 of `kept`
+    out_full, _ = full.step(token_ids, full.no_embeds(1), full.empty_cache(1))
+    out_pruned, _ = pruned.step(token_ids // 7, pruned.no_embeds(1), pruned.empty_cache(1))
+    np.testing.assert_allclose(out_pruned["logits"], out_full["logits"][:, list(kept)], atol=ATOL)
+
+
+def test_positions_beyond_the_rotary_table_are_not_silently_wrapped():
+    """The cos/sin tables cover max_positions; the runner caps generation there (check_new_tokens),
+    and onnxruntime itself refuses a longer sequence rather than reading past the table."""
+    decoder = random_decoder(False, True)
+    model = fused_decoder_graph(decoder, max_positions=4)
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    kv = KVDecoder(session, {**decoder_spec(decoder.cfg, with_hidden=False).to_json(), "attention": "GroupQueryAttention"})
+    _, cache = kv.step(np.zeros((1, 4), np.int64), kv.no_embeds(1), kv.empty_cache(1))
+    with pytest.raises(RuntimeError, match="cos_cache dimension 0 shall not be less than total_sequence_length"):
+        kv.step(np.zeros((1, 1), np.int64), kv.no_embeds(1), cache)
