@@ -32,6 +32,14 @@ from rtvla_edge.exporters.decoder import decoder_spec
 MS_DOMAIN = "com.microsoft"
 
 
+def unfusable_reason(transformer) -> str | None:
+    """Why GroupQueryAttention cannot run this decoder, or None: its CPU kernel takes head sizes
+    that are multiples of 16 only (onnxruntime 1.32: "head_size shall be a multiple of 16")."""
+    if transformer.head_dim % 16:
+        return f"GroupQueryAttention needs a head_dim that is a multiple of 16, this decoder's is {transformer.head_dim}"
+    return None
+
+
 def fused_decoder_graph(decoder, *, max_positions: int, kept_ids: tuple[int, ...] | None = None,
                         opset: int = 18) -> onnx.ModelProto:
     """The decoder (rtvla_edge.models.decoder.Decoder) as one fused ONNX graph; see the module docstring."""

@@ -261,7 +261,7 @@ def describe_graph(entry: dict, precision: str, recipe: dict) -> None:
     """A converted graph's manifest entry: its precision, recipe and, for a fused decoder, the attention
     it runs and the narrower attention_mask it takes."""
     entry["precision"], entry["recipe"] = precision, recipe
-    if "layout" in recipe:
+    if recipe.get("layout", "").startswith("fused"):
         entry["attention"] = FUSED_ATTENTION
         entry["inputs"] = [{**t, "description": FUSED_MASK} if t["name"] == "attention_mask" else t
                            for t in entry["inputs"]]
@@ -291,12 +291,18 @@ def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration:
     bits = {"int8": 8, "int4": 4}[precision]
     traced = onnx.load(str(src))
     if graph == "decoder":
+        from rtvla_edge.exporters.fused_decoder import unfusable_reason
+
         if decoder is None:
             raise PrecisionError(f"decoder graph at {precision}: the fused graph is built from the checkpoint's "
                                  f"decoder, and none was given")
-        opset = next(o.version for o in traced.opset_import if o.domain in ("", "ai.onnx"))
-        model, recipe = quantize_decoder(decoder.decoder, bits, max_positions=decoder.max_positions,
-                                         kept_ids=decoder.kept_ids, opset=opset)
+        why_not = unfusable_reason(decoder.decoder.cfg.transformer)
+        if why_not is None:
+            opset = next(o.version for o in traced.opset_import if o.domain in ("", "ai.onnx"))
+            model, recipe = quantize_decoder(decoder.decoder, bits, max_positions=decoder.max_positions,
+                                             kept_ids=decoder.kept_ids, opset=opset)
+        else:  # the traced graph, quantized alike; the recipe says why (a slower decode, not a wrong one)
+            model, recipe = traced, {"layout": f"traced: {why_not}", **quantize_weights(traced, bits)}
     else:
         model, recipe = traced, quantize_weights(traced, bits)
     onnx.save_model(model, str(dst))

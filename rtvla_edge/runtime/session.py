@@ -53,6 +53,11 @@ class SessionConfig:
     # decoder: 13.2 ms/token with packing vs 16.0 without, at 720 MB vs 313 MB resident. Keep it for
     # latency; turn it off where memory is the tighter budget.
     prepack_weights: bool = True
+    # FTZ/DAZ on onnxruntime's threads. A masked softmax (the driving LM's causal mask, a padded
+    # decoder row) makes MLAS's exp return denormals, and x86 arithmetic on denormals is ~100x slow:
+    # measured on rtvla-small's int8 driving graph, quiet Xeon, its four masked Softmax nodes went
+    # from 19.8 to 7.3 ms a frame. Values below 1.2e-38 become 0; no parity figure moves.
+    flush_denormals: bool = True
     provider_options: dict = field(default_factory=dict)  # {"cuda": {...}, "tensorrt": {...}}
     enable_profiling: bool = False
     profile_prefix: str = ""
@@ -102,6 +107,8 @@ def session_options(config: SessionConfig) -> ort.SessionOptions:
     options.enable_cpu_mem_arena = True
     options.enable_mem_pattern = True
     options.add_session_config_entry("session.intra_op.allow_spinning", "1" if config.spin else "0")
+    if config.flush_denormals:
+        options.add_session_config_entry("session.set_denormal_as_zero", "1")
     if not config.prepack_weights:
         options.add_session_config_entry("session.disable_prepacking", "1")
     options.log_severity_level = 3  # errors only: provider failures are reported by us, not by its log

@@ -56,13 +56,21 @@ def test_int4_bundle_manifest_records_precision_recipe_calibration_and_gates(int
         assert props["rtvla_edge.precision"] == graphs[name]["precision"]
     assert manifest["derived_from"]["precision"] == "fp32"
     assert (out / "gates.json").is_file() and "gates.json" in manifest["files"]
-    # graph I/O is the fp32 bundle's: the same runners drive it; an fp32 bundle records fp32 per graph
+    # graph I/O is the fp32 bundle's: the same runners drive it; an fp32 bundle records fp32 per graph.
+    # The one difference: the fused decoder (GroupQueryAttention) says its attention_mask is narrower.
+    assert decoder["layout"] == "fused: GroupQueryAttention, SkipSimplifiedLayerNormalization"
+    assert graphs["decoder"]["attention"] == "GroupQueryAttention"
     fp32 = json.loads((tiny_bundle / "manifest.json").read_text())
-    assert fp32["precision"] == "fp32" and "derived_from" not in fp32
+    assert fp32["precision"] == "fp32" and "derived_from" not in fp32 and "attention" not in fp32["graphs"]["decoder"]
     for name in graphs:
         assert fp32["graphs"][name]["precision"] == "fp32"
-        assert graphs[name]["inputs"] == fp32["graphs"][name]["inputs"]
+        inputs = [t for t in graphs[name]["inputs"] if t["name"] != "attention_mask"]
+        assert inputs == [t for t in fp32["graphs"][name]["inputs"] if t["name"] != "attention_mask"]
         assert graphs[name]["outputs"] == fp32["graphs"][name]["outputs"]
+    mask = next(t for t in graphs["decoder"]["inputs"] if t["name"] == "attention_mask")
+    assert mask["description"].startswith("1 for every past and new position to attend to: ones, then zeros on the right")
+    names = {node.op_type for node in onnx.load(str(out / "decoder.onnx")).graph.node}
+    assert {"GroupQueryAttention", "SkipSimplifiedLayerNormalization", "MatMulNBits"} <= names
     assert (out / "decoder.onnx").stat().st_size < (tiny_bundle / "decoder.onnx").stat().st_size / 4
 
 
