@@ -5,6 +5,7 @@ bundle, each result proven by task-level gates against the fp32 checkpoint (desi
     language       decoder/resampler weights as MatMulNBits (8/4-bit), LM head, shared embedding table
     driving        the driving graph as static QDQ int8 (calibrated), with a sensitivity sweep
     fp16           fp16 graphs for GPU targets (norms, softmax, residual sums kept fp32)
+    rewrites       exact respellings applied before a pass (RMSNorm as onnxruntime fuses it)
     calibration    calibration feeds: seeded synthetic scenes or a folder of frames
     gates          the task-level metrics and their verdicts (pure); gate_runs: torch vs bundle
     judge          the trained-decoder judge (SmolLM2-135M-Instruct): token agreement per precision

@@ -43,6 +43,7 @@ import numpy as np
 import onnx
 
 from rtvla_edge.errors import ExportError, InputError
+from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div
 
 # Not Conv: the one Conv is the patch embedding (~1% of the MACs), and onnxruntime's QLinearConv
 # needs a quantized output, which its reader (a Reshape into the fp32 token stream) would
@@ -186,31 +187,6 @@ def activation_products(model: onnx.ModelProto) -> list[str]:
     """
     constants = {t.name for t in model.graph.initializer}
     return [n.name for n in model.graph.node if n.op_type == "MatMul" and n.input[1] not in constants]
-
-
-def reciprocal_sqrt_as_div(model: onnx.ModelProto) -> int:
-    """Rewrite Mul(x, Reciprocal(Sqrt(v))) as Div(x, Sqrt(v)) in place; -> how many."""
-    consumers: dict[str, list[onnx.NodeProto]] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
-    producer = {out: node for node in model.graph.node for out in node.output}
-    dropped = []
-    for node in model.graph.node:
-        if node.op_type != "Reciprocal" or getattr(producer.get(node.input[0]), "op_type", None) != "Sqrt":
-            continue
-        readers = consumers.get(node.output[0], [])
-        if len(readers) != 1 or readers[0].op_type != "Mul" or list(readers[0].input).count(node.output[0]) != 1:
-            continue
-        mul = readers[0]
-        x = mul.input[1] if mul.input[0] == node.output[0] else mul.input[0]
-        mul.op_type = "Div"
-        del mul.input[:]
-        mul.input.extend([x, node.input[0]])
-        dropped.append(node)
-    for node in dropped:
-        model.graph.node.remove(node)
-    return len(dropped)
 
 
 def _smallest_fp32_prefix(candidates: int, budget: float, errors_with_fp32_prefix) -> int:

@@ -122,7 +122,7 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     packed = pack_sibling_matmuls(model) if pack_siblings else 0
     # x * (1 / sqrt(v)) -> x / sqrt(v): the spelling onnxruntime's SimplifiedLayerNormFusion matches,
     # so each RMSNorm runs as one kernel instead of seven (the driving pass's own rewrite, reused).
-    from rtvla_edge.quantize.driving import reciprocal_sqrt_as_div
+    from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div
 
     norms = reciprocal_sqrt_as_div(model)
     config = DefaultWeightOnlyQuantConfig(block_size=block_size, is_symmetric=symmetric, accuracy_level=accuracy_level,
