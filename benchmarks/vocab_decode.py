@@ -9,7 +9,8 @@ same seed-0 rtvla-small checkpoint):
     pruned   rtvla-small-vocab<size>/, `export --vocab` with a vocabulary built from 20,000 seeded
              utterances of commentary_text.py (all phrases) filled to --size ids
     full-int4, pruned-int4   with --int4: both with the decoder through the precision ladder's
-             int4 language pass (MatMulNBits 4-bit with the LM head), for timing only (see int4_bundle)
+             int4 decoder conversion (the fused graph, MatMulNBits 4-bit with the LM head), for
+             timing only (see int4_bundle)
 `--extra NAME=BUNDLE` adds rows; each row's precision and vocabulary size come from its manifest,
 and its ratio is against the full-vocabulary row of the same precision when there is one.
 
@@ -76,47 +77,49 @@ def pruned_bundle(tokenizer: Path, size: int) -> Path:
 
 
 def int4_bundle(source: Path) -> Path:
-    """`source` with its decoder through the precision ladder's int4 language pass
-    (`rtvla_edge.quantize.language.quantize_weights`: MatMulNBits 4-bit, block 32, accuracy level 4,
-    the LM head included, the lookup served from its bytes), cached as <source>-int4-decoder.
+    """`source` with its decoder through the precision ladder's int4 decoder conversion
+    (`rtvla_edge.quantize.bundle.convert_graph`: the fused graph rebuilt from the seed-0 checkpoint,
+    MatMulNBits 4-bit, block 32, accuracy level 4, the LM head included, the lookup served from its
+    bytes), cached as <source>-int4-decoder.
 
     For timing only: the ladder's own `quantize` also gates the result, and on these random weights
-    the int4 decoder fails its token-agreement gate (random decoders have near-tied logits), full
-    vocabulary or pruned alike. The manifest says so ("parity": null, a "benchmark_only" note).
+    the int4 decoder's token agreement is no judge (random decoders have near-tied logits). The
+    manifest says so ("parity": null, a "benchmark_only" note).
     """
-    import json
     import shutil
 
-    import onnx
-
     from rtvla_edge.bundle import write_manifest
+    from rtvla_edge.checkpoint import load_checkpoint
     from rtvla_edge.errors import BundleError
-    from rtvla_edge.quantize.bundle import set_precision_metadata
-    from rtvla_edge.quantize.language import quantize_weights
+    from rtvla_edge.quantize.bundle import DecoderSource, convert_graph, describe_graph, set_precision_metadata
+    from rtvla_edge.quantize.language import DECODER_LAYOUT
     from rtvla_edge.runtime.binding import bind_graphs
     from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
 
     out = source.with_name(source.name + "-int4-decoder")
     source_hash = sha256_file(source / MANIFEST_NAME)
     try:
-        if open_bundle(out).manifest.get("benchmark_only", {}).get("derived_from") == source_hash:
+        made = open_bundle(out).manifest.get("benchmark_only", {})
+        if made.get("derived_from") == source_hash and made.get("decoder", {}).get("layout") == DECODER_LAYOUT:
             return out
     except BundleError as exc:
         progress(f"cached bundle {out} is unusable ({exc}); deriving")
     progress(f"int4 decoder for {source.name}")
+    fp32 = open_bundle(source)
+    decoder = load_checkpoint(bench_dir() / "rtvla-small.pt").model.decoder
     shutil.rmtree(out, ignore_errors=True)
     shutil.copytree(source, out, ignore=shutil.ignore_patterns("reports"))
-    model = onnx.load(out / "decoder.onnx")
-    recipe = quantize_weights(model, 4)
-    onnx.save(model, out / "decoder.onnx")
-    manifest = json.loads((out / MANIFEST_NAME).read_text())
+    manifest = json.loads(json.dumps(fp32.manifest))
+    entry = manifest["graphs"]["decoder"]
+    recipe = convert_graph("decoder", "int4", source / entry["file"], out / entry["file"], calibration=None, limits={},
+                           decoder=DecoderSource.of(decoder, fp32))
+    describe_graph(entry, "int4", recipe)
     manifest.update(precision="int4", parity=None, benchmark_only={
         "derived_from": source_hash, "decoder": recipe,
         "note": "decoder int4 for timing only, not gated (random weights fail the token gates)"})
-    manifest["graphs"]["decoder"]["precision"] = "int4"
     manifest["files"] = {}  # rehash everything: write_manifest keeps the hashes it is given
-    for entry in manifest["graphs"].values():  # drop the source manifest's digest, then bind to this one
-        set_precision_metadata(out / entry["file"], entry.get("precision", "fp32"))
+    for graph in manifest["graphs"].values():  # drop the source manifest's digest, then bind to this one
+        set_precision_metadata(out / graph["file"], graph.get("precision", "fp32"))
     bind_graphs(out, manifest)
     write_manifest(out, manifest)
     return out

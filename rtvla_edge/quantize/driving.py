@@ -4,6 +4,7 @@
       --prepare (RoPE and RMSNorm respelled for onnxruntime's fused kernels, constants folded)--> prepared
       --quantize_static: MinMax ranges on the calibration feeds, QDQ, activations uint8, weights
         int8 per output channel, MatMul/Gemm outputs left fp32 (see below)--> every node int8
+      --all int8 within the budget? then done; otherwise
       --sweep: for each quantized node, the prepared graph with ONLY that node int8, run on the
         first reference feeds: its path error in metres against fp32 is its sensitivity
       --keep: nodes back to fp32, most sensitive first, until the whole graph's max path error on
@@ -102,9 +103,15 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
             return quantized_only(prepared, all_int8, set(names))
 
         sweep_feeds = min(sweep_samples, len(reference_feeds))
-        sensitivity = {name: evaluate(int8_nodes([name]), sweep_feeds) for name in candidates}
-        ranking = sorted(candidates, key=lambda name: -sensitivity[name]["path_max_m"])
-        kept = _smallest_fp32_prefix(len(ranking), budget, lambda k: evaluate(int8_nodes(ranking[k:])))
+        all_int8_errors = evaluate(int8_nodes(candidates))
+        if all_int8_errors["path_max_m"] <= budget:
+            # Nothing needs keeping: the sweep (one graph per node, ~90 for rtvla-small) would only rank
+            # nodes none of which stays fp32, so it is skipped and the recipe says so.
+            sensitivity, ranking, kept = None, list(candidates), 0
+        else:
+            sensitivity = {name: evaluate(int8_nodes([name]), sweep_feeds) for name in candidates}
+            ranking = sorted(candidates, key=lambda name: -sensitivity[name]["path_max_m"])
+            kept = _smallest_fp32_prefix(len(ranking), budget, lambda k: evaluate(int8_nodes(ranking[k:])))
         final = int8_nodes(ranking[kept:])
         biases_fused = fuse_bias_into_integer_matmul(final)
         errors = evaluate(final)  # what the written file computes
@@ -139,7 +146,11 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         } for name in kept_nodes],
         "sensitivity": {"measure": "path max error (m) with only this node int8, others fp32",
                         "reference_samples": sweep_feeds,
-                        "nodes": {name: round(sensitivity[name]["path_max_m"], 6) for name in ranking}},
+                        "nodes": {name: round(sensitivity[name]["path_max_m"], 6) for name in ranking}}
+        if sensitivity is not None else {
+            "skipped": f"every node int8 moves the path by {all_int8_errors['path_max_m']:.4g} m (max over "
+                       f"{len(reference_feeds)} reference frames), within the {budget:g} m budget: no node "
+                       f"needs keeping fp32, so no node was swept"},
         "max_path_error_m": budget,
         "errors": errors,
         "reference_samples": len(reference_feeds),
@@ -190,10 +201,9 @@ def activation_products(model: onnx.ModelProto) -> list[str]:
 
 
 def _smallest_fp32_prefix(candidates: int, budget: float, errors_with_fp32_prefix) -> int:
-    """Smallest k such that keeping the k most sensitive nodes fp32 meets the budget, by binary
-    search (errors shrink as more nodes stay fp32); k = candidates is all fp32 and always passes."""
-    if errors_with_fp32_prefix(0)["path_max_m"] <= budget:
-        return 0
+    """Smallest k >= 1 such that keeping the k most sensitive nodes fp32 meets the budget, by binary
+    search (errors shrink as more nodes stay fp32), given that k = 0 (all int8) is known to fail;
+    k = candidates is all fp32 and always passes."""
     low, high = 1, candidates  # invariant: prefix low - 1 fails, prefix high passes
     while low < high:
         middle = (low + high) // 2

@@ -95,7 +95,10 @@ def test_int8_path_stays_within_tolerance_and_the_recipe_reports_what_the_file_c
         assert recipe["errors"][key] == pytest.approx(measured[key], rel=1e-3, abs=1e-6), key
     assert recipe["errors"]["path_p99_m"] <= recipe["errors"]["path_max_m"]
     assert recipe["reference_samples"] == len(reference)
-    assert set(recipe["sensitivity"]["nodes"]) and recipe["nodes_int8"] == len(recipe["sensitivity"]["nodes"])
+    # Within the default budget with every node int8: nothing to keep, so no sweep ran, and it says so.
+    assert recipe["errors"]["path_max_m"] <= recipe["max_path_error_m"] and recipe["kept_fp32"] == []
+    assert recipe["sensitivity"]["skipped"].startswith("every node int8 moves the path by ")
+    assert recipe["sensitivity"]["skipped"].endswith("no node needs keeping fp32, so no node was swept")
     json.dumps(recipe)  # the manifest stores it
 
 
