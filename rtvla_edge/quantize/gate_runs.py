@@ -11,7 +11,8 @@ import numpy as np
 import torch
 
 from rtvla_edge.parity_runs import PARITY_TOKENS, driving_feed
-from rtvla_edge.quantize.gates import forced_agreement, greedy_agreement, token_cosine, waypoint_errors
+from rtvla_edge.quantize.gates import (divergence_margins, forced_agreement, greedy_agreement, token_cosine,
+                                      waypoint_errors)
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.session import SessionConfig, open_session
@@ -45,6 +46,7 @@ def language_figures(reference_tokens: np.ndarray, reference_logits: np.ndarray,
                      forced_logits: np.ndarray, clear_margin: float) -> dict:
     forced = forced_agreement(reference_logits, forced_logits, clear_margin)
     return {"greedy_agreement": greedy_agreement(reference_tokens, greedy_tokens),
+            "greedy_divergence_margins": divergence_margins(reference_tokens, reference_logits, greedy_tokens),
             "forced_agreement": forced["agreement"], "forced_counted": forced["counted"],
             "forced_positions": forced["positions"], "forced_all_positions": forced["all_positions_agreement"],
             "median_margin": forced["median_margin"], "clear_margin": clear_margin,

@@ -55,6 +55,20 @@ def greedy_agreement(reference: np.ndarray, candidate: np.ndarray) -> float:
     return float(prefix.mean() / steps) if steps else 1.0
 
 
+def divergence_margins(reference: np.ndarray, reference_logits: np.ndarray, candidate: np.ndarray) -> list[float]:
+    """Per sample whose greedy tokens differ: the reference's top-1 minus top-2 logit at the first
+    differing step. Below the clear margin it was a near tie, where any rounding may flip the token
+    (and everything after it: a greedy prefix measures where the first tie fell, not the recipe)."""
+    reference, candidate = np.asarray(reference), np.asarray(candidate)
+    steps = reference.shape[1]
+    differs = reference != candidate[:, :steps]
+    margins = []
+    for row in np.flatnonzero(differs.any(axis=1)):
+        top = np.sort(np.asarray(reference_logits[row, differs[row].argmax()], np.float64))[-2:]
+        margins.append(round(float(top[1] - top[0]), 4))
+    return margins
+
+
 def forced_agreement(reference_logits: np.ndarray, candidate_logits: np.ndarray, clear_margin: float) -> dict:
     """Top-1 agreement at the positions where the reference's top-1 leads its top-2 by >= clear_margin.
 
@@ -153,6 +167,9 @@ def format_gates(report: GateReport) -> str:
         if shown:
             lines.append(f"  (reported) {graph}: " + ", ".join(
                 f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in shown.items()))
+        for key in (k for k in values if k.endswith("divergence_margins") and values[k]):
+            lines.append(f"  (reported) {graph}: {key.replace('_', ' ')} (fp32 top-1 minus top-2 where the "
+                         f"greedy tokens first differ) {values[key]}")
     lines += [f"  note: {n}" for n in report.notes]
     lines.append("PASS" if report.passed else "FAIL: " + "; ".join(report.failures()))
     return "\n".join(lines)

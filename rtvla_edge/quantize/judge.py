@@ -30,6 +30,7 @@ import numpy as np
 
 GGUF_NAME = "SmolLM2-135M-Instruct.Q4_1.gguf"
 RECIPE_VERSION = 2  # bump when a language recipe changes: cached figures of older recipes are ignored
+FIGURES_VERSION = 2  # bump when the figures measured change (their cached graphs stay valid)
 PROMPTS = (  # driving questions in SmolLM2's chat format; the answers are the model's own
     "What should the driver do at a red traffic light?",
     "A pedestrian is crossing ahead. Describe what the car should do.",
@@ -65,7 +66,7 @@ def trained_decoder_figures(precision: str, *, tokens: int = 32, clear_margin: f
 
     digest = sha256_file(path)
     cache = cache_root() / "judge" / digest[:16]
-    key = f"{precision}-r{RECIPE_VERSION}-ort{onnxruntime.__version__}-t{tokens}-m{clear_margin:g}"
+    key = f"{precision}-r{RECIPE_VERSION}-f{FIGURES_VERSION}-ort{onnxruntime.__version__}-t{tokens}-m{clear_margin:g}"
     cached = cache / f"figures-{key}.json"
     if cached.is_file():
         return json.loads(cached.read_text()), None
@@ -145,6 +146,7 @@ def _measure(path: Path, cache: Path, precision: str, tokens: int, clear_margin:
     agreeing = sum((f["forced_agreement"] or 0.0) * f["forced_counted"] for f in per_prompt)
     return {
         "trained_greedy_agreement": float(np.mean([f["greedy_agreement"] for f in per_prompt])),
+        "trained_greedy_divergence_margins": [m for f in per_prompt for m in f["greedy_divergence_margins"]],
         "trained_forced_agreement": agreeing / counted if counted else None,
         "trained_forced_counted": counted, "trained_forced_positions": sum(f["forced_positions"] for f in per_prompt),
         "trained_median_margin": float(np.median([f["median_margin"] for f in per_prompt])),

@@ -7,8 +7,8 @@ import pytest
 
 from rtvla_edge.errors import ProfileError
 from rtvla_edge.profiles import load_profile, profile_from_dict
-from rtvla_edge.quantize.gates import (GateCheck, forced_agreement, format_gates, greedy_agreement, judge,
-                                       token_cosine, waypoint_errors)
+from rtvla_edge.quantize.gates import (GateCheck, divergence_margins, forced_agreement, format_gates,
+                                       greedy_agreement, judge, token_cosine, waypoint_errors)
 
 
 def test_greedy_agreement_is_the_matching_prefix_not_the_matching_count():
@@ -18,6 +18,17 @@ def test_greedy_agreement_is_the_matching_prefix_not_the_matching_count():
     assert greedy_agreement(ref, cand) == pytest.approx((1 / 4 + 4 / 4) / 2)
     assert greedy_agreement(ref, ref) == 1.0
     assert greedy_agreement(ref, np.zeros_like(ref)) == 0.0
+
+
+def test_divergence_margins_are_the_reference_margins_where_greedy_first_differs():
+    ref_tokens = np.array([[1, 2, 3], [1, 2, 3], [1, 2, 3]])
+    ref_logits = np.zeros((3, 3, 5))
+    ref_logits[0, 1, [2, 4]] = [1.0, 0.9]  # sample 0 first differs at step 1: a near tie (margin 0.1)
+    ref_logits[0, 2, [3, 0]] = [9.0, 0.0]  # a later, clear step is not the first divergence
+    ref_logits[2, 0, [1, 0]] = [4.0, 1.5]  # sample 2 differs at step 0 with margin 2.5
+    found = np.array([[1, 4, 0], [1, 2, 3], [0, 2, 3]])  # sample 1 agrees throughout: no entry
+    assert divergence_margins(ref_tokens, ref_logits, found) == [pytest.approx(0.1), pytest.approx(2.5)]
+    assert divergence_margins(ref_tokens, ref_logits, ref_tokens) == []
 
 
 def test_forced_agreement_counts_only_positions_with_a_clear_margin():
