@@ -417,16 +417,13 @@ def profile_cmd(bundles, teacher, teacher_profile, checkpoint, provider, warmup,
                              trace_dir=trace_dir)
     report = run_profile(options, progress=progress, bar=ProgressBar())
     if len(bundles) > 1:
-        from rtvla_edge.profiling.students import student_rows
+        from rtvla_edge.profiling.students import student_rows, teacher_timings_of
         from rtvla_edge.profiling.targets import load_target
-        from rtvla_edge.profiling.timing import Timing
 
         progress(f"time {len(bundles)} student bundles side by side")
-        teacher_timings = {m: Timing(v["samples_ms"], v["warmup"], v["iterations_requested"])
-                           for m, v in report["modes"].items() if m.startswith("teacher_")}
         report["students"] = student_rows(list(bundles), load_target(provider), report["settings"]["threads"],
-                                          warmup=warmup, iters=iters, tokens=tokens, teacher_timings=teacher_timings,
-                                          bar=ProgressBar())
+                                          warmup=warmup, iters=iters, tokens=tokens,
+                                          teacher_timings=teacher_timings_of(report), bar=ProgressBar())
     if markdown:
         Path(markdown).write_text(render_markdown(report))
         progress(f"wrote {markdown}")

@@ -26,6 +26,15 @@ from rtvla_edge.errors import ResourceError
 
 GB = 1e9
 BYTES_PER_PARAMETER = 4  # fp32 weights, stored once in the checkpoint and once in the bundle
+# A reduced-precision student bundle ("student int8 bundle"): rtvla-small's measured sizes over its
+# parameters (benchmarks/precision.py: int8 152.5 MB, int4 112.9 MB of 134.7M parameters).
+REDUCED_BYTES_PER_PARAMETER = {"int8": 1.13, "int4": 0.84}
+
+
+def bytes_per_parameter(artefact: str) -> float:
+    """Disk per parameter of a missing artefact, "<model> checkpoint|bundle" or "<model> <precision> bundle"."""
+    words = artefact.split()
+    return REDUCED_BYTES_PER_PARAMETER[words[1]] if len(words) == 3 else BYTES_PER_PARAMETER
 
 
 @dataclass(frozen=True)
@@ -142,7 +151,7 @@ def estimate(reference: Reference, probe: Probe, missing: set[str], sizes: dict[
     build_s = max(lanes.values())
     profile_min_s = reference.profile_min_s * speed["gemm"]
     profile_s = max(profile_min_s, budget_s - build_s)
-    disk = sum(BYTES_PER_PARAMETER * sizes[model] for artefact in missing for model in [artefact.split()[0]])
+    disk = sum(bytes_per_parameter(artefact) * sizes[artefact.split()[0]] for artefact in missing)
     # Both peaks are the teacher's weights held in torch and then in onnxruntime: they scale with its size.
     peak = (reference.peak_rss_cold_bytes if missing else reference.peak_rss_warm_bytes) \
         * sizes["teacher"] / reference.teacher_parameters

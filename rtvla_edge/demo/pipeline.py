@@ -16,8 +16,9 @@ budget from the time left, and prints what it chose. The teacher is always `siml
 size: a tiny teacher would make the speedups meaningless.
 
 Table 1's student rows are `STUDENTS`: the lane builds and validates each; the first is profiled
-in full. A reduced-precision row (an int8 or int4 bundle derived from the fp32 one) is one more
-entry there plus its bundles handed to the profile harness's per-bundle rows.
+in full. The first student's reduced-precision bundles (`REDUCED_PRECISIONS`) are derived in the
+student lane after its validation, while the teacher still exports, and timed side by side with
+the fp32 bundle after the full profile (`profiling.students`, one row each).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ from rtvla_edge.errors import ExportError, ParityError
 from rtvla_edge.profiling.cache import artefact_dir, cached_artefacts
 from rtvla_edge.profiling.harness import ProfileOptions, run_profile
 from rtvla_edge.profiling.stamp import CpuContention
-from rtvla_edge.profiling.targets import cache_root
+from rtvla_edge.profiling.students import student_rows, teacher_timings_of
+from rtvla_edge.profiling.targets import cache_root, load_target
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,12 @@ LONG_TOKENS, SHORT_TOKENS, LONG_TOKENS_NEEDS_S = 16, 8, 150.0
 # KV-vs-recompute check); the demo compares 8 and says so in the bundle's parity report.
 # `rtvla-edge export` keeps 32.
 TEACHER_PARITY_TOKENS = 8
+# The first student's reduced-precision rows. Derived as `rtvla-edge quantize` does (gated, atomic),
+# on a lighter diet that fits beside the teacher's export: 8 calibration frames instead of 32, the
+# gates on 1 sample and 8 tokens, and no SmolLM2 judge (its first run exports a 0.5 GB graph);
+# the manifest and the printed choices say so. Timed REDUCED_ITERS runs per mode beside fp32.
+REDUCED_PRECISIONS = ("int8", "int4")
+REDUCED_CALIBRATION_SAMPLES, REDUCED_GATE_TOKENS, REDUCED_ITERS = 8, 8, 10
 
 
 def demo_root() -> Path:
@@ -72,6 +80,8 @@ def missing_artefacts(root: Path | None = None) -> set[str]:
             missing.add(f"{lane} checkpoint")
         if not (directory / "bundle" / "manifest.json").is_file():
             missing.add(f"{lane} bundle")
+    first = artefact_dir(STUDENTS[0].profile, STUDENTS[0].seed, root)
+    missing |= {f"student {p} bundle" for p in REDUCED_PRECISIONS if not (first / f"bundle-{p}" / "manifest.json").is_file()}
     return missing
 
 
@@ -111,6 +121,9 @@ def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None, p
         f"teacher export: parity over {TEACHER_PARITY_TOKENS} greedy tokens (rtvla-edge export compares 32)",
         f"teacher: {teacher_budget:.0f} s per mode (at least one timed run each; fewer runs than "
         f"{STUDENT_ITERS} are reported as such)",
+        f"reduced precision: {', '.join(REDUCED_PRECISIONS)} bundles derived with {REDUCED_CALIBRATION_SAMPLES} "
+        f"calibration frames, gated on 1 sample and {REDUCED_GATE_TOKENS} tokens without the SmolLM2 judge "
+        f"(`export --precision` runs it), timed {REDUCED_ITERS} runs per mode side by side with fp32",
     ]
     first = students[0]
     t0, cpu = time.perf_counter(), time.process_time()
@@ -118,6 +131,10 @@ def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None, p
         bundle=first["bundle"], teacher=teacher.bundle, checkpoint=first["checkpoint"], warmup=STUDENT_WARMUP,
         iters=STUDENT_ITERS, tokens=tokens, teacher_budget_s=teacher_budget,
         notes=[f"demo: {choice}" for choice in choices]), progress=progress, bar=bar)
+    progress(f"time fp32, {', '.join(REDUCED_PRECISIONS)} side by side")
+    report["students"] = student_rows(
+        [first["bundle"], *first["reduced"].values()], load_target("cpu"), report["settings"]["threads"],
+        warmup=1, iters=REDUCED_ITERS, tokens=tokens, teacher_timings=teacher_timings_of(report), bar=bar)
     steps["profile"], steps_cpu["profile"] = time.perf_counter() - t0, time.process_time() - cpu
     wall = time.perf_counter() - start
     report["demo"] = {
@@ -155,10 +172,41 @@ def build_students(students: tuple[DemoModel, ...], root: Path) -> list[dict]:
         seconds["validate"], cpu_seconds["validate"] = time.perf_counter() - t0, time.process_time() - cpu
         if not validation.report.passed:
             raise ParityError("demo: the student bundle failed validation: " + "; ".join(validation.report.failures()))
+        built, reduced = list(artefacts.built), {}
+        for precision in REDUCED_PRECISIONS if student is students[0] else ():
+            reduced[precision] = artefacts.bundle.with_name(f"bundle-{precision}")
+            if not derived_from(reduced[precision], artefacts.bundle):
+                t0, cpu = time.perf_counter(), time.process_time()
+                derive_reduced(artefacts, precision, reduced[precision])
+                seconds[precision], cpu_seconds[precision] = time.perf_counter() - t0, time.process_time() - cpu
+                built.append(f"{precision} bundle")
         results.append({"checkpoint": str(artefacts.checkpoint), "bundle": str(artefacts.bundle),
-                        "built": list(artefacts.built), "seconds": seconds, "cpu_seconds": cpu_seconds,
+                        "reduced": {p: str(path) for p, path in reduced.items()},
+                        "built": built, "seconds": seconds, "cpu_seconds": cpu_seconds,
                         "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024})  # KiB on Linux
     return results
+
+
+def derive_reduced(artefacts, precision: str, out: Path) -> None:
+    """One reduced-precision bundle of the student, through the gated path `rtvla-edge quantize` takes."""
+    from rtvla_edge.quantize.bundle import quantize_bundle
+
+    _lane_progress(f"derive {precision} {out} from {artefacts.bundle}")
+    quantize_bundle(artefacts.bundle, out, precision=precision, checkpoint=artefacts.checkpoint, force=True,
+                    calibration_samples=REDUCED_CALIBRATION_SAMPLES, samples=1, tokens=REDUCED_GATE_TOKENS,
+                    trained_judge=False, progress=_lane_progress)
+
+
+def derived_from(bundle: Path, fp32: Path) -> bool:
+    """Whether `bundle` is a verified derivation of the fp32 bundle `fp32` as it is now."""
+    from rtvla_edge.errors import BundleError
+    from rtvla_edge.runtime.manifest import MANIFEST_NAME, open_bundle, sha256_file
+
+    try:
+        made = open_bundle(bundle).manifest.get("derived_from") or {}
+    except BundleError:
+        return False
+    return made.get("manifest_sha256") == sha256_file(fp32 / MANIFEST_NAME)
 
 
 def _lane_progress(message: str) -> None:
@@ -171,7 +219,8 @@ def actual_costs(wall_s: float, missing: set[str], root: Path, load: dict, stude
     if missing:
         for lane, model in [("student", s) for s in STUDENTS] + [("teacher", TEACHER)]:
             directory = artefact_dir(model.profile, model.seed, root)
-            for kind, path in (("checkpoint", directory / "ckpt.pt"), ("bundle", directory / "bundle")):
+            reduced = [(f"{p} bundle", directory / f"bundle-{p}") for p in REDUCED_PRECISIONS] if lane == "student" else []
+            for kind, path in [("checkpoint", directory / "ckpt.pt"), ("bundle", directory / "bundle"), *reduced]:
                 if f"{lane} {kind}" in missing:
                     written += sum(p.stat().st_size for p in ([path] if path.is_file() else path.rglob("*"))
                                    if p.is_file())

@@ -65,6 +65,12 @@ def student_rows(bundles: list[str | Path], target, threads: int, *, warmup: int
     return rows
 
 
+def teacher_timings_of(report: dict) -> dict[str, Timing]:
+    """The teacher modes a `run_profile` report measured, as Timings for `student_rows`' speedups."""
+    return {mode: Timing(v["samples_ms"], v["warmup"], v["iterations_requested"])
+            for mode, v in report["modes"].items() if mode.startswith("teacher_")}
+
+
 def student_section(rows: list[dict], tokens: int) -> tuple[str, list[str], list[list[str]], set[int]]:
     """The report section (title, header, rows, right-aligned columns) for `report.sections`."""
     def ms(v):

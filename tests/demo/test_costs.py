@@ -48,6 +48,13 @@ def test_cold_run_on_the_reference_machine_is_the_reference():
     assert plan.notes == []
 
 
+def test_reduced_precision_bundles_are_counted_at_their_own_bytes_per_parameter():
+    reduced = {"student int8 bundle", "student int4 bundle"}
+    plan = estimate(REFERENCE, REFERENCE.probe, COLD | reduced, SIZES, budget_s=300.0)
+    fp32_only = estimate(REFERENCE, REFERENCE.probe, COLD, SIZES, budget_s=300.0)
+    assert plan.disk_bytes - fp32_only.disk_bytes == pytest.approx((1.13 + 0.84) * 100_000_000)
+
+
 def test_each_phase_scales_with_the_work_it_does():
     slow_python = Probe(python_mops=20.0, gemm_gflops=200.0)  # half the Python speed, same GEMM
     plan = estimate(REFERENCE, slow_python, COLD, SIZES, budget_s=300.0)

@@ -9,7 +9,8 @@ from rtvla_edge.demo import costs
 from rtvla_edge.demo.pipeline import STUDENTS, TEACHER, missing_artefacts
 from rtvla_edge.profiling.cache import artefact_dir
 
-ALL = {"student checkpoint", "student bundle", "teacher checkpoint", "teacher bundle"}
+REDUCED = {"student int8 bundle", "student int4 bundle"}
+ALL = {"student checkpoint", "student bundle", "teacher checkpoint", "teacher bundle"} | REDUCED
 
 
 def test_missing_artefacts_follow_the_cache(tmp_path):
@@ -24,7 +25,10 @@ def test_missing_artefacts_follow_the_cache(tmp_path):
     teacher = artefact_dir(TEACHER.profile, TEACHER.seed, tmp_path)
     teacher.mkdir(parents=True)
     (teacher / "ckpt.pt").write_bytes(b"")
-    assert missing_artefacts(tmp_path) == {"teacher bundle"}
+    assert missing_artefacts(tmp_path) == {"teacher bundle"} | REDUCED
+    (student / "bundle-int8").mkdir()
+    (student / "bundle-int8" / "manifest.json").write_text("{}")
+    assert missing_artefacts(tmp_path) == {"teacher bundle", "student int4 bundle"}
 
 
 def test_demo_refuses_a_full_disk_before_writing_anything(tmp_path, monkeypatch):
@@ -33,7 +37,7 @@ def test_demo_refuses_a_full_disk_before_writing_anything(tmp_path, monkeypatch)
     monkeypatch.setattr(costs, "free_disk_bytes", lambda path: 1e9)
     result = CliRunner().invoke(main, ["demo"])
     assert result.exit_code == 1, result.output
-    assert "error: demo: needs 8.6 GB of free disk under " in result.output
+    assert "error: demo: needs 8.9 GB of free disk under " in result.output
     assert "found 1.0 GB free (set RTVLA_EDGE_CACHE to a roomier filesystem)" in result.output
     assert not cache.exists()
 
@@ -55,5 +59,5 @@ def test_demo_plan_prints_the_cost_and_stops(tmp_path, monkeypatch):
     result = CliRunner().invoke(main, ["demo", "--plan"])
     assert result.exit_code == 0, result.output
     assert result.output.startswith("demo plan: about ")
-    assert "8.6 GB of disk" in result.output and "teacher lane: init ~" in result.output
+    assert "8.9 GB of disk" in result.output and "teacher lane: init ~" in result.output
     assert not cache.exists()
