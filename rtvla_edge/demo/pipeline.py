@@ -59,12 +59,12 @@ LONG_TOKENS, SHORT_TOKENS, LONG_TOKENS_NEEDS_S = 16, 8, 150.0
 # KV-vs-recompute check); the demo compares 8 and says so in the bundle's parity report.
 # `rtvla-edge export` keeps 32.
 TEACHER_PARITY_TOKENS = 8
-# The first student's reduced-precision rows. Derived as `rtvla-edge quantize` does (gated, atomic),
-# on a lighter diet that fits beside the teacher's export: 8 calibration frames instead of 32, the
-# gates on 1 sample and 8 tokens, and no SmolLM2 judge (its first run exports a 0.5 GB graph);
+# The first student's reduced-precision rows. Derived as `rtvla-edge quantize` does (gated, atomic,
+# its gates' samples and tokens), on a lighter diet that fits beside the teacher's export: 8
+# calibration frames instead of 32, and no SmolLM2 judge (its first run exports a 0.5 GB graph);
 # the manifest and the printed choices say so. Timed REDUCED_ITERS runs per mode beside fp32.
 REDUCED_PRECISIONS = ("int8", "int4")
-REDUCED_CALIBRATION_SAMPLES, REDUCED_GATE_TOKENS, REDUCED_ITERS = 8, 8, 10
+REDUCED_CALIBRATION_SAMPLES, REDUCED_ITERS = 8, 10
 
 
 def demo_root() -> Path:
@@ -122,8 +122,8 @@ def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None, p
         f"teacher: {teacher_budget:.0f} s per mode (at least one timed run each; fewer runs than "
         f"{STUDENT_ITERS} are reported as such)",
         f"reduced precision: {', '.join(REDUCED_PRECISIONS)} bundles derived with {REDUCED_CALIBRATION_SAMPLES} "
-        f"calibration frames, gated on 1 sample and {REDUCED_GATE_TOKENS} tokens without the SmolLM2 judge "
-        f"(`export --precision` runs it), timed {REDUCED_ITERS} runs per mode side by side with fp32",
+        f"calibration frames, gated without the SmolLM2 judge (`export --precision` runs it), timed "
+        f"{REDUCED_ITERS} runs per mode side by side with fp32",
     ]
     first = students[0]
     t0, cpu = time.perf_counter(), time.process_time()
@@ -193,8 +193,7 @@ def derive_reduced(artefacts, precision: str, out: Path) -> None:
 
     _lane_progress(f"derive {precision} {out} from {artefacts.bundle}")
     quantize_bundle(artefacts.bundle, out, precision=precision, checkpoint=artefacts.checkpoint, force=True,
-                    calibration_samples=REDUCED_CALIBRATION_SAMPLES, samples=1, tokens=REDUCED_GATE_TOKENS,
-                    trained_judge=False, progress=_lane_progress)
+                    calibration_samples=REDUCED_CALIBRATION_SAMPLES, trained_judge=False, progress=_lane_progress)
 
 
 def derived_from(bundle: Path, fp32: Path) -> bool:
