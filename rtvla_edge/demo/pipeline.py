@@ -49,9 +49,10 @@ class DemoModel:
 STUDENTS = (DemoModel("rtvla-small"),)
 TEACHER = DemoModel("simlingo")
 STUDENT_ITERS, STUDENT_WARMUP = 20, 3
-# Student modes, eager baseline, machine limits twice and the teacher's shared warm-up take about
-# this long on a 2-core machine; the rest of the budget is split over the three teacher modes.
-PROFILE_RESERVE_S = 75.0
+# Student modes, eager baseline, machine limits twice, the teacher's shared warm-up and the
+# reduced-precision rows (~8 s at 5 runs per mode, measured at 10: 16 s) take about this long on a
+# 2-core machine; the rest of the budget is split over the three teacher modes.
+PROFILE_RESERVE_S = 83.0
 # Commentary length: SimLingo's commentaries are one short sentence (~10-20 tokens); fewer when the
 # time left could not fit one as-shipped frame, which re-runs the sequence once per token.
 LONG_TOKENS, SHORT_TOKENS, LONG_TOKENS_NEEDS_S = 16, 8, 150.0
@@ -64,7 +65,7 @@ TEACHER_PARITY_TOKENS = 8
 # calibration frames instead of 32, and no SmolLM2 judge (its first run exports a 0.5 GB graph);
 # the manifest and the printed choices say so. Timed REDUCED_ITERS runs per mode beside fp32.
 REDUCED_PRECISIONS = ("int8", "int4")
-REDUCED_CALIBRATION_SAMPLES, REDUCED_ITERS = 8, 10
+REDUCED_CALIBRATION_SAMPLES, REDUCED_ITERS = 8, 5
 
 
 def demo_root() -> Path:

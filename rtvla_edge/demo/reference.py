@@ -17,6 +17,10 @@ REFERENCE = Reference(
         Phase("student init", 2.9, "gemm", "student checkpoint", "student"),
         Phase("student export", 67.6, "python", "student bundle", "student"),
         Phase("student validate", 9.9, "gemm", None, "student"),  # every run, warm ones too
+        # The reduced-precision rows, from the next cold run (2026-12-15T13:03Z, same machine, probe
+        # Python 36 / GEMM 176; its teacher export took 186.5 s, 15% longer than this reference's).
+        Phase("student int8", 40.4, "gemm", "student int8 bundle", "student"),
+        Phase("student int4", 42.2, "gemm", "student int4 bundle", "student"),
         Phase("teacher init", 24.5, "gemm", "teacher checkpoint", "teacher"),
         Phase("teacher export", 162.5, "python", "teacher bundle", "teacher"),
     ),
