@@ -57,10 +57,55 @@ class Commentary:
 @dataclass(frozen=True)
 class KVCache:
     """The past of a batch of sequences: one onnxruntime value per `past_key_values.*` input, in the
-    decoder's input order, and how many positions they hold. Never modified: a step returns a new one."""
+    decoder's input order, and how many positions they hold.
+
+    Traced decoders: never modified, a step returns a new one. Fused (GroupQueryAttention) decoders
+    on the CPU: the values are buffers of `capacity` positions that each step writes in place
+    (`_SharedBuffers`), so a step consumes its cache: stepping twice from one is an InputError."""
 
     values: tuple
     length: int
+    shared: "_SharedBuffers | None" = field(default=None, compare=False, repr=False)
+
+    def arrays(self) -> list[np.ndarray]:
+        """The past as numpy arrays (B, kv_heads, length, head_dim), copies."""
+        return [np.array(v.numpy()[:, :, :self.length]) for v in self.values]
+
+
+class _SharedBuffers:
+    """One sequence chain's KV buffers, written in place by GroupQueryAttention, and the IO binding
+    that holds them: both made once, so a decode step binds only its ids, mask and positions.
+
+    Why: with separate past and present tensors every step allocates the whole cache again and
+    copies the past into it, and re-binds ~2 x layers values from Python. Grown by doubling (the
+    valid positions copied) when a step would overflow."""
+
+    def __init__(self, decoder: "KVDecoder", batch: int, capacity: int):
+        self.decoder, self.batch, self.length = decoder, batch, 0
+        self.binding = decoder.session.io_binding()
+        for name in decoder.output_names:
+            if not name.startswith("present."):
+                self.binding.bind_output(name, "cpu")
+        self._allocate(capacity)
+
+    def _allocate(self, capacity: int) -> None:
+        d = self.decoder
+        old = getattr(self, "arrays", None)
+        self.capacity = capacity
+        self.arrays = [np.zeros((self.batch, d.kv_heads, capacity, d.head_dim), np.float32) for _ in d.past_names]
+        if old is not None:
+            for new, previous in zip(self.arrays, old):
+                new[:, :, :self.length] = previous[:, :, :self.length]
+        import onnxruntime as ort
+
+        self.values = tuple(ort.OrtValue.ortvalue_from_numpy(a) for a in self.arrays)  # views: GQA writes the arrays
+        for past, present, value in zip(d.past_names, d.present_names, self.values):
+            self.binding.bind_ortvalue_input(past, value)
+            self.binding.bind_ortvalue_output(present, value)
+
+    def fit(self, total: int) -> None:
+        if total > self.capacity:
+            self._allocate(max(total, 2 * self.capacity))
 
 
 class KVDecoder:
@@ -81,11 +126,18 @@ class KVDecoder:
         self.present_names = [name.replace("past_key_values", "present") for name in self.past_names]
         self.device = kv_device(session)
         # GroupQueryAttention (a fused reduced-precision decoder) takes several new positions after a
-        # past only for one sequence at a time; the traced graph takes any.
-        self.chunks_after_past = graph.get("attention", "traced") == "traced"
+        # past only for one sequence at a time; the traced graph takes any. On the CPU its past and
+        # present share one buffer (KVCache's docstring); GPU caches stay onnxruntime's own values.
+        fused = graph.get("attention", "traced") != "traced"
+        self.chunks_after_past = not fused
+        self.shares_buffers = fused and self.device[0] == "cpu"
         self._ones = np.ones(0, np.int64)  # attention masks are contiguous views of this, never written
+        self._reserved = 0  # positions the last reserve() asked room for: a shared cache's first capacity
 
     def empty_cache(self, batch: int) -> KVCache:
+        if self.shares_buffers:
+            shared = _SharedBuffers(self, batch, max(self._reserved, MIN_SHARED_CAPACITY))
+            return KVCache(values=shared.values, length=0, shared=shared)
         empty = np.zeros((batch, self.kv_heads, 0, self.head_dim), np.float32)
         return KVCache(values=(empty,) * len(self.past_names), length=0)
 
@@ -93,8 +145,10 @@ class KVDecoder:
         return np.zeros((batch, 0, self.hidden), np.float32)
 
     def reserve(self, batch: int, total: int) -> None:
-        """Room for attention masks of `total` positions, so that no step allocates one."""
+        """Room for attention masks (and the next shared caches) of `total` positions, so that no step
+        allocates one."""
         self.attention_mask(batch, total)
+        self._reserved = total
 
     def attention_mask(self, batch: int, total: int) -> np.ndarray:
         ones = self._ones  # one read: another thread may swap in a bigger buffer meanwhile
@@ -115,6 +169,8 @@ class KVDecoder:
                              f"{batch}; this bundle's decoder (GroupQueryAttention) takes several positions after "
                              f"a past only for a batch of 1: feed one position at a time or one sequence at a time")
         total = cache.length + new
+        if cache.shared is not None:
+            return self._shared_step(input_ids, inputs_embeds, cache, total)
         binding = self.session.io_binding()
         binding.bind_cpu_input("input_ids", np.ascontiguousarray(input_ids, np.int64))
         binding.bind_cpu_input("inputs_embeds", np.ascontiguousarray(inputs_embeds, np.float32))
@@ -135,6 +191,31 @@ class KVDecoder:
         outputs = {name: value.numpy() for name, value in values.items() if not name.startswith("present.")}
         outputs["logits"] = outputs["logits"][:, -1]
         return outputs, next_cache
+
+
+    def _shared_step(self, input_ids, inputs_embeds, cache: KVCache, total: int) -> tuple[dict, KVCache]:
+        shared = cache.shared
+        if shared.length != cache.length:
+            raise InputError(f"decoder step: this cache holds {cache.length} positions but its buffers were since "
+                             f"extended to {shared.length}; a fused decoder's cache is written in place, so step "
+                             f"from the cache the last step returned (or start from empty_cache)")
+        if input_ids.shape[0] != shared.batch:
+            raise InputError(f"decoder step: a batch of {input_ids.shape[0]} against a cache of {shared.batch}")
+        shared.fit(total)
+        binding = shared.binding
+        binding.bind_cpu_input("input_ids", np.ascontiguousarray(input_ids, np.int64))
+        binding.bind_cpu_input("inputs_embeds", np.ascontiguousarray(inputs_embeds, np.float32))
+        binding.bind_cpu_input("attention_mask", self.attention_mask(shared.batch, total))
+        binding.bind_cpu_input("position_ids", positions(shared.batch, cache.length, total - cache.length))
+        self.session.run_with_iobinding(binding)
+        shared.length = total
+        names = [n for n in self.output_names if not n.startswith("present.")]
+        outputs = {name: value.numpy() for name, value in zip(names, binding.get_outputs())}
+        outputs["logits"] = outputs["logits"][:, -1]
+        return outputs, KVCache(values=shared.values, length=total, shared=shared)
+
+
+MIN_SHARED_CAPACITY = 64  # positions a shared cache starts with when nothing was reserved; it doubles as needed
 
 
 def check_token_ids(name: str, ids: object, vocab_size: int) -> None:

@@ -40,8 +40,8 @@ def fused(decoder: Decoder, kept_ids=None, attention: str = "GroupQueryAttention
 
 def assert_cache_equal(cache, past):
     assert len(cache.values) == 2 * len(past)
-    for value, reference in zip(cache.values, [t for kv in past for t in kv]):
-        np.testing.assert_allclose(value.numpy(), reference.numpy(), atol=ATOL)
+    for value, reference in zip(cache.arrays(), [t for kv in past for t in kv]):
+        np.testing.assert_allclose(value, reference.numpy(), atol=ATOL)
 
 
 @pytest.mark.parametrize("qkv_bias,tied", [(False, True), (True, False)])
@@ -110,3 +110,33 @@ def test_positions_beyond_the_rotary_table_are_not_silently_wrapped():
     _, cache = kv.step(np.zeros((1, 4), np.int64), kv.no_embeds(1), kv.empty_cache(1))
     with pytest.raises(RuntimeError, match="cos_cache dimension 0 shall not be less than total_sequence_length"):
         kv.step(np.zeros((1, 1), np.int64), kv.no_embeds(1), cache)
+
+
+def test_a_fused_cache_is_written_in_place_grows_and_refuses_a_second_step():
+    """On the CPU the fused decoder's past and present are one buffer: stepping twice from one
+    cache would read positions the first step wrote, so it is refused; a cache outgrowing its
+    buffers is copied into bigger ones, and every logit stays the torch decoder's."""
+    decoder = random_decoder(False, True)
+    kv = fused(decoder)
+    assert kv.shares_buffers
+    kv.reserve(1, 3)  # the first buffers hold 64 positions (MIN_SHARED_CAPACITY): 70 outgrow them
+    prompt = torch.randint(0, VOCAB, (1, 60), generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        reference, past = decoder(prompt)
+    outputs, cache = kv.step(prompt.numpy(), kv.no_embeds(1), kv.empty_cache(1))
+    first = cache
+    for _ in range(10):
+        token = reference[:, -1].argmax(-1, keepdim=True)
+        with torch.no_grad():
+            reference, past = decoder(token, past_key_values=past)
+        outputs, cache = kv.step(token.numpy(), kv.no_embeds(1), cache)
+        # 70 positions of sums in another order: logits of magnitude ~2 differ by up to 2.5e-5
+        np.testing.assert_allclose(outputs["logits"], reference[:, -1].numpy(), atol=1e-4)
+    assert cache.length == 70 and cache.shared.capacity == 128
+    assert_cache_equal(cache, past)
+    with pytest.raises(InputError) as err:
+        kv.step(np.zeros((1, 1), np.int64), kv.no_embeds(1), first)
+    assert str(err.value) == (
+        "decoder step: this cache holds 60 positions but its buffers were since extended to 70; a fused "
+        "decoder's cache is written in place, so step from the cache the last step returned (or start from "
+        "empty_cache)")
