@@ -83,7 +83,7 @@ class _SharedBuffers:
     def __init__(self, decoder: "KVDecoder", batch: int, capacity: int):
         self.decoder, self.batch, self.length = decoder, batch, 0
         self.binding = decoder.session.io_binding()
-        for name in decoder.output_names:
+        for name in decoder.output_names:  # first, so get_outputs() lists them before the presents
             if not name.startswith("present."):
                 self.binding.bind_output(name, "cpu")
         self._allocate(capacity)
@@ -207,9 +207,11 @@ class KVDecoder:
         binding.bind_cpu_input("inputs_embeds", np.ascontiguousarray(inputs_embeds, np.float32))
         binding.bind_cpu_input("attention_mask", self.attention_mask(shared.batch, total))
         binding.bind_cpu_input("position_ids", positions(shared.batch, cache.length, total - cache.length))
+        names = [n for n in self.output_names if not n.startswith("present.")]
+        for name in names:  # bound afresh: a bound output would be written again by the next step
+            binding.bind_output(name, "cpu")
         self.session.run_with_iobinding(binding)
         shared.length = total
-        names = [n for n in self.output_names if not n.startswith("present.")]
         outputs = {name: value.numpy() for name, value in zip(names, binding.get_outputs())}
         outputs["logits"] = outputs["logits"][:, -1]
         return outputs, KVCache(values=shared.values, length=total, shared=shared)

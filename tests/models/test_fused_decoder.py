@@ -140,3 +140,14 @@ def test_a_fused_cache_is_written_in_place_grows_and_refuses_a_second_step():
         "decoder step: this cache holds 60 positions but its buffers were since extended to 70; a fused "
         "decoder's cache is written in place, so step from the cache the last step returned (or start from "
         "empty_cache)")
+
+
+def test_a_steps_logits_are_not_overwritten_by_the_next_step():
+    """The shared cache keeps one IO binding; each step's logits must still be its own array
+    (greedy decoding and the gates keep every step's logits)."""
+    kv = fused(random_decoder(False, True))
+    first, cache = kv.step(np.array([[1, 2, 3]]), kv.no_embeds(1), kv.empty_cache(1))
+    kept = first["logits"].copy()
+    second, _ = kv.step(np.array([[4]]), kv.no_embeds(1), cache)
+    assert not np.shares_memory(first["logits"], second["logits"])
+    np.testing.assert_array_equal(first["logits"], kept)
