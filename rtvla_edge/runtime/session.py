@@ -53,10 +53,11 @@ class SessionConfig:
     # decoder: 13.2 ms/token with packing vs 16.0 without, at 720 MB vs 313 MB resident. Keep it for
     # latency; turn it off where memory is the tighter budget.
     prepack_weights: bool = True
-    # FTZ/DAZ on onnxruntime's threads. A masked softmax (the driving LM's causal mask, a padded
-    # decoder row) makes MLAS's exp return denormals, and x86 arithmetic on denormals is ~100x slow:
-    # measured on rtvla-small's int8 driving graph, quiet Xeon, its four masked Softmax nodes went
-    # from 19.8 to 7.3 ms a frame. Values below 1.2e-38 become 0; no parity figure moves.
+    # FTZ/DAZ on onnxruntime's threads: x86 arithmetic on denormals is many times slower. Measured on
+    # rtvla-small's int8 driving graph (onnxruntime profile, Xeon): on a random-noise frame its
+    # softmaxes took 24 ms a frame, 11.7 with this flag; on the synthetic scene frames 20.3 vs 19.9
+    # (no denormals there). Values below 1.2e-38 become 0, so it cannot move a parity figure, and
+    # it cannot make a run slower: on by default.
     flush_denormals: bool = True
     provider_options: dict = field(default_factory=dict)  # {"cuda": {...}, "tensorrt": {...}}
     enable_profiling: bool = False
