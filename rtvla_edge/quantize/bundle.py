@@ -87,9 +87,9 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
     with terminate_as_exit():  # SIGTERM unwinds like SIGINT: the finally below removes the staging dir
         built = staging(out)
         try:
-            manifest, report = _derive_into(built, fp32, loaded, per_graph, limits_profile, calibration, precision,
-                                            target, checkpoint, samples, images, tokens, trained_judge,
-                                            limit_overrides, progress)
+            derivation = _Derivation(fp32, loaded, per_graph, limits_profile, calibration, precision, target,
+                                     Path(checkpoint), samples, images, tokens, trained_judge, limit_overrides)
+            manifest, report = derivation.into(built, progress)
             if signing_key is not None:
                 from rtvla_edge.runtime.signature import sign_manifest
 
@@ -111,52 +111,73 @@ def _signing_key(sign):
     return load_private_key(sign)  # a bad key fails now, not after minutes of quantization
 
 
-def _derive_into(staging: Path, fp32, loaded, per_graph, limits_profile, calibration, precision, target, checkpoint,
-                 samples, images, tokens, trained_judge, limit_overrides, progress):
-    """Convert every graph into `staging`, bind and hash them, run the gates; the manifest and report.
+@dataclass(frozen=True)
+class _Derivation:
+    """Everything one reduced-precision derivation reads: the fp32 bundle and checkpoint, the
+    per-graph precisions, the gate limits and how the gates sample."""
 
-    The gates' results go under `parity` (as fp32 parity's summary does): they are measured on the
-    bound, hashed graphs, so they cannot be part of the digest those graphs carry."""
-    from rtvla_edge.bundle import write_manifest
-    from rtvla_edge.runtime.binding import bind_graphs
-    from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
+    fp32: object  # the opened fp32 Bundle
+    loaded: object  # the loaded checkpoint (its model is the gates' reference)
+    per_graph: dict
+    limits_profile: object
+    calibration: "_Calibration"
+    precision: str
+    target: str
+    checkpoint: Path
+    samples: int
+    images: object
+    tokens: int
+    trained_judge: bool
+    limit_overrides: dict | None
 
-    manifest = copy.deepcopy(fp32.manifest)
-    copy_extras(fp32, staging)
-    limits = {graph: limits_for(limits_profile, p) for graph, p in per_graph.items()}
-    for graph in GRAPHS:
-        entry = manifest["graphs"][graph]
-        if entry.get("external_data"):
-            raise ExportError(f"graph {graph}: external data is not supported by the precision passes")
-        graph_precision = per_graph[graph]
-        progress(f"{graph}: {graph_precision}")
-        recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], staging / entry["file"],
-                               calibration, limits[graph], decoder=DecoderSource.of(loaded.model.decoder, fp32))
-        set_precision_metadata(staging / entry["file"], graph_precision)
-        describe_graph(entry, graph_precision, recipe)
-        if graph == "driving" and graph_precision == "int8":
-            entry["calibration"] = calibration.source()
-    manifest["precision"] = precision
-    manifest["graph_precisions"] = per_graph
-    manifest["target"] = target
-    manifest["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    manifest["derived_from"] = {"precision": "fp32", "manifest_sha256": sha256_file(fp32.root / MANIFEST_NAME),
-                                "created": fp32.manifest.get("created")}
-    manifest["files"], manifest["parity"] = {}, None
-    bind_graphs(staging, manifest)  # the fp32 graphs' digest was dropped with set_precision_metadata
-    write_manifest(staging, manifest)
-    progress(f"gates: against {Path(checkpoint).name} on {samples} samples, {tokens} tokens")
-    report = run_gates(loaded.model, staging, per_graph, limits, samples=samples, images=images, tokens=tokens,
-                       trained_judge=trained_judge, source=limits_profile.name, overrides=limit_overrides,
-                       progress=progress)
-    (staging / GATES_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
-    if not report.passed:
-        raise ParityError(f"{precision}: gate failed, no bundle written: " + "; ".join(report.failures()), report)
-    manifest["parity"] = {"passed": True, "precision": precision, "kind": "task-level gates",
-                          "samples": samples, "report": GATES_NAME,
-                          "gates": {graph: report.graph_gate(graph) for graph in GRAPHS}}
-    write_manifest(staging, manifest)
-    return manifest, report
+    def into(self, staging: Path, progress) -> tuple[dict, GateReport]:
+        """Convert every graph into `staging`, bind and hash them, run the gates; the manifest and report.
+
+        The gates' results go under `parity` (as fp32 parity's summary does): they are measured on the
+        bound, hashed graphs, so they cannot be part of the digest those graphs carry."""
+        from rtvla_edge.bundle import write_manifest
+        from rtvla_edge.runtime.binding import bind_graphs
+        from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
+
+        fp32 = self.fp32
+        manifest = copy.deepcopy(fp32.manifest)
+        copy_extras(fp32, staging)
+        limits = {graph: limits_for(self.limits_profile, p) for graph, p in self.per_graph.items()}
+        decoder = DecoderSource.of(self.loaded.model.decoder, fp32)
+        for graph in GRAPHS:
+            entry = manifest["graphs"][graph]
+            if entry.get("external_data"):
+                raise ExportError(f"graph {graph}: external data is not supported by the precision passes")
+            graph_precision = self.per_graph[graph]
+            progress(f"{graph}: {graph_precision}")
+            recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], staging / entry["file"],
+                                   self.calibration, limits[graph], decoder=decoder)
+            set_precision_metadata(staging / entry["file"], graph_precision)
+            describe_graph(entry, graph_precision, recipe)
+            if graph == "driving" and graph_precision == "int8":
+                entry["calibration"] = self.calibration.source()
+        manifest["precision"] = self.precision
+        manifest["graph_precisions"] = self.per_graph
+        manifest["target"] = self.target
+        manifest["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        manifest["derived_from"] = {"precision": "fp32", "manifest_sha256": sha256_file(fp32.root / MANIFEST_NAME),
+                                    "created": fp32.manifest.get("created")}
+        manifest["files"], manifest["parity"] = {}, None
+        bind_graphs(staging, manifest)  # the fp32 graphs' digest was dropped with set_precision_metadata
+        write_manifest(staging, manifest)
+        progress(f"gates: against {self.checkpoint.name} on {self.samples} samples, {self.tokens} tokens")
+        report = run_gates(self.loaded.model, staging, self.per_graph, limits, samples=self.samples,
+                           images=self.images, tokens=self.tokens, trained_judge=self.trained_judge,
+                           source=self.limits_profile.name, overrides=self.limit_overrides, progress=progress)
+        (staging / GATES_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
+        if not report.passed:
+            raise ParityError(f"{self.precision}: gate failed, no bundle written: " + "; ".join(report.failures()),
+                              report)
+        manifest["parity"] = {"passed": True, "precision": self.precision, "kind": "task-level gates",
+                              "samples": self.samples, "report": GATES_NAME,
+                              "gates": {graph: report.graph_gate(graph) for graph in GRAPHS}}
+        write_manifest(staging, manifest)
+        return manifest, report
 
 
 def export_quantized(checkpoint: str | Path, out: str | Path, *, precision: str, force: bool = False,
