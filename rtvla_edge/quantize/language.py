@@ -172,10 +172,10 @@ def quantize_decoder(decoder, bits: int, *, max_positions: int, kept_ids: tuple[
     """A torch Decoder -> its fused graph with `bits`-bit MatMulNBits weights, and the recipe.
 
     Why the fused graph at reduced precision: once the weights are 4-bit, a decode step of the traced
-    graph (~45 small ops a layer) spends more time dispatching ops than reading weights. Measured on
-    rtvla-small, 2 cores, one run: 2.89 ms/token traced vs 2.47 fused at the full vocabulary, and
-    0.86 ms fused with 8,192 kept ids (benchmarks/precision.py and vocab_decode.py time it in the
-    ladder's own bundles). The fp32 export stays traced: there the LM head's bytes dominate.
+    graph (~45 small ops a layer) spends more time dispatching ops than reading weights. On
+    rtvla-small (benchmarks/vocab_decode.py --int4, README): 3.14 ms/token at the full vocabulary and
+    0.71 with 8,192 kept ids, where the traced int4 graph took 4.19 and 1.52 (last session's run of
+    the same script). The fp32 export stays traced: there the LM head's bytes dominate.
     """
     from rtvla_edge.exporters.fused_decoder import fused_decoder_graph
 
