@@ -82,7 +82,8 @@ def missing_artefacts(root: Path | None = None) -> set[str]:
         if not (directory / "bundle" / "manifest.json").is_file():
             missing.add(f"{lane} bundle")
     first = artefact_dir(STUDENTS[0].profile, STUDENTS[0].seed, root)
-    missing |= {f"student {p} bundle" for p in REDUCED_PRECISIONS if not (first / f"bundle-{p}" / "manifest.json").is_file()}
+    missing |= {f"student {p} bundle" for p in REDUCED_PRECISIONS
+                if not (reduced_bundle(first, p) / "manifest.json").is_file()}
     return missing
 
 
@@ -175,7 +176,7 @@ def build_students(students: tuple[DemoModel, ...], root: Path) -> list[dict]:
             raise ParityError("demo: the student bundle failed validation: " + "; ".join(validation.report.failures()))
         built, reduced = list(artefacts.built), {}
         for precision in REDUCED_PRECISIONS if student is students[0] else ():
-            reduced[precision] = artefacts.bundle.with_name(f"bundle-{precision}")
+            reduced[precision] = reduced_bundle(artefacts.bundle.parent, precision)
             if not derived_from(reduced[precision], artefacts.bundle):
                 t0, cpu = time.perf_counter(), time.process_time()
                 derive_reduced(artefacts, precision, reduced[precision])
@@ -186,6 +187,11 @@ def build_students(students: tuple[DemoModel, ...], root: Path) -> list[dict]:
                         "built": built, "seconds": seconds, "cpu_seconds": cpu_seconds,
                         "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024})  # KiB on Linux
     return results
+
+
+def reduced_bundle(directory: Path, precision: str) -> Path:
+    """Where a student's `precision` bundle is cached, beside its fp32 bundle."""
+    return directory / f"bundle-{precision}"
 
 
 def derive_reduced(artefacts, precision: str, out: Path) -> None:
@@ -219,7 +225,7 @@ def actual_costs(wall_s: float, missing: set[str], root: Path, load: dict, stude
     if missing:
         for lane, model in [("student", s) for s in STUDENTS] + [("teacher", TEACHER)]:
             directory = artefact_dir(model.profile, model.seed, root)
-            reduced = [(f"{p} bundle", directory / f"bundle-{p}") for p in REDUCED_PRECISIONS] if lane == "student" else []
+            reduced = [(f"{p} bundle", reduced_bundle(directory, p)) for p in REDUCED_PRECISIONS] if lane == "student" else []
             for kind, path in [("checkpoint", directory / "ckpt.pt"), ("bundle", directory / "bundle"), *reduced]:
                 if f"{lane} {kind}" in missing:
                     written += sum(p.stat().st_size for p in ([path] if path.is_file() else path.rglob("*"))

@@ -23,6 +23,7 @@ import onnx
 
 from rtvla_edge.errors import BundleError, ExportError, ParityError, PrecisionError
 from rtvla_edge.quantize.gates import GateReport, GateCheck, METRICS, judge
+from rtvla_edge.quantize.language import DECODER_LAYOUT, quantize_decoder, quantize_weights
 from rtvla_edge.quantize.precision import GRAPH_PRECISION, GRAPHS, check_precision, check_target
 
 GATES_NAME = "gates.json"
@@ -264,13 +265,15 @@ class DecoderSource:
     decoder: object  # rtvla_edge.models.decoder.Decoder
     max_positions: int
     kept_ids: tuple[int, ...] | None
+    opset: int  # the fp32 export's: the fused graph keeps it
 
     @classmethod
     def of(cls, decoder, fp32) -> "DecoderSource":
         from rtvla_edge.vocab import bundle_vocabulary
 
         vocab = bundle_vocabulary(fp32.root, fp32.language)
-        return cls(decoder, int(fp32.language["max_positions"]), None if vocab is None else tuple(vocab.ids))
+        return cls(decoder, int(fp32.language["max_positions"]), None if vocab is None else tuple(vocab.ids),
+                   int(fp32.manifest["opset"]))
 
 
 FUSED_ATTENTION = "GroupQueryAttention"
@@ -282,7 +285,7 @@ def describe_graph(entry: dict, precision: str, recipe: dict) -> None:
     """A converted graph's manifest entry: its precision, recipe and, for a fused decoder, the attention
     it runs and the narrower attention_mask it takes."""
     entry["precision"], entry["recipe"] = precision, recipe
-    if recipe.get("layout", "").startswith("fused"):
+    if recipe.get("layout") == DECODER_LAYOUT:
         entry["attention"] = FUSED_ATTENTION
         entry["inputs"] = [{**t, "description": FUSED_MASK} if t["name"] == "attention_mask" else t
                            for t in entry["inputs"]]
@@ -307,10 +310,8 @@ def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration:
         feeds = calibration.feeds()
         return quantize_driving_int8(src, dst, feeds, reference_feeds=feeds[:SWEEP_REFERENCE_SAMPLES],
                                      max_path_error_m=limits.get("path_max_m"))
-    from rtvla_edge.quantize.language import quantize_decoder, quantize_weights
-
     bits = {"int8": 8, "int4": 4}[precision]
-    traced = onnx.load(str(src))
+    why_not = None
     if graph == "decoder":
         from rtvla_edge.exporters.fused_decoder import unfusable_reason
 
@@ -319,13 +320,14 @@ def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration:
                                  f"decoder, and none was given")
         why_not = unfusable_reason(decoder.decoder.cfg.transformer)
         if why_not is None:
-            opset = next(o.version for o in traced.opset_import if o.domain in ("", "ai.onnx"))
             model, recipe = quantize_decoder(decoder.decoder, bits, max_positions=decoder.max_positions,
-                                             kept_ids=decoder.kept_ids, opset=opset)
-        else:  # the traced graph, quantized alike; the recipe says why (a slower decode, not a wrong one)
-            model, recipe = traced, {"layout": f"traced: {why_not}", **quantize_weights(traced, bits)}
-    else:
-        model, recipe = traced, quantize_weights(traced, bits)
+                                             kept_ids=decoder.kept_ids, opset=decoder.opset)
+            onnx.save_model(model, str(dst))
+            return {"precision": precision, **recipe}
+    model = onnx.load(str(src))
+    recipe = quantize_weights(model, bits)
+    if why_not is not None:  # the traced decoder, quantized alike; the recipe says why (slower, not wrong)
+        recipe = {"layout": f"traced: {why_not}", **recipe}
     onnx.save_model(model, str(dst))
     return {"precision": precision, **recipe}
 

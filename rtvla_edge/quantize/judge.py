@@ -30,6 +30,7 @@ import numpy as np
 
 GGUF_NAME = "SmolLM2-135M-Instruct.Q4_1.gguf"
 RECIPE_VERSION = 2  # bump when a language recipe changes: cached figures of older recipes are ignored
+JUDGE_OPSET = 18  # the judge's fp32 export, and so its fused candidates
 FIGURES_VERSION = 2  # bump when the figures measured change (their cached graphs stay valid)
 PROMPTS = (  # driving questions in SmolLM2's chat format; the answers are the model's own
     "What should the driver do at a red traffic light?",
@@ -121,7 +122,7 @@ def _measure(path: Path, cache: Path, precision: str, tokens: int, clear_margin:
         candidate = fp32
     elif not candidate.is_file():
         convert_graph("decoder", precision, fp32, candidate, calibration=None, limits={},
-                      decoder=DecoderSource(decoder, MAX_POSITIONS, None))
+                      decoder=DecoderSource(decoder, MAX_POSITIONS, None, JUDGE_OPSET))
     session = ort.InferenceSession(str(candidate), session_options(SessionConfig()), providers=["CPUExecutionProvider"])
     kv = KVDecoder(session, decoder_spec(decoder.cfg, with_hidden=False).to_json())
     per_prompt = []
@@ -165,6 +166,6 @@ def _fp32_graph(decoder, cache: Path) -> Path:
         partial.mkdir(parents=True, exist_ok=True)
         spec = decoder_spec(decoder.cfg, with_hidden=False)
         export_graph(DecoderGraph(decoder, with_hidden=False), decoder_example(decoder.cfg), [t.name for t in spec.inputs],
-                     spec, partial, 18, {"rtvla_edge.graph": "decoder", "rtvla_edge.judge": GGUF_NAME})
+                     spec, partial, JUDGE_OPSET, {"rtvla_edge.graph": "decoder", "rtvla_edge.judge": GGUF_NAME})
         os.replace(partial, cache / "fp32")
     return path

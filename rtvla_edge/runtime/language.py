@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 
 from rtvla_edge.errors import InputError, VocabError
 from rtvla_edge.runtime.manifest import Bundle, as_bundle
@@ -83,9 +84,8 @@ class _SharedBuffers:
     def __init__(self, decoder: "KVDecoder", batch: int, capacity: int):
         self.decoder, self.batch, self.length = decoder, batch, 0
         self.binding = decoder.session.io_binding()
-        for name in decoder.output_names:  # first, so get_outputs() lists them before the presents
-            if not name.startswith("present."):
-                self.binding.bind_output(name, "cpu")
+        for name in decoder.host_output_names:  # first, so get_outputs() lists them before the presents
+            self.binding.bind_output(name, "cpu")
         self._allocate(capacity)
 
     def _allocate(self, capacity: int) -> None:
@@ -96,8 +96,6 @@ class _SharedBuffers:
         if old is not None:
             for new, previous in zip(self.arrays, old):
                 new[:, :, :self.length] = previous[:, :, :self.length]
-        import onnxruntime as ort
-
         self.values = tuple(ort.OrtValue.ortvalue_from_numpy(a) for a in self.arrays)  # views: GQA writes the arrays
         for past, present, value in zip(d.past_names, d.present_names, self.values):
             self.binding.bind_ortvalue_input(past, value)
@@ -124,6 +122,7 @@ class KVDecoder:
         self.output_names = [o.name for o in session.get_outputs()]
         self.past_names = [f"past_key_values.{i}.{kind}" for i in range(self.layers) for kind in ("key", "value")]
         self.present_names = [name.replace("past_key_values", "present") for name in self.past_names]
+        self.host_output_names = [n for n in self.output_names if not n.startswith("present.")]  # logits, ...
         self.device = kv_device(session)
         # GroupQueryAttention (a fused reduced-precision decoder) takes several new positions after a
         # past only for one sequence at a time; the traced graph takes any. On the CPU its past and
@@ -192,7 +191,6 @@ class KVDecoder:
         outputs["logits"] = outputs["logits"][:, -1]
         return outputs, next_cache
 
-
     def _shared_step(self, input_ids, inputs_embeds, cache: KVCache, total: int) -> tuple[dict, KVCache]:
         shared = cache.shared
         if shared.length != cache.length:
@@ -207,12 +205,11 @@ class KVDecoder:
         binding.bind_cpu_input("inputs_embeds", np.ascontiguousarray(inputs_embeds, np.float32))
         binding.bind_cpu_input("attention_mask", self.attention_mask(shared.batch, total))
         binding.bind_cpu_input("position_ids", positions(shared.batch, cache.length, total - cache.length))
-        names = [n for n in self.output_names if not n.startswith("present.")]
-        for name in names:  # bound afresh: a bound output would be written again by the next step
+        for name in self.host_output_names:  # bound afresh: a bound output would be written again by the next step
             binding.bind_output(name, "cpu")
         self.session.run_with_iobinding(binding)
         shared.length = total
-        outputs = {name: value.numpy() for name, value in zip(names, binding.get_outputs())}
+        outputs = {name: value.numpy() for name, value in zip(self.host_output_names, binding.get_outputs())}
         outputs["logits"] = outputs["logits"][:, -1]
         return outputs, KVCache(values=shared.values, length=total, shared=shared)
 
