@@ -27,6 +27,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from rtvla_edge.errors import ExportError
 from rtvla_edge.exporters.decoder import decoder_spec
 
 MS_DOMAIN = "com.microsoft"
@@ -110,6 +111,27 @@ def fused_decoder_graph(decoder, *, max_positions: int, kept_ids: tuple[int, ...
                               producer_name="rtvla-edge fused decoder")
     model.ir_version = 9  # onnxruntime 1.32 reads up to 11; 9 keeps older runtimes able to load it
     return model
+
+
+def head_writes_logits(model: onnx.ModelProto) -> None:
+    """Once the LM head is MatMulNBits (quantize/language.py): let it read the last position as
+    (B, 1, D) and write `logits` (B, 1, V) itself, dropping the flatten before and the unflatten after.
+
+    Why: a graph output never aliases an intermediate, so the Reshape that makes `logits` copies the
+    vocabulary-wide row on every step: 289 us of a ~2.2 ms step on rtvla-small int4 (an onnxruntime
+    profile of 60 decode steps). The fp32 head is a Gemm, which takes 2-D input only; MatMulNBits takes
+    any leading dims, and the last-position Slice makes axis 1 exactly 1, so both spellings agree."""
+    producer = {output: node for node in model.graph.node for output in node.output}
+    unflatten = producer["logits"]
+    head = producer[unflatten.input[0]]
+    flatten = producer[head.input[0]]
+    found = (flatten.op_type, head.op_type, unflatten.op_type)
+    if found != ("Reshape", "MatMulNBits", "Reshape"):
+        raise ExportError(f"fused decoder graph: expected Reshape -> MatMulNBits -> Reshape -> logits at the LM "
+                          f"head, found {' -> '.join(found)}")
+    head.input[0], head.output[0] = flatten.input[0], "logits"
+    model.graph.node.remove(flatten)
+    model.graph.node.remove(unflatten)
 
 
 def _rotary_tables(head_dim: int, theta: float, positions: int) -> tuple[np.ndarray, np.ndarray]:

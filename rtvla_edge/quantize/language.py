@@ -177,10 +177,12 @@ def quantize_decoder(decoder, bits: int, *, max_positions: int, kept_ids: tuple[
     0.71 with 8,192 kept ids, where the traced int4 graph took 4.19 and 1.52 (last session's run of
     the same script). The fp32 export stays traced: there the LM head's bytes dominate.
     """
-    from rtvla_edge.exporters.fused_decoder import fused_decoder_graph
+    from rtvla_edge.exporters.fused_decoder import fused_decoder_graph, head_writes_logits
 
     model = fused_decoder_graph(decoder, max_positions=max_positions, kept_ids=kept_ids, opset=opset)
     recipe = quantize_weights(model, bits)
+    head_writes_logits(model)
+    _drop_unused_initializers(model)  # the two Reshapes' shapes
     return model, {"layout": DECODER_LAYOUT, **recipe}
 
 

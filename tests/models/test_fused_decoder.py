@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from rtvla_edge.config import DecoderConfig, TransformerConfig
-from rtvla_edge.errors import InputError
+from rtvla_edge.errors import ExportError, InputError
 from rtvla_edge.exporters.decoder import decoder_spec
 from rtvla_edge.exporters.fused_decoder import fused_decoder_graph
 from rtvla_edge.models.decoder import Decoder
@@ -77,6 +77,22 @@ def test_several_positions_after_a_past_for_one_sequence():
     _, cache = kv.step(prompt[:, :2].numpy(), kv.no_embeds(1), kv.empty_cache(1))
     outputs, _ = kv.step(prompt[:, 2:].numpy(), kv.no_embeds(1), cache)
     np.testing.assert_allclose(outputs["logits"], reference[:, -1].numpy(), atol=ATOL)
+
+
+def test_one_position_steps_and_chunks_interleave():
+    """A one-position step writes its id and position into inputs bound once; a chunk binds its own:
+    switching between the two, in either order and from an empty cache, keeps the torch numbers."""
+    decoder = random_decoder(False, True)
+    kv = fused(decoder)
+    ids = torch.randint(0, VOCAB, (1, 9), generator=torch.Generator().manual_seed(4))
+    cache, past = kv.empty_cache(1), None
+    for chunk in (ids[:, :1], ids[:, 1:2], ids[:, 2:5], ids[:, 5:6], ids[:, 6:8], ids[:, 8:]):
+        with torch.no_grad():
+            reference, past = decoder(chunk, past_key_values=past)
+        outputs, cache = kv.step(chunk.numpy(), kv.no_embeds(1), cache)
+        np.testing.assert_allclose(outputs["logits"], reference[:, -1].numpy(), atol=ATOL)
+    assert cache.length == 9
+    assert_cache_equal(cache, past)
 
 
 def test_several_positions_after_a_past_for_a_batch_is_a_typed_error():
@@ -151,3 +167,31 @@ def test_a_steps_logits_are_not_overwritten_by_the_next_step():
     second, _ = kv.step(np.array([[4]]), kv.no_embeds(1), cache)
     assert not np.shares_memory(first["logits"], second["logits"])
     np.testing.assert_array_equal(first["logits"], kept)
+
+
+def test_a_quantized_heads_logits_come_straight_from_its_matmul():
+    """quantize_decoder lets the 4-bit LM head write `logits` (B, 1, V) itself: no Reshape copies the
+    vocabulary-wide row after it, and the logits are bit for bit those of the flatten/unflatten form."""
+    from rtvla_edge.exporters.fused_decoder import head_writes_logits
+    from rtvla_edge.quantize.language import quantize_decoder, quantize_weights
+
+    decoder = random_decoder(False, True)
+    rewritten, _ = quantize_decoder(decoder, 4, max_positions=64)
+    producer = {o: n for n in rewritten.graph.node for o in n.output}
+    assert producer["logits"].op_type == "MatMulNBits"
+    assert producer[producer["logits"].input[0]].op_type == "Slice"  # the last position, (B, 1, D)
+    plain = fused_decoder_graph(decoder, max_positions=64)
+    quantize_weights(plain, 4)
+    graph = {**decoder_spec(decoder.cfg, with_hidden=False).to_json(), "attention": "GroupQueryAttention"}
+    logits = []
+    for model in (rewritten, plain):
+        kv = KVDecoder(ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"]), graph)
+        outputs, cache = kv.step(np.array([[1, 2, 3], [4, 5, 6]]), kv.no_embeds(2), kv.empty_cache(2))
+        step, _ = kv.step(np.array([[7], [8]]), kv.no_embeds(2), cache)
+        logits.append((outputs["logits"], step["logits"]))
+    for ours, reference in zip(*logits):
+        np.testing.assert_array_equal(ours, reference)
+    with pytest.raises(ExportError) as err:
+        head_writes_logits(rewritten)  # applied twice: the head no longer sits between two Reshapes
+    assert str(err.value) == ("fused decoder graph: expected Reshape -> MatMulNBits -> Reshape -> logits at the LM "
+                              "head, found SkipSimplifiedLayerNormalization -> Slice -> MatMulNBits")
