@@ -30,7 +30,8 @@ import numpy as np
 from rtvla_edge.errors import InputError
 from rtvla_edge.runtime.driving import DrivingRunner, Plan
 from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.recorder import LogEntry, load_log
+from rtvla_edge.runtime.log_reader import load_log
+from rtvla_edge.runtime.recorder import LogEntry
 from rtvla_edge.runtime.session import SessionConfig
 
 
@@ -77,15 +78,17 @@ def explain_frame(runner: DrivingRunner, language: LanguageRunner, frame: np.nda
 def explain_log(log_dir: str | os.PathLike, bundle_dir: str | os.PathLike, *,
                 frames: list[tuple[int, int]] | None = None, max_new_tokens: int | None = None,
                 providers: tuple[str, ...] = ("cpu",), allow_downgrade: bool = False,
-                progress: Callable[[str], None] | None = None) -> list[LoggedExplanation]:
-    """Explain the frames of a recorder dump; `frames` are (first, last) frame-id spans (`parse_frames`)."""
+                progress: Callable[[str], None] | None = None, trusted_keys=None) -> list[LoggedExplanation]:
+    """Explain the frames of a recorder dump; `frames` are (first, last) frame-id spans (`parse_frames`);
+    with `trusted_keys`, a bundle none of them signed is refused (as DrivingRunner does)."""
     if max_new_tokens is not None and (isinstance(max_new_tokens, bool) or not isinstance(max_new_tokens, int)
                                        or max_new_tokens < 1):
         raise InputError(f"max_new_tokens: expected an int >= 1, found {max_new_tokens!r}")
     log = load_log(log_dir)  # a bad log fails before any session opens
     entries = select_frames(log.entries, frames)
     # No warm-up: nothing here has a deadline, and warm-up runs would not change any output.
-    runner = DrivingRunner(bundle_dir, providers=providers, allow_downgrade=allow_downgrade, warmup=0)
+    runner = DrivingRunner(bundle_dir, providers=providers, allow_downgrade=allow_downgrade, warmup=0,
+                           trusted_keys=trusted_keys)
     language = LanguageRunner(runner.bundle, SessionConfig(providers=providers, allow_downgrade=allow_downgrade))
     if max_new_tokens is not None:
         language.max_tokens_for(max_new_tokens)  # within what the decoder holds: refused before any frame runs

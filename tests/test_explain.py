@@ -14,7 +14,8 @@ from rtvla_edge.explain import explain_frame, explain_log, parse_frames
 from rtvla_edge.runtime.carla_agent import as_recorded
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.recorder import Recorder, load_log
+from rtvla_edge.runtime.log_reader import load_log
+from rtvla_edge.runtime.recorder import Recorder
 from rtvla_edge.scenes import ego_state, synthetic_frame
 
 FRAMES = 4

@@ -24,7 +24,7 @@ import numpy as np
 
 from rtvla_edge.errors import InputError, LogFormatError
 from rtvla_edge.explain import select_frames
-from rtvla_edge.runtime.recorder import LoggedFrame, LogIndex, read_log_index
+from rtvla_edge.runtime.log_reader import LoggedFrame, LogIndex, read_log_index
 
 
 @dataclass(frozen=True)

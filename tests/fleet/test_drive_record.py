@@ -7,7 +7,7 @@ from click.testing import CliRunner
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, main
 from rtvla_edge.explain import explain_log
-from rtvla_edge.runtime.recorder import load_log
+from rtvla_edge.runtime.log_reader import load_log
 from rtvla_edge.scenes import synthetic_frame
 
 

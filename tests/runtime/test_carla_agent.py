@@ -26,7 +26,7 @@ from rtvla_edge.runtime.carla_agent import (
     BRAKE_FRAMES, EARTH_RADIUS_EQUA, RoutePlanner, RTVLAAgent, VehicleControl, as_recorded, gnss_to_world,
     load_agent_options, world_to_ego,
 )
-from rtvla_edge.runtime.recorder import load_log
+from rtvla_edge.runtime.log_reader import load_log
 from rtvla_edge.scenes import synthetic_frame
 
 

@@ -13,7 +13,8 @@ import pytest
 
 from rtvla_edge.errors import InputError, LogFormatError, LogWriteError
 from rtvla_edge.runtime import recorder as recorder_module
-from rtvla_edge.runtime.recorder import Recorder, load_log
+from rtvla_edge.runtime.log_reader import load_log
+from rtvla_edge.runtime.recorder import Recorder
 
 
 def smooth_frame(shift: int = 0, height: int = 48, width: int = 64) -> np.ndarray:
