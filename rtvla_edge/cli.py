@@ -88,6 +88,12 @@ def profile_option(required: bool = False, help: str | None = None):
     )
 
 
+trusted_key_option = click.option(
+    "--trusted-key", "trusted_keys", multiple=True, type=click.Path(dir_okay=False),
+    callback=lambda ctx, param, value: list(value) or None,  # None: the signature is not checked
+    help="Require a signature by this Ed25519 public key (repeatable); an unsigned bundle is refused.")
+
+
 def emit(result, as_json: bool, text: str) -> None:
     """The command's result on stdout: `result` as JSON, or `text` for people."""
     click.echo(json.dumps(result, indent=2) if as_json else text)
@@ -245,8 +251,7 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
 @click.option("--samples", default=4, show_default=True, type=click.IntRange(1, 256), help="Parity samples.")
 @click.option("--images", type=click.Path(file_okay=False), help="Folder of camera frames (default: synthetic scenes).")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False), help="Also write the JSON report to this file.")
-@click.option("--trusted-key", "trusted_keys", multiple=True, type=click.Path(dir_okay=False),
-              help="Require a signature by this Ed25519 public key (repeatable).")
+@trusted_key_option
 @click.option("--no-trained-judge", "trained_judge", is_flag=True, flag_value=False, default=True,
               help="Reduced-precision bundles: skip the SmolLM2-135M trained-decoder judge (recorded as skipped).")
 @json_option
@@ -266,7 +271,6 @@ def validate_cmd(bundle, checkpoint, profile, samples, images, report_path, trus
     from rtvla_edge.parity import format_report
     from rtvla_edge.runtime.manifest import open_bundle
 
-    trusted_keys = list(trusted_keys) or None
     if open_bundle(bundle, trusted_keys).manifest["precision"] != "fp32":  # the gates of its own precision
         from rtvla_edge.quantize.bundle import validate_quantized
         from rtvla_edge.quantize.gates import format_gates
@@ -298,7 +302,7 @@ downgrade_option = click.option(
     "--allow-downgrade", is_flag=True, help="Run on the next provider when a requested one does not load (logged).")
 
 # Commands whose bodies live in their subpackage: imported here, after the shared options they use.
-from rtvla_edge.fleet.cli import engine_from, engine_options, explain_cmd  # noqa: E402
+from rtvla_edge.fleet.cli import explain_cmd  # noqa: E402
 
 main.add_command(explain_cmd)
 
@@ -320,9 +324,10 @@ main.add_command(explain_cmd)
               help="Also write a recorder dump for `rtvla-edge explain` (the model then sees each frame's JPEG).")
 @click.option("--record-max-frames", default=2000, show_default=True, type=click.IntRange(1),
               help="The recorder's bound: a longer input keeps its last frames.")
+@trusted_key_option
 @json_option
 def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, providers, allow_downgrade, force,
-              record, record_max_frames, as_json) -> None:
+              record, record_max_frames, trusted_keys, as_json) -> None:
     """Drive a bundle over a video or a folder of frames (open loop): plans per frame, annotated video.
 
     Every frame gets the same ego speed and target points. One line per frame on stdout (JSON with
@@ -332,6 +337,7 @@ def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, provide
     rtvla-edge drive run.mp4 --bundle bundle -o annotated.mp4
     rtvla-edge drive frames/ --bundle bundle --json --speed 8 > plans.jsonl
     rtvla-edge drive run.mp4 --bundle bundle --record incident-log/   # then: rtvla-edge explain incident-log/
+    rtvla-edge drive run.mp4 --bundle bundle --trusted-key signing.pub   # only a bundle that key signed
     """
     from rtvla_edge.drive import drive
 
@@ -351,192 +357,13 @@ def drive_cmd(input_path, bundle, out, jsonl, speed, target_points, fps, provide
     summary = drive(input_path, bundle, video=out, jsonl=jsonl, force=force, speed=speed,
                     target_points=((x1, y1), (x2, y2)), fps=fps, providers=providers,
                     allow_downgrade=allow_downgrade, on_frame=show, progress=progress, record=record,
-                    record_max_frames=record_max_frames)
+                    record_max_frames=record_max_frames, trusted_keys=trusted_keys)
     latency = summary.latency_ms
     progress(f"drive: {summary.frames} frames in {summary.seconds:.1f} s on {', '.join(summary.providers)}; "
              f"latency p50 {latency['p50_ms']:.1f} / p99 {latency['p99_ms']:.1f} / max {latency['max_ms']:.1f} ms; "
              f"{summary.deadline_misses} over the {summary.deadline_ms:g} ms deadline"
              + "".join(f"; wrote {path}" for path in (summary.video, summary.jsonl, summary.log) if path)
              + (f" (its first {summary.log_dropped} frames dropped: --record-max-frames)" if summary.log_dropped else ""))
-
-
-@main.command("profile")
-@click.argument("bundles", metavar="BUNDLE [BUNDLE...]", nargs=-1, required=True, type=click.Path(file_okay=False))
-@click.option("--teacher", type=click.Path(file_okay=False),
-              help="A teacher bundle (exported from a simlingo or simlingo-tiny checkpoint), measured in the same run.")
-@click.option("--teacher-profile", metavar="NAME",
-              help="Instead of --teacher: init and export this teacher profile (seed 0) into the cache, then use it.")
-@click.option("--ckpt", "checkpoint", type=click.Path(dir_okay=False),
-              help="The student's checkpoint, for the PyTorch eager baseline of its driving branch.")
-@click.option("--provider", default="cpu", show_default=True, metavar="TARGET",
-              help="Target profile: cpu, cuda, tensorrt (rtvla_edge/profiles/targets), or a target .toml.")
-@click.option("--warmup", default=3, show_default=True, type=click.IntRange(0), help="Untimed runs before each mode.")
-@click.option("--iters", default=20, show_default=True, type=click.IntRange(1), help="Timed runs per mode.")
-@click.option("--tokens", default=32, show_default=True, type=click.IntRange(1),
-              help="Commentary tokens per vision+language run (stop ids disabled: exactly this many).")
-@click.option("--threads", type=click.IntRange(1), help="Intra-op threads [default: the target's, else physical cores].")
-@click.option("--teacher-budget", default=120.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
-              help="Seconds per teacher mode; a mode that would overrun measures fewer runs and says so.")
-@click.option("--markdown", type=click.Path(dir_okay=False), help="Also write the report as Markdown tables.")
-@click.option("--plot", type=click.Path(dir_okay=False), help="Also write latency distributions per mode (PNG).")
-@click.option("--trace", "trace_dir", type=click.Path(file_okay=False),
-              help="Also write onnxruntime profiler traces per graph here, with a top-ops table.")
-@json_option
-def profile_cmd(bundles, teacher, teacher_profile, checkpoint, provider, warmup, iters, tokens, threads,
-                teacher_budget, markdown, plot, trace_dir, as_json) -> None:
-    """Measure latency per mode against the teacher on the same runtime (the paper's Table 1).
-
-    Student vision-only and vision+language, the teacher as shipped, KV-cached and vision-only,
-    a PyTorch eager baseline, prefill and per-token decode times, and the fraction of this
-    machine's measured GEMM and memory-bandwidth limits each graph reaches. Several student
-    bundles (fp32, int8, int4 ...) get one row each, timed side by side in the same run; the
-    first is profiled in full.
-
-    \b
-    rtvla-edge profile bundle --teacher teacher_bundle --ckpt ckpt.pt
-    rtvla-edge profile bundle bundle-int8 bundle-int4 --teacher-profile simlingo --json
-    rtvla-edge profile bundle --teacher-profile simlingo --tokens 16 --iters 10 --plot latency.png
-    rtvla-edge profile bundle --provider cuda --json > profile.json
-    """
-    from pathlib import Path
-
-    from rtvla_edge.profiling.harness import ProfileOptions, run_profile
-    from rtvla_edge.profiling.plot import plot_latencies
-    from rtvla_edge.profiling.progress import ProgressBar
-    from rtvla_edge.profiling.report import render_markdown, render_text
-
-    if teacher and teacher_profile:
-        raise click.UsageError("give --teacher or --teacher-profile, not both")
-    if teacher_profile:
-        from rtvla_edge.profiling.cache import cached_artefacts
-
-        teacher = cached_artefacts(teacher_profile, progress=progress).bundle
-    bundle = bundles[0]
-    options = ProfileOptions(bundle=bundle, teacher=teacher, checkpoint=checkpoint, provider=provider, warmup=warmup,
-                             iters=iters, tokens=tokens, threads=threads, teacher_budget_s=teacher_budget,
-                             trace_dir=trace_dir)
-    report = run_profile(options, progress=progress, bar=ProgressBar())
-    if len(bundles) > 1:
-        from rtvla_edge.profiling.students import student_rows, teacher_timings_of
-        from rtvla_edge.profiling.targets import load_target
-
-        progress(f"time {len(bundles)} student bundles side by side")
-        report["students"] = student_rows(list(bundles), load_target(provider), report["settings"]["threads"],
-                                          warmup=warmup, iters=iters, tokens=tokens,
-                                          teacher_timings=teacher_timings_of(report), bar=ProgressBar())
-    if markdown:
-        Path(markdown).write_text(render_markdown(report))
-        progress(f"wrote {markdown}")
-    if plot:
-        progress(f"wrote {plot_latencies(report, plot)}")
-    emit(report, as_json, render_text(report))
-
-
-@main.command("distill")
-@click.option("--teacher", required=True, type=click.Path(dir_okay=False), help="The frozen teacher's checkpoint.")
-@click.option("--student-profile", default="rtvla-small", show_default=True, metavar="NAME_OR_TOML",
-              help="The student architecture (a new run starts from its seeded random init).")
-@click.option("--data", "data_dir", required=True, type=click.Path(file_okay=False),
-              help="A data folder written by `rtvla-edge distill-data`.")
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
-              help="Student checkpoint to write; its training state goes to OUTPUT.state.")
-@click.option("--stage", type=click.Choice(["1", "2", "onpolicy", "all"]), default="all", show_default=True,
-              help="1: driving distillation, 2: language distillation, onpolicy: on-policy language fine-tuning.")
-@click.option("--steps", default=1000, show_default=True, type=click.IntRange(1), help="Steps per stage.")
-@click.option("--lr", default=1e-4, show_default=True, type=click.FloatRange(min=0, min_open=True))
-@click.option("--batch", default=8, show_default=True, type=click.IntRange(1))
-@click.option("--checkpoint-every", default=100, show_default=True, type=click.IntRange(1), help="Steps between checkpoints.")
-@click.option("--rollout-tokens", type=click.IntRange(1), help="On-policy rollout length (default: the student's max_new_tokens).")
-@click.option("--weight", "weights", multiple=True, metavar="NAME=VALUE",
-              help="A loss weight or the KL temperature: gt, vision, query, waypoint, language_gt, kl, temperature.")
-@click.option("--seed", default=0, show_default=True, type=SEED_RANGE, help="Student and projection init, batch order.")
-@click.option("--resume", is_flag=True, help="Continue the run saved at OUTPUT (and OUTPUT.state).")
-@click.option("--vocab", type=click.Path(dir_okay=False),
-              help="Train the language stages over this vocabulary's ids only, as a bundle exported with it decodes.")
-@click.option("--teacher-targets", type=click.Path(file_okay=False), metavar="OUT",
-              help="Stored teacher targets (`distill-data --teacher-targets`): stages 1 and 2 read them, no teacher forward.")
-@json_option
-def distill_cmd(teacher, student_profile, data_dir, output, stage, steps, lr, batch, checkpoint_every, rollout_tokens,
-                weights, seed, resume, vocab, teacher_targets, as_json) -> None:
-    """Distil a student from a frozen teacher (driving, then language, then on-policy).
-
-    Progress goes to stderr; the checkpoint is rewritten atomically every --checkpoint-every
-    steps and at the end of each stage, and exports as it is.
-
-    \b
-    rtvla-edge distill-data --synthetic 64 -o data --student-profile rtvla-tiny --teacher-profile simlingo-tiny
-    rtvla-edge init --profile simlingo-tiny -o teacher.pt
-    rtvla-edge distill --teacher teacher.pt --student-profile rtvla-tiny --data data -o student.pt --steps 50
-    rtvla-edge distill --teacher teacher.pt --student-profile rtvla-tiny --data data -o student.pt --steps 80 --resume
-    """
-    from rtvla_edge.distill.losses import parse_weights
-    from rtvla_edge.distill.schedule import TrainOptions
-    from rtvla_edge.distill.trainer import distill_files
-
-    options = TrainOptions(steps=steps, lr=lr, batch=batch, checkpoint_every=checkpoint_every, seed=seed,
-                           rollout_tokens=rollout_tokens, weights=parse_weights(weights))
-    result = distill_files(teacher, student_profile, data_dir, output, stage, options, resume=resume, vocab_path=vocab,
-                           teacher_targets=teacher_targets, progress=progress)
-    last = {}
-    for record in result.history:
-        last[record.stage] = {"step": record.step, "loss": record.loss, **record.terms}
-    data = {"checkpoint": str(result.checkpoint), "state": str(result.state), "steps_run": len(result.history),
-            "seconds": round(sum(r.seconds for r in result.history), 2), "last": last}
-    lines = [f"wrote {result.checkpoint} after {len(result.history)} step(s) in {data['seconds']} s"]
-    lines += [f"  stage {name}: step {v['step']}, loss {v['loss']:.4g}" for name, v in last.items()]
-    emit(data, as_json, "\n".join(lines))
-
-
-@main.command("distill-data")
-@click.option("--synthetic", "samples", type=click.IntRange(1), help="Number of synthetic samples to write.")
-@click.option("-o", "--output", type=click.Path(file_okay=False), help="New data folder (with --synthetic).")
-@click.option("--student-profile", default="rtvla-small", show_default=True, metavar="NAME_OR_TOML")
-@click.option("--teacher-profile", default="simlingo", show_default=True, metavar="NAME_OR_TOML")
-@click.option("--seed", default=0, show_default=True, type=SEED_RANGE)
-@click.option("--teacher", type=click.Path(dir_okay=False), help="With --teacher-targets: the frozen teacher's checkpoint.")
-@click.option("--data", "data_dir", type=click.Path(file_okay=False), help="With --teacher-targets: the data folder.")
-@click.option("--teacher-targets", type=click.Path(file_okay=False), metavar="OUT",
-              help="Run the teacher once per sample of --data and store its targets in this new folder.")
-@click.option("--top-k", default=64, show_default=True, type=click.IntRange(1),
-              help="Teacher logits kept per answer token (with their log-sum-exp); >= the vocabulary keeps whole rows.")
-@click.option("--temperature", default=1.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
-              help="The KL temperature the targets are for (`distill --weight temperature=...`).")
-@engine_options
-@json_option
-def distill_data_cmd(samples, output, student_profile, teacher_profile, seed, teacher, data_dir, teacher_targets, top_k,
-                     temperature, engine, address, workers, threads, batch_size, as_json) -> None:
-    """Write a synthetic distillation data folder, or the teacher's targets for one.
-
-    --synthetic N -o DIR: frames, ego state, waypoints, commentary; images stored at the student's
-    and the teacher's input sizes, so the folder fits that pair. --teacher T.pt --data DIR
-    --teacher-targets OUT: the frozen teacher run once per sample (here or on Ray), stored for
-    `distill --teacher-targets OUT`.
-
-    \b
-    rtvla-edge distill-data --synthetic 64 -o data --student-profile rtvla-tiny --teacher-profile simlingo-tiny
-    rtvla-edge distill-data --teacher teacher.pt --data data --teacher-targets targets --student-profile rtvla-tiny
-    rtvla-edge distill-data --teacher teacher.pt --data data --teacher-targets targets --engine ray --workers 4
-    """
-    if teacher_targets is not None:
-        from rtvla_edge.fleet.cli import run_teacher_targets
-
-        if samples is not None or output is not None:
-            raise click.UsageError("--teacher-targets works on an existing --data folder; --synthetic/-o make one")
-        return run_teacher_targets(teacher, data_dir, teacher_targets, student_profile, top_k, temperature,
-                                   engine_from(engine, address, workers, threads, batch_size), as_json)
-    if samples is None or output is None:
-        raise click.UsageError("give --synthetic N -o DIR (a data folder) or --teacher, --data and --teacher-targets")
-    from rtvla_edge.distill.data import SyntheticData, write_folder
-    from rtvla_edge.distill.trainer import check_pair
-    from rtvla_edge.profiles import load_profile
-
-    student, teacher_cfg = load_profile(student_profile), load_profile(teacher_profile)
-    check_pair(student.config, teacher_cfg.config, student_profile, teacher_profile)
-    data = SyntheticData(samples, student.config, teacher_cfg.config, seed=seed)
-    path = write_folder(output, data, source=f"synthetic seed {seed} for {student.name} / {teacher_cfg.name}")
-    result = {"data": str(path), "samples": samples, "student_hw": list(student.config.preprocess.resize_hw),
-              "teacher_hw": list(teacher_cfg.config.preprocess.resize_hw)}
-    emit(result, as_json, f"wrote {path}: {samples} synthetic samples for {student.name} / {teacher_cfg.name}")
 
 
 from rtvla_edge.signing.cli import keygen_cmd, sign_cmd  # noqa: E402 (registered after the group exists)
@@ -559,10 +386,15 @@ def _table(header: list[str], rows: list[list[str]], right: set[int] = frozenset
 
 # Commands of the subpackages: their click functions live beside their library code.
 from rtvla_edge.demo.cli import demo_cmd  # noqa: E402
+from rtvla_edge.distill.cli import distill_cmd, distill_data_cmd  # noqa: E402
 from rtvla_edge.interchange.cli import import_cmd  # noqa: E402
+from rtvla_edge.profiling.cli import profile_cmd  # noqa: E402
 
 main.add_command(demo_cmd)
+main.add_command(distill_cmd)
+main.add_command(distill_data_cmd)
 main.add_command(import_cmd)
+main.add_command(profile_cmd)
 
 if __name__ == "__main__":
     sys.exit(main())

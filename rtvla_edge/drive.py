@@ -216,8 +216,11 @@ def drive(input_path: str | os.PathLike, bundle_dir: str | os.PathLike, *, video
           target_points=DEFAULT_TARGET_POINTS, fps: float | None = None, providers: tuple[str, ...] = ("cpu",),
           allow_downgrade: bool = False, on_frame: Callable[[dict], None] | None = None,
           progress: Callable[[str], None] | None = None, record: str | os.PathLike | None = None,
-          record_max_frames: int = DEFAULT_RECORD_FRAMES) -> DriveSummary:
+          record_max_frames: int = DEFAULT_RECORD_FRAMES, trusted_keys=None) -> DriveSummary:
     """Run every frame of `input_path` through the bundle; write what was asked for.
+
+    trusted_keys: Ed25519 public keys (`runtime.signature`); when given, a bundle not signed by one
+    of them is refused before any frame runs.
 
     Outputs appear only when the whole input was processed: a failure leaves no partial file.
     """
@@ -228,7 +231,7 @@ def drive(input_path: str | os.PathLike, bundle_dir: str | os.PathLike, *, video
     if log_dir is not None and log_dir.exists() and not (log_dir.is_dir() and not any(log_dir.iterdir())):
         raise OutputWriteError(f"--record {log_dir}: exists and is not an empty directory; a log is never overwritten")
     source = open_frames(input_path, fps)
-    runner = DrivingRunner(bundle_dir, providers=providers, allow_downgrade=allow_downgrade)
+    runner = DrivingRunner(bundle_dir, providers=providers, allow_downgrade=allow_downgrade, trusted_keys=trusted_keys)
     camera = CameraConfig(**runner.bundle.manifest["camera"])
     outputs: list[VideoOutput | JsonLinesOutput] = []
     video_out = jsonl_out = None

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import click
 
-from rtvla_edge.cli import downgrade_option, emit, json_option, progress, providers_option
+from rtvla_edge.cli import downgrade_option, emit, json_option, progress, providers_option, trusted_key_option
 from rtvla_edge.errors import RtvlaError
 from rtvla_edge.fleet.engine import ENGINES
 
@@ -59,9 +59,10 @@ def _frames_option(ctx, param, value):
 @engine_options
 @providers_option
 @downgrade_option
+@trusted_key_option
 @json_option
 def explain_cmd(log_dirs, bundle, frames, max_tokens, out, retry_failed, engine, address, workers, threads,
-                batch_size, providers, allow_downgrade, as_json) -> None:
+                batch_size, providers, allow_downgrade, trusted_keys, as_json) -> None:
     """Explain logged frames offline: commentary from the language branch (paper Sec. 4.5).
 
     Re-runs the driving graph on each frame of a recorder dump to recover its visual tokens, then
@@ -81,7 +82,7 @@ def explain_cmd(log_dirs, bundle, frames, max_tokens, out, retry_failed, engine,
     """
     fleet_form = out is not None or len(log_dirs) > 1 or engine != "local" or retry_failed
     if not fleet_form:
-        return _explain_one(log_dirs[0], bundle, frames, max_tokens, providers, allow_downgrade, as_json)
+        return _explain_one(log_dirs[0], bundle, frames, max_tokens, providers, allow_downgrade, trusted_keys, as_json)
     if out is None:
         raise click.UsageError("several LOG_DIRs, --engine ray or --retry-failed write resumable results: "
                                "give --out results.jsonl")
@@ -89,7 +90,8 @@ def explain_cmd(log_dirs, bundle, frames, max_tokens, out, retry_failed, engine,
 
     summary = explain_logs(log_dirs, bundle, out, engine=engine_from(engine, address, workers, threads, batch_size),
                            frames=frames, max_new_tokens=max_tokens, providers=providers,
-                           allow_downgrade=allow_downgrade, retry_failed=retry_failed, progress=progress)
+                           allow_downgrade=allow_downgrade, retry_failed=retry_failed, progress=progress,
+                           trusted_keys=trusted_keys)
     emit(summary.to_json(), as_json,
          f"explain: {summary.done} done, {summary.skipped} skipped (already in {summary.results}), "
          f"{summary.failed} failed, in {summary.seconds:.1f} s ({summary.frames_per_s:.2f} frames/s, "
@@ -98,13 +100,13 @@ def explain_cmd(log_dirs, bundle, frames, max_tokens, out, retry_failed, engine,
             if summary.repaired_bytes else ""))
 
 
-def _explain_one(log_dir, bundle, frames, max_tokens, providers, allow_downgrade, as_json) -> None:
+def _explain_one(log_dir, bundle, frames, max_tokens, providers, allow_downgrade, trusted_keys, as_json) -> None:
     """The one-log form: explain and print, nothing written."""
     from rtvla_edge.explain import explain_log
 
     results = [r.to_json() for r in explain_log(log_dir, bundle, frames=frames, max_new_tokens=max_tokens,
                                                  providers=providers, allow_downgrade=allow_downgrade,
-                                                 progress=progress)]
+                                                 progress=progress, trusted_keys=trusted_keys)]
     lines = []
     for r in results:
         (x1, y1), (x2, y2) = r["target_points"]

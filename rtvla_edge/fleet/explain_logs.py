@@ -21,6 +21,7 @@ from rtvla_edge.fleet.explainer import FrameExplainer
 from rtvla_edge.fleet.logs import bundle_manifest_sha256, frame_item, plan_log, result_key
 from rtvla_edge.fleet.results import ResultsFile
 from rtvla_edge.runtime.manifest import open_bundle
+from rtvla_edge.runtime.signature import raw_public_keys
 
 
 @dataclass(frozen=True)
@@ -51,12 +52,14 @@ def explain_logs(log_dirs: Sequence[str | os.PathLike], bundle: str | os.PathLik
                  max_new_tokens: int | None = None, providers: tuple[str, ...] = ("cpu",),
                  allow_downgrade: bool = False, retry_failed: bool = False, progress: Callable[[str], None] | None = None,
                  on_rows: Callable[[list[dict]], None] | None = None,
-                 worker: type[FrameExplainer] = FrameExplainer) -> FleetSummary:
+                 worker: type[FrameExplainer] = FrameExplainer, trusted_keys=None) -> FleetSummary:
     """Explain the selected frames of every log into `out`, skipping those it already holds.
 
     `on_rows` sees each batch of rows just after they are on disk (a progress hook; raising from it
     stops the run cleanly, as an interrupt would). `worker` is the worker class, a FrameExplainer
     or a subclass of it (one that post-processes rows, or one that dies on purpose in a test).
+    `trusted_keys`: the bundle must be signed by one of them, here and on every worker; workers get
+    the keys themselves (raw bytes), so a node needs no key file of its own.
     """
     if not log_dirs:
         raise InputError("explain: expected at least one LOG_DIR")
@@ -64,7 +67,8 @@ def explain_logs(log_dirs: Sequence[str | os.PathLike], bundle: str | os.PathLik
                                        or max_new_tokens < 1):
         raise InputError(f"max_new_tokens: expected an int >= 1, found {max_new_tokens!r}")
     engine.check()
-    open_bundle(bundle)  # every hash checked before any work; workers check they see the same manifest
+    open_bundle(bundle, trusted_keys)  # every hash (and the signature) checked before any work
+    worker_keys = None if trusted_keys is None else raw_public_keys(trusted_keys)
     bundle_sha256 = bundle_manifest_sha256(bundle)
     logs = [plan_log(directory, frames) for directory in log_dirs]
     start = time.perf_counter()
@@ -82,7 +86,8 @@ def explain_logs(log_dirs: Sequence[str | os.PathLike], bundle: str | os.PathLik
             progress(f"explain: {len(logs)} log(s), {len(items) + skipped} frame(s): {skipped} already in {out}, "
                      f"{len(items)} to do on the {engine.engine} engine")
         worker_kwargs = {"bundle": str(bundle), "bundle_sha256": bundle_sha256, "max_new_tokens": max_new_tokens,
-                         "providers": tuple(providers), "allow_downgrade": allow_downgrade}
+                         "providers": tuple(providers), "allow_downgrade": allow_downgrade,
+                         "trusted_keys": worker_keys}
         done = failed = 0
         pending = set(planned)
         for batch in run_batches(items, worker, worker_kwargs, engine, progress):

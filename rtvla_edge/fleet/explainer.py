@@ -27,7 +27,7 @@ from rtvla_edge.explain import explain_frame, replay_error
 from rtvla_edge.fleet.logs import bundle_manifest_sha256, result_key
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.recorder import decode_frame
+from rtvla_edge.runtime.log_reader import decode_frame
 from rtvla_edge.runtime.session import SessionConfig
 
 ROW_FORMAT = "rtvla-edge/explain-row"
@@ -35,7 +35,8 @@ ROW_FORMAT = "rtvla-edge/explain-row"
 
 class FrameExplainer:
     def __init__(self, *, bundle: str, bundle_sha256: str, max_new_tokens: int | None = None,
-                 providers: tuple[str, ...] = ("cpu",), allow_downgrade: bool = False, threads: int = 1):
+                 providers: tuple[str, ...] = ("cpu",), allow_downgrade: bool = False, threads: int = 1,
+                 trusted_keys: tuple[bytes, ...] | None = None):
         found = bundle_manifest_sha256(bundle)
         if found != bundle_sha256:
             raise WorkerMismatchError(f"worker on {socket.gethostname()}: bundle {bundle} has manifest sha256 "
@@ -43,7 +44,8 @@ class FrameExplainer:
                                       f"see the same bundle at that path")
         self.bundle_sha256, self.max_new_tokens = bundle_sha256, max_new_tokens
         self.runner = DrivingRunner(bundle, providers=tuple(providers), allow_downgrade=allow_downgrade,
-                                    threads=threads, warmup=0, session_config=SessionConfig(spin=False))
+                                    threads=threads, warmup=0, session_config=SessionConfig(spin=False),
+                                    trusted_keys=trusted_keys)  # the same manifest is not the same as a signed one
         self.language = LanguageRunner(self.runner.bundle, SessionConfig(
             providers=tuple(providers), allow_downgrade=allow_downgrade, threads=threads, spin=False))
         self.worker = f"{socket.gethostname()}:{os.getpid()}"

@@ -62,6 +62,14 @@ def load_public_keys(trusted_keys) -> list:
     return [_public_key(key) for key in keys]
 
 
+def raw_public_keys(trusted_keys) -> tuple[bytes, ...]:
+    """The keys as 32 raw bytes each: what a worker on another machine is handed, so that it checks
+    the same keys the driver read, without a key file of its own."""
+    _, serialization, _ = crypto_modules()
+    return tuple(key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+                 for key in load_public_keys(trusted_keys))
+
+
 def _public_key(key):
     ed25519, serialization, _ = crypto_modules()
     if isinstance(key, ed25519.Ed25519PublicKey):
