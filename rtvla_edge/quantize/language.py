@@ -173,9 +173,9 @@ def quantize_decoder(decoder, bits: int, *, max_positions: int, kept_ids: tuple[
 
     Why the fused graph at reduced precision: once the weights are 4-bit, a decode step of the traced
     graph (~45 small ops a layer) spends more time dispatching ops than reading weights. On
-    rtvla-small (benchmarks/vocab_decode.py --int4, README): 3.14 ms/token at the full vocabulary and
-    0.71 with 8,192 kept ids, where the traced int4 graph took 4.19 and 1.52 (last session's run of
-    the same script). The fp32 export stays traced: there the LM head's bytes dominate.
+    rtvla-small (benchmarks/vocab_decode.py --int4, README): 2.23 ms/token at the full vocabulary and
+    0.79 with 8,192 kept ids, where the traced int4 graph took 4.19 and 1.52 (an earlier run of the
+    same script). The fp32 export stays traced: there the LM head's bytes dominate.
     """
     from rtvla_edge.exporters.fused_decoder import fused_decoder_graph, head_writes_logits
 
