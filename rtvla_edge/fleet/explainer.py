@@ -45,7 +45,7 @@ class FrameExplainer:
         self.bundle_sha256, self.max_new_tokens = bundle_sha256, max_new_tokens
         self.runner = DrivingRunner(bundle, providers=tuple(providers), allow_downgrade=allow_downgrade,
                                     threads=threads, warmup=0, session_config=SessionConfig(spin=False),
-                                    trusted_keys=trusted_keys)  # the same manifest is not the same as a signed one
+                                    trusted_keys=trusted_keys)  # the hash above proves the driver's bundle, not a trusted one
         self.language = LanguageRunner(self.runner.bundle, SessionConfig(
             providers=tuple(providers), allow_downgrade=allow_downgrade, threads=threads, spin=False))
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
