@@ -52,3 +52,21 @@ def bundle_copy(tiny_bundle, tmp_path) -> Path:
     target = tmp_path / "bundle"
     shutil.copytree(tiny_bundle, target)
     return target
+
+
+@pytest.fixture
+def keys(tmp_path):
+    """A fresh Ed25519 key pair: (private key path, public key path, key id). Needs `cryptography`
+    (the sign extra): tests using it importorskip it first."""
+    from rtvla_edge.signing import generate_keypair
+
+    return generate_keypair(tmp_path / "k.key")
+
+
+@pytest.fixture
+def signed_bundle(bundle_copy, keys):
+    """A copy of the tiny bundle, signed with `keys`."""
+    from rtvla_edge.signing import sign_bundle
+
+    sign_bundle(bundle_copy, keys[0])
+    return bundle_copy

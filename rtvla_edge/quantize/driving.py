@@ -45,7 +45,7 @@ import onnx
 
 from rtvla_edge.errors import ExportError, InputError
 from rtvla_edge.quantize.qdq_units import QUANTIZED_OP_TYPES, fuse_bias_into_integer_matmul, quantized_nodes, quantized_only
-from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div
+from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div, unpack_split_matmuls
 
 DEFAULT_MAX_PATH_ERROR_M = 0.05
 SWEEP_SAMPLES = 2
@@ -168,6 +168,8 @@ def prepare_fp32(src: Path, dst: Path) -> dict:
        initializers the quantizer can quantize per channel.
     3. The RMSNorms' `x * (1 / sqrt(v))` is respelled `x / sqrt(v)`, the form onnxruntime's
        SimplifiedLayerNormFusion matches: each norm then runs as one kernel instead of seven passes.
+    4. A MatMul whose product is only split apart (EVA-02's packed SwiGLU fc1) becomes one MatMul per
+       part (`rewrites.unpack_split_matmuls`): the same int8 weights, no Split pass.
     Each step is exact up to float rounding; the sweep's errors are measured against the original.
     """
     import onnxruntime as ort
@@ -183,8 +185,9 @@ def prepare_fp32(src: Path, dst: Path) -> dict:
     ort.InferenceSession(str(dst), options, providers=["CPUExecutionProvider"])
     model = onnx.load(dst)
     norms = reciprocal_sqrt_as_div(model)
+    unpacked = unpack_split_matmuls(model)
     onnx.save(model, dst)
-    return {"patch_rope_fused": rope, "rms_norms_respelled": norms,
+    return {"patch_rope_fused": rope, "rms_norms_respelled": norms, "split_matmuls_unpacked": unpacked,
             "onnxruntime_level": "basic (constant folding, redundant-node elimination)"}
 
 

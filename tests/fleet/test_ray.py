@@ -110,3 +110,27 @@ def test_teacher_targets_on_ray_equal_the_local_engines(local_ray, tmp_path):
         local, remote = made["local"][i], made["ray"][i]
         for key in KEYS:
             assert np.array_equal(local[key], remote[key]), (i, key)
+
+
+def test_a_signed_bundle_runs_on_ray_actors_that_are_handed_the_keys(local_ray, fleet_logs, signed_bundle, keys,
+                                                                     tmp_path):
+    """The driver checks the signature and hands each actor the keys as raw bytes (no key file is
+    needed on a node); each actor checks the signature again before it runs a frame."""
+    pytest.importorskip("cryptography", reason="signed bundles need the `sign` extra (in the test extra)")
+    from rtvla_edge.runtime.signature import raw_public_keys
+
+    seen = tmp_path / "seen"
+    seen.mkdir()
+
+    class RecordsItsKeys(FrameExplainer):
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            signed_by = self.runner.bundle.signed_by
+            (seen / self.worker.replace(":", "-")).write_bytes(signed_by.encode() + b"".join(kwargs["trusted_keys"]))
+
+    out = tmp_path / "results.jsonl"
+    summary = explain_logs(fleet_logs[:1], signed_bundle, out, engine=RAY, max_new_tokens=MAX_TOKENS,
+                           worker=RecordsItsKeys, trusted_keys=[keys[1]])
+    assert (summary.done, summary.failed) == (3, 0)
+    records = [p.read_bytes() for p in seen.iterdir()]
+    assert records and all(r == keys[2].encode() + b"".join(raw_public_keys(keys[1])) for r in records)

@@ -23,21 +23,6 @@ from cryptography.hazmat.primitives.asymmetric import ed25519  # noqa: E402
 from rtvla_edge.runtime.signature import raw_public_keys  # noqa: E402
 
 
-@pytest.fixture
-def keys(tmp_path):
-    from rtvla_edge.signing import generate_keypair
-
-    return generate_keypair(tmp_path / "k.key")  # (private, public, identity)
-
-
-@pytest.fixture
-def signed_bundle(bundle_copy, keys):
-    from rtvla_edge.signing import sign_bundle
-
-    sign_bundle(bundle_copy, keys[0])
-    return bundle_copy
-
-
 def test_the_fleet_job_checks_the_signature_before_any_work(fleet_logs, bundle_copy, keys, tmp_path):
     out = tmp_path / "r.jsonl"
     with pytest.raises(SignatureError, match=r"unsigned \(no manifest\.sig\), and trusted keys .* refusing it"):

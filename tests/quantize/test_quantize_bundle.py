@@ -8,7 +8,6 @@ switched off here (--no-trained-judge) and exercised by benchmarks/precision.py.
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import onnx

@@ -18,7 +18,7 @@ from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import open_bundle, sha256_file
 from rtvla_edge.runtime.onnx_wire import append_metadata_prop, metadata_props
-from rtvla_edge.runtime.signature import SIGNATURE_NAME, sign_manifest
+from rtvla_edge.runtime.signature import SIGNATURE_NAME
 
 pytest.importorskip("cryptography", reason="signed bundles need the `sign` extra (in the test extra)")
 from cryptography.hazmat.primitives.asymmetric import ed25519  # noqa: E402
@@ -147,22 +147,6 @@ def test_deeply_nested_json_is_a_bundle_error_not_a_recursion_error(bundle_copy)
 
 
 # --- signatures ------------------------------------------------------------------------------------
-@pytest.fixture
-def keys(tmp_path):
-    from rtvla_edge.signing import generate_keypair
-
-    private, public, identity = generate_keypair(tmp_path / "k.key")
-    return private, public, identity
-
-
-@pytest.fixture
-def signed_bundle(bundle_copy, keys):
-    from rtvla_edge.signing import sign_bundle
-
-    sign_bundle(bundle_copy, keys[0])
-    return bundle_copy
-
-
 def test_a_signed_bundle_opens_with_its_key_in_every_form(signed_bundle, keys):
     private, public, identity = keys
     assert open_bundle(signed_bundle, trusted_keys=public).signed_by == identity
