@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from rtvla_edge.errors import BundleError, InputError
+from rtvla_edge.runtime.denormals import flush_denormals_on_this_thread
 from rtvla_edge.runtime.manifest import Bundle, GraphInfo, as_bundle
 from rtvla_edge.runtime.preprocess import Preprocessor
 from rtvla_edge.runtime.session import SessionConfig, open_session
@@ -221,7 +222,8 @@ class DrivingRunner:
 
     def _lane(self) -> Lane:
         lane = getattr(self._local, "lane", None)
-        if lane is None:
+        if lane is None:  # the first step on this thread
+            flush_denormals_on_this_thread()
             lane = self._local.lane = Lane(self.session, self.graph, self.bundle.config["preprocess"])
         return lane
 

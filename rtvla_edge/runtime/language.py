@@ -32,6 +32,7 @@ import numpy as np
 import onnxruntime as ort
 
 from rtvla_edge.errors import InputError, VocabError
+from rtvla_edge.runtime.denormals import flush_denormals_on_this_thread
 from rtvla_edge.runtime.manifest import Bundle, as_bundle
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_session
 from rtvla_edge.tokens import before_stop
@@ -196,6 +197,7 @@ class KVDecoder:
         onnxruntime allocated for this call alone: later calls do not overwrite them.
         """
         check_token_ids("input_ids", input_ids, self.vocab_size)
+        flush_denormals_on_this_thread()  # a thread-local check after the first call on a thread
         batch, new = input_ids.shape[0], inputs_embeds.shape[1] + input_ids.shape[1]
         if cache.length and new > 1 and batch > 1 and not self.chunks_after_past:
             raise InputError(f"decoder step: {new} new positions after a past of {cache.length} for a batch of "
@@ -369,6 +371,7 @@ class LanguageRunner:
 
     def latents(self, visual_tokens: np.ndarray) -> np.ndarray:
         visual_tokens = check_visual_tokens(visual_tokens, self.visual_shape)
+        flush_denormals_on_this_thread()
         return self.resampler.run(None, {"visual_tokens": visual_tokens})[0]
 
     def prompt(self, batch: int) -> np.ndarray:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import onnxruntime as ort
 
 from rtvla_edge.errors import ProviderError
+from rtvla_edge.runtime import denormals
 
 log = logging.getLogger("rtvla_edge.runtime")
 
@@ -57,7 +58,8 @@ class SessionConfig:
     # rtvla-small's int8 driving graph (onnxruntime profile, Xeon): on a random-noise frame its
     # softmaxes took 24 ms a frame, 11.7 with this flag; on the synthetic scene frames 20.3 vs 19.9
     # (no denormals there). Values below 1.2e-38 become 0, so it cannot move a parity figure, and
-    # it cannot make a run slower: on by default.
+    # it cannot make a run slower: on by default. The runners also set it on whichever thread calls
+    # them (runtime/denormals.py): onnxruntime sets it only on the thread that opens a session.
     flush_denormals: bool = True
     provider_options: dict = field(default_factory=dict)  # {"cuda": {...}, "tensorrt": {...}}
     enable_profiling: bool = False
@@ -134,6 +136,8 @@ def open_session(path, config: SessionConfig) -> tuple[ort.InferenceSession, Ses
     if "CPUExecutionProvider" not in usable:
         providers.append(("CPUExecutionProvider", {}))  # for nodes the accelerator has no kernel for
     session = ort.InferenceSession(str(path), session_options(config), providers=providers)
+    if config.flush_denormals:
+        denormals.request()  # onnxruntime flushed this thread and its pool; runners flush the threads that run
     in_use = tuple(session.get_providers())
     failed = [p for p in requested if p not in in_use]
     if failed:

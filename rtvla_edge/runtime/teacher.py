@@ -19,6 +19,7 @@ import numpy as np
 
 from rtvla_edge.errors import InputError
 from rtvla_edge.runtime.language import KVCache, KVDecoder, check_new_tokens, greedy
+from rtvla_edge.runtime.denormals import flush_denormals_on_this_thread
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_session
 from rtvla_edge.tokens import before_stop
@@ -79,6 +80,7 @@ class TeacherRunner:
     def prefix(self, image: np.ndarray, speed: np.ndarray, target_points: np.ndarray) -> dict[str, np.ndarray]:
         """prefix_embeds, commentary_ids, driving_ids and query_embeds of a batch of scenes."""
         check_speed(speed, self.speed_digits)
+        flush_denormals_on_this_thread()
         feed = {"image": np.ascontiguousarray(image, np.uint8), "speed": np.ascontiguousarray(speed, np.float32),
                 "target_points": np.ascontiguousarray(target_points, np.float32)}
         return dict(zip(self.prefix_names, self.prefix_session.run(self.prefix_names, feed)))

@@ -1,0 +1,89 @@
+"""FTZ/DAZ reach every thread that runs a runner, not only the one that opened it (runtime/denormals.py).
+
+onnxruntime's own option flushes the thread that opens a session; a thread that already existed
+computes its share of each kernel with denormals. Each test runs on a thread that starts without
+the bits, and reads its MXCSR after a step, or a bare softmax's outputs."""
+
+from __future__ import annotations
+
+import platform
+import sys
+import threading
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+from onnx import TensorProto, helper
+
+from rtvla_edge.runtime import denormals
+from rtvla_edge.runtime.denormals import FTZ_DAZ
+from rtvla_edge.runtime.driving import DrivingRunner
+from rtvla_edge.runtime.language import LanguageRunner
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux" or platform.machine() != "x86_64",
+                                reason="FTZ/DAZ are set through glibc's fesetmode on x86-64 Linux only")
+
+
+def unflushed_thread_result(work):
+    """`work()` on a new thread that starts without FTZ/DAZ, as a thread that existed before any
+    session opened does (a new thread copies its creator's bits, and this process's main thread has
+    opened sessions already)."""
+    import ctypes
+
+    result = {}
+
+    def run():
+        modes = denormals._FloatingPointModes()
+        libm = denormals._load_libm()
+        libm.fegetmode(ctypes.byref(modes))
+        modes.mxcsr &= ~FTZ_DAZ
+        libm.fesetmode(ctypes.byref(modes))
+        result["value"] = work()
+
+    thread = threading.Thread(target=run)
+    thread.start()
+    thread.join()
+    return result["value"]
+
+
+def test_a_thread_that_existed_before_the_runners_opened_runs_them_flushed(tiny_bundle):
+    assert denormals.mxcsr() is not None
+    runner = DrivingRunner(tiny_bundle, warmup=0, threads=1)
+    language = LanguageRunner(runner.bundle)
+
+    def steps():
+        before = denormals.mxcsr()
+        plan = runner.step(np.zeros((112, 224, 3), np.uint8), 5.0, [[10.0, 0.0], [30.0, 0.0]], keep_visual_tokens=True)
+        language.generate(plan.visual_tokens[None], max_new_tokens=2)
+        return before, denormals.mxcsr()
+
+    before, after = unflushed_thread_result(steps)
+    assert before & FTZ_DAZ == 0
+    assert after & FTZ_DAZ == FTZ_DAZ
+
+
+def test_the_flag_is_what_makes_a_masked_softmax_run_without_denormals():
+    """The effect itself: a causal softmax's masked exponentials are denormal unless flushed."""
+    rows = np.random.default_rng(0).standard_normal((1, 2, 64, 64)).astype(np.float32)
+    rows[..., np.triu(np.ones((64, 64), bool), 1)] = -95.0  # exp(-95) is below float32's normal range
+    graph = helper.make_graph([helper.make_node("Softmax", ["x"], ["y"], axis=-1)], "softmax",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, rows.shape)],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, rows.shape)])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 9
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1  # the calling thread computes every row
+    session = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+    def denormal_outputs():
+        y = session.run(None, {"x": rows})[0]
+        return int(np.count_nonzero((y != 0) & (np.abs(y) < np.finfo(np.float32).tiny)))
+
+    denormals.request()
+    assert unflushed_thread_result(denormal_outputs) > 0
+
+    def flushed_then_run():
+        denormals.flush_denormals_on_this_thread()
+        return denormal_outputs()
+
+    assert unflushed_thread_result(flushed_then_run) == 0
