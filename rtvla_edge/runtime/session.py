@@ -54,12 +54,12 @@ class SessionConfig:
     # decoder: 13.2 ms/token with packing vs 16.0 without, at 720 MB vs 313 MB resident. Keep it for
     # latency; turn it off where memory is the tighter budget.
     prepack_weights: bool = True
-    # FTZ/DAZ on onnxruntime's threads: x86 arithmetic on denormals is many times slower. Measured on
-    # rtvla-small's int8 driving graph (onnxruntime profile, Xeon): on a random-noise frame its
-    # softmaxes took 24 ms a frame, 11.7 with this flag; on the synthetic scene frames 20.3 vs 19.9
-    # (no denormals there). Values below 1.2e-38 become 0, so it cannot move a parity figure, and
-    # it cannot make a run slower: on by default. The runners also set it on whichever thread calls
-    # them (runtime/denormals.py): onnxruntime sets it only on the thread that opens a session.
+    # FTZ/DAZ: x86 arithmetic on denormals is many times slower, and the driving LM's causal
+    # softmaxes make them on every frame (exp of the finfo.min mask). onnxruntime's flag covers its
+    # pool and the thread that opens the session; the runners set it on whichever thread calls them
+    # (runtime/denormals.py). On a thread that existed before the open, rtvla-small's int8 frame took
+    # 104.1 ms with onnxruntime's flag alone and 90.4 with both (benchmarks/denormal_threads.py).
+    # Values below 1.2e-38 become 0, so it cannot move a parity figure: on by default.
     flush_denormals: bool = True
     provider_options: dict = field(default_factory=dict)  # {"cuda": {...}, "tensorrt": {...}}
     enable_profiling: bool = False
