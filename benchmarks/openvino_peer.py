@@ -42,8 +42,9 @@ def feeds_of(bundle, samples: int) -> list[dict]:
 
 
 def onnxruntime_runner(path: Path, threads: int):
-    # Not spinning: a spinning onnxruntime pool would keep the cores busy through the OpenVINO rows
-    # that follow it in each round (measured: OpenVINO fp32 291 vs 226 ms beside spinning sessions).
+    # Not spinning: a spinning onnxruntime pool would keep a core busy through the OpenVINO rows that
+    # follow it in each round. OpenVINO still ran slower in this process than alone (fp32 263-269 ms
+    # here, 226 ms in an ad-hoc probe of OpenVINO by itself): these ratios may understate it.
     session, _ = open_session(path, SessionConfig(threads=threads, spin=False))
     return lambda feed: session.run(["path"], feed)[0]
 
