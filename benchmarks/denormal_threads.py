@@ -6,7 +6,8 @@ flag alone, and with the runner also flushing the calling thread (runtime/denorm
 onnxruntime's `session.set_denormal_as_zero` sets FTZ/DAZ on its pool threads and on the thread
 that opens the session. Each row here steps the same DrivingRunner on a fresh thread whose FTZ/DAZ
 bits are cleared first (what a thread that existed before the open has):
-    onnxruntime alone   the runner's own per-thread flush is skipped for that thread
+    onnxruntime alone   the bits cleared again after the thread's first (untimed) step, which
+                        flushed it: the runner flushes a thread once, so they stay cleared
     runner flushes      the runner sets FTZ/DAZ on its first step there (the default)
 Rounds alternate the two; medians of every step after each thread's first. Default bundle: the
 cached rtvla-small int8 bundle of benchmarks/precision.py (its driving LM's causal softmaxes are
@@ -16,7 +17,6 @@ where denormals arise), else the fp32 one.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import statistics
 import threading
@@ -30,23 +30,17 @@ from rtvla_edge.runtime import denormals
 from rtvla_edge.runtime.driving import DrivingRunner
 
 
-def clear_this_threads_bits() -> None:
-    modes = denormals._FloatingPointModes()
-    libm = denormals._load_libm()
-    libm.fegetmode(ctypes.byref(modes))
-    modes.mxcsr &= ~denormals.FTZ_DAZ
-    libm.fesetmode(ctypes.byref(modes))
-
-
 def steps_on_a_fresh_thread(runner: DrivingRunner, frame: np.ndarray, steps: int, runner_flushes: bool) -> list[float]:
     times: list[float] = []
 
     def run():
-        clear_this_threads_bits()
-        if not runner_flushes:
-            denormals._state.flushed = True  # as if handled: the runner's flush skips this thread
-        for _ in range(steps + 1):
+        denormals.set_this_threads_bits(False)
+        for step in range(steps + 1):
             times.append(runner.step(frame, 5.0, [[10.0, 0.0], [30.0, 0.0]]).inference_ms)
+            if step == 0 and not runner_flushes:
+                # The first step built this thread's lane and flushed it once; undo that, and the
+                # runner leaves the thread as it finds it from now on: onnxruntime's flag alone.
+                denormals.set_this_threads_bits(False)
 
     thread = threading.Thread(target=run)
     thread.start()

@@ -69,20 +69,27 @@ def mxcsr() -> int | None:
     return modes.mxcsr
 
 
+def set_this_threads_bits(on: bool) -> bool:
+    """Set (or clear) FTZ/DAZ on the calling thread; False where that cannot be done. Clearing is for
+    tests and benchmarks that need a thread as onnxruntime alone leaves one it did not open on."""
+    global _libm
+    _libm = _libm or _load_libm()
+    if _libm is None:
+        return False
+    modes = _FloatingPointModes()
+    _libm.fegetmode(ctypes.byref(modes))
+    modes.mxcsr = modes.mxcsr | FTZ_DAZ if on else modes.mxcsr & ~FTZ_DAZ
+    _libm.fesetmode(ctypes.byref(modes))
+    return True
+
+
 def flush_denormals_on_this_thread() -> None:
     """Set FTZ/DAZ on the calling thread if a session asked for them and this thread has not yet."""
-    global _libm, _unavailable_logged
+    global _unavailable_logged
     if not _requested or getattr(_state, "flushed", False):
         return
     _state.flushed = True
-    _libm = _libm or _load_libm()
-    if _libm is None:
-        if not _unavailable_logged:
-            _unavailable_logged = True
-            log.info("flush_denormals: cannot set FTZ/DAZ on a calling thread on %s %s; threads that existed "
-                     "before a session opened compute denormals at full cost", sys.platform, platform.machine())
-        return
-    modes = _FloatingPointModes()
-    _libm.fegetmode(ctypes.byref(modes))
-    modes.mxcsr |= FTZ_DAZ
-    _libm.fesetmode(ctypes.byref(modes))
+    if not set_this_threads_bits(True) and not _unavailable_logged:
+        _unavailable_logged = True
+        log.info("flush_denormals: cannot set FTZ/DAZ on a calling thread on %s %s; threads that existed "
+                 "before a session opened compute denormals at full cost", sys.platform, platform.machine())

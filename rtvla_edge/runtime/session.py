@@ -58,7 +58,7 @@ class SessionConfig:
     # softmaxes make them on every frame (exp of the finfo.min mask). onnxruntime's flag covers its
     # pool and the thread that opens the session; the runners set it on whichever thread calls them
     # (runtime/denormals.py). On a thread that existed before the open, rtvla-small's int8 frame took
-    # 104.1 ms with onnxruntime's flag alone and 90.4 with both (benchmarks/denormal_threads.py).
+    # 116.0 ms with onnxruntime's flag alone and 105.0 with both (benchmarks/denormal_threads.py).
     # Values below 1.2e-38 become 0, so it cannot move a parity figure: on by default.
     flush_denormals: bool = True
     provider_options: dict = field(default_factory=dict)  # {"cuda": {...}, "tensorrt": {...}}

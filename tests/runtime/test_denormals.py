@@ -28,16 +28,10 @@ def unflushed_thread_result(work):
     """`work()` on a new thread that starts without FTZ/DAZ, as a thread that existed before any
     session opened does (a new thread copies its creator's bits, and this process's main thread has
     opened sessions already)."""
-    import ctypes
-
     result = {}
 
     def run():
-        modes = denormals._FloatingPointModes()
-        libm = denormals._load_libm()
-        libm.fegetmode(ctypes.byref(modes))
-        modes.mxcsr &= ~FTZ_DAZ
-        libm.fesetmode(ctypes.byref(modes))
+        assert denormals.set_this_threads_bits(False)
         result["value"] = work()
 
     thread = threading.Thread(target=run)
