@@ -38,6 +38,7 @@ class _FloatingPointModes(ctypes.Structure):
 _state = threading.local()
 _requested = False
 _libm = None
+_libm_missing = False  # looked for once: no such API here
 _unavailable_logged = False
 
 
@@ -47,39 +48,40 @@ def request() -> None:
     _requested = True
 
 
-def _load_libm():
-    if sys.platform != "linux" or platform.machine() not in ("x86_64", "AMD64"):
-        return None
-    try:
-        libm = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
-        libm.fegetmode, libm.fesetmode  # glibc >= 2.25
-    except (OSError, AttributeError):
-        return None
-    return libm
+def _modes_api():
+    """glibc's libm with fegetmode/fesetmode (>= 2.25), loaded once; None off x86-64 Linux."""
+    global _libm, _libm_missing
+    if _libm is None and not _libm_missing:
+        try:
+            if sys.platform != "linux" or platform.machine() not in ("x86_64", "AMD64"):
+                raise OSError("not x86-64 Linux")
+            _libm = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
+            _libm.fegetmode, _libm.fesetmode
+        except (OSError, AttributeError):
+            _libm, _libm_missing = None, True
+    return _libm
 
 
 def mxcsr() -> int | None:
     """This thread's MXCSR, or None where it cannot be read (not x86-64 Linux)."""
-    global _libm
-    _libm = _libm or _load_libm()
-    if _libm is None:
+    libm = _modes_api()
+    if libm is None:
         return None
     modes = _FloatingPointModes()
-    _libm.fegetmode(ctypes.byref(modes))
+    libm.fegetmode(ctypes.byref(modes))
     return modes.mxcsr
 
 
 def set_this_threads_bits(on: bool) -> bool:
     """Set (or clear) FTZ/DAZ on the calling thread; False where that cannot be done. Clearing is for
     tests and benchmarks that need a thread as onnxruntime alone leaves one it did not open on."""
-    global _libm
-    _libm = _libm or _load_libm()
-    if _libm is None:
+    libm = _modes_api()
+    if libm is None:
         return False
     modes = _FloatingPointModes()
-    _libm.fegetmode(ctypes.byref(modes))
+    libm.fegetmode(ctypes.byref(modes))
     modes.mxcsr = modes.mxcsr | FTZ_DAZ if on else modes.mxcsr & ~FTZ_DAZ
-    _libm.fesetmode(ctypes.byref(modes))
+    libm.fesetmode(ctypes.byref(modes))
     return True
 
 
