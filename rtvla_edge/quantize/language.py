@@ -29,6 +29,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 from rtvla_edge.errors import ExportError
+from rtvla_edge.quantize.rewrites import drop_unused_initializers, reciprocal_sqrt_as_div
 
 BLOCK_SIZE = 32
 ACCURACY_LEVEL = 4  # int8 activations per block: the fast path; see the module docstring
@@ -122,8 +123,6 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     packed = pack_sibling_matmuls(model) if pack_siblings else 0
     # x * (1 / sqrt(v)) -> x / sqrt(v): the spelling onnxruntime's SimplifiedLayerNormFusion matches,
     # so each RMSNorm runs as one kernel instead of seven (the driving pass's own rewrite, reused).
-    from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div
-
     norms = reciprocal_sqrt_as_div(model)
     config = DefaultWeightOnlyQuantConfig(block_size=block_size, is_symmetric=symmetric, accuracy_level=accuracy_level,
                                           bits=bits, op_types_to_quantize=("MatMul",))
@@ -149,7 +148,7 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
             lookup = _fp16_embedding(model, table)
         else:
             lookup = "fp32 Gather (its own table)"
-    _drop_unused_initializers(model)
+    drop_unused_initializers(model)
     return {
         "op": "MatMulNBits", "bits": bits, "block_size": block_size, "accuracy_level": accuracy_level,
         "symmetric": symmetric, "weights_quantized": len(weights_before), "nodes": len(nbits),
@@ -182,7 +181,7 @@ def quantize_decoder(decoder, bits: int, *, max_positions: int, kept_ids: tuple[
     model = fused_decoder_graph(decoder, max_positions=max_positions, kept_ids=kept_ids, opset=opset)
     recipe = quantize_weights(model, bits)
     head_writes_logits(model)
-    _drop_unused_initializers(model)  # the two Reshapes' shapes
+    drop_unused_initializers(model)  # the two Reshapes' shapes
     return model, {"layout": DECODER_LAYOUT, **recipe}
 
 
@@ -246,11 +245,3 @@ def _replace_node(model: onnx.ModelProto, old: onnx.NodeProto, new: list[onnx.No
     nodes[i:i + 1] = new
     del model.graph.node[:]
     model.graph.node.extend(nodes)
-
-
-def _drop_unused_initializers(model: onnx.ModelProto) -> None:
-    used = {name for n in model.graph.node for name in n.input}
-    used |= {o.name for o in model.graph.output}
-    keep = [t for t in model.graph.initializer if t.name in used]
-    del model.graph.initializer[:]
-    model.graph.initializer.extend(keep)

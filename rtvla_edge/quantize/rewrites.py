@@ -5,6 +5,7 @@ precision pass quantizes it (each in place; each returns how many sites it rewro
                              matches, so an RMSNorm runs as one kernel instead of seven passes
     unpack_split_matmuls     MatMul(x, W) [+ b] -> Split(last axis) -> one MatMul [+ b] per part:
                              no Split copying the product apart (EVA-02's packed SwiGLU fc1)
+    drop_unused_initializers the cleanup after a rewrite (these, and the decoder passes')
 
 Every rewrite is exact up to float rounding; the precision gates measure the result against the
 graph as exported.
@@ -19,11 +20,7 @@ from onnx import helper, numpy_helper
 
 def reciprocal_sqrt_as_div(model: onnx.ModelProto) -> int:
     """Rewrite Mul(x, Reciprocal(Sqrt(v))) as Div(x, Sqrt(v)) in place; -> how many."""
-    consumers: dict[str, list[onnx.NodeProto]] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
-    producer = {out: node for node in model.graph.node for out in node.output}
+    producer, consumers = _wiring(model)
     dropped = []
     for node in model.graph.node:
         if node.op_type != "Reciprocal" or getattr(producer.get(node.input[0]), "op_type", None) != "Sqrt":
@@ -54,11 +51,7 @@ def unpack_split_matmuls(model: onnx.ModelProto) -> int:
     """
     inits = {t.name: t for t in model.graph.initializer}
     ranks = _ranks(model)
-    consumers: dict[str, list[onnx.NodeProto]] = {}
-    for node in model.graph.node:
-        for name in node.input:
-            consumers.setdefault(name, []).append(node)
-    producer = {out: node for node in model.graph.node for out in node.output}
+    producer, consumers = _wiring(model)
     rewritten = 0
     for split in [n for n in model.graph.node if n.op_type == "Split"]:
         found = _matmul_before(split, producer, consumers, inits)
@@ -89,11 +82,26 @@ def unpack_split_matmuls(model: onnx.ModelProto) -> int:
         for offset, node in enumerate(parts):
             model.graph.node.insert(at + offset, node)
         rewritten += 1
+    drop_unused_initializers(model)
+    return rewritten
+
+
+def drop_unused_initializers(model: onnx.ModelProto) -> None:
+    """Initializers no node reads and no graph output names, removed (after a rewrite replaced them)."""
     used = {name for node in model.graph.node for name in node.input}
+    used |= {output.name for output in model.graph.output}
     keep = [t for t in model.graph.initializer if t.name in used]
     del model.graph.initializer[:]
     model.graph.initializer.extend(keep)
-    return rewritten
+
+
+def _wiring(model: onnx.ModelProto) -> tuple[dict[str, onnx.NodeProto], dict[str, list[onnx.NodeProto]]]:
+    """(the node producing each value, the nodes reading each value)."""
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for node in model.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    return {out: node for node in model.graph.node for out in node.output}, consumers
 
 
 def _matmul_before(split, producer, consumers, inits):
