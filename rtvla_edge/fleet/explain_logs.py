@@ -67,8 +67,9 @@ def explain_logs(log_dirs: Sequence[str | os.PathLike], bundle: str | os.PathLik
                                        or max_new_tokens < 1):
         raise InputError(f"max_new_tokens: expected an int >= 1, found {max_new_tokens!r}")
     engine.check()
-    open_bundle(bundle, trusted_keys)  # every hash (and the signature) checked before any work
+    # The keys read once: the driver checks the signature with exactly the bytes the workers get.
     worker_keys = None if trusted_keys is None else raw_public_keys(trusted_keys)
+    open_bundle(bundle, worker_keys)  # every hash (and the signature) checked before any work
     bundle_sha256 = bundle_manifest_sha256(bundle)
     logs = [plan_log(directory, frames) for directory in log_dirs]
     start = time.perf_counter()
