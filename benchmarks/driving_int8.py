@@ -31,7 +31,8 @@ from _bundle import bench_dir, default_bundle, progress
 from _stamp import format_stamp, stamp
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.quantize.calibration import calibration_feeds
-from rtvla_edge.quantize.driving import cpu_int8_support, prepare_fp32, quantize_driving_int8, session_from_model
+from rtvla_edge.quantize.driving import prepare_fp32, quantize_driving_int8, session_from_model
+from rtvla_edge.runtime.cpu import cpu_int8_support
 from rtvla_edge.runtime.manifest import open_bundle
 
 MIN_RUNS = 20

@@ -42,19 +42,12 @@ from rtvla_edge.fleet.explainer import ROW_FORMAT, FrameExplainer
 from rtvla_edge.fleet.logs import bundle_manifest_sha256
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.runtime.carla_agent import as_recorded
+from rtvla_edge.runtime.cpu import feature_summary
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.recorder import Recorder
 from rtvla_edge.scenes import ego_state, synthetic_frame
 
 RUNS = {"local 1x1": ("local", 1, 1), "local 1x2": ("local", 1, 2), "ray 1x2": ("ray", 1, 2), "ray 2x1": ("ray", 2, 1)}
-
-
-def cpu_flags() -> str:
-    try:
-        flags = set(next(l for l in open("/proc/cpuinfo") if l.startswith("flags")).split(":")[1].split())
-    except (OSError, StopIteration):
-        return "unknown"
-    return ", ".join(f for f in ("avx2", "avx512f", "avx512_vnni", "amx_int8", "amx_bf16") if f in flags) or "none"
 
 
 def make_logs(bundle: Path, root: Path, frames: int) -> list[Path]:
@@ -179,7 +172,7 @@ def main() -> None:
                                batch=args.distill_batch)
     import ray
 
-    record = {"stamp": stamp(threads=None, providers=["CPUExecutionProvider"], cpu_flags=cpu_flags(),
+    record = {"stamp": stamp(threads=None, providers=["CPUExecutionProvider"], cpu_flags=feature_summary(),
                              ray=ray.__version__, torch=torch.__version__, profile=args.profile,
                              machine_load=contention.stop()),
               "explain": explain, "memory": memory, "driver_append_rows_per_s": round(rate), "distill": distill}

@@ -236,7 +236,7 @@ def main() -> None:
     if genai is not None:
         peer = {**timings["genai-int4"], "dims": genai_dims}
     bf16 = bf16_peer(checkpoint, bundles["fp32"], args.threads)
-    from rtvla_edge.quantize.driving import cpu_int8_support
+    from rtvla_edge.runtime.cpu import cpu_int8_support
 
     record = {"stamp": stamp(threads=args.threads, providers=["CPUExecutionProvider"], precision="fp32/int8/int4",
                              repeats=args.repeats, machine_load=load, bundle=str(fp32)),
@@ -248,7 +248,7 @@ def main() -> None:
 def bf16_peer(checkpoint: Path, bundle, threads: int) -> dict:
     from driving_int8 import torch_bf16_peer
     from rtvla_edge.parity_runs import driving_feed
-    from rtvla_edge.quantize.driving import cpu_int8_support
+    from rtvla_edge.runtime.cpu import cpu_int8_support
 
     feed = driving_feed(bundle, 1, None)
     return torch_bf16_peer(checkpoint, feed, threads, 20, cpu_int8_support())

@@ -228,7 +228,8 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
                              opset=opset, tokenizer=tokenizer, fuse_rope=fuse_rope, sign=sign_key, vocab=vocab,
                              **quantize)
     given = [f"--{k.replace('_', '-')}" for k, v in quantize.items()
-             if v is not None and k not in ("calibration_samples", "target", "trained_judge")]
+             if v is not None and k not in ("calibration_samples", "target", "trained_judge")
+             and (k, v) != ("int8_weights", "auto")]
     if given:
         raise click.UsageError(f"{', '.join(given)} apply to a reduced precision; this export is --precision fp32")
     result = export_bundle(checkpoint, output, profile=profile, opset=opset, images=images, tokenizer=tokenizer,

@@ -16,7 +16,7 @@ from rtvla_edge.profiles import Tolerance
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.preprocess import Preprocessor
-from rtvla_edge.runtime.session import SessionConfig, open_session
+from rtvla_edge.runtime.session import SessionConfig, open_graph
 from rtvla_edge.scenes import scene_feeds
 
 PARITY_TOKENS = 32
@@ -56,7 +56,7 @@ def student_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=N
     feed = driving_feed(bundle, samples, images)
     with torch.no_grad():
         expected = model(**{k: torch.from_numpy(v) for k, v in feed.items()})
-    driving, _ = open_session(bundle.path("driving"), session_config)
+    driving, _ = open_graph(bundle, "driving", session_config)
     names = [o.name for o in driving.get_outputs()]
     found = dict(zip(names, driving.run(names, feed)))
     outputs = [compare(name, expected[name].numpy(), found[name], tol, metres=name != "visual_tokens") for name in names]

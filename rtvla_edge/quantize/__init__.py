@@ -27,7 +27,7 @@ _LAZY = {
     "quantize_bundle": "bundle", "export_quantized": "bundle", "validate_quantized": "bundle",
     "QuantizeResult": "bundle",
     "quantize_weights": "language", "lm_head_as_matmul": "language",
-    "quantize_driving_int8": "driving", "cpu_int8_support": "driving",
+    "quantize_driving_int8": "driving",
     "convert_fp16": "fp16",
     "calibration_feeds": "calibration", "calibration_source": "calibration",
     "trained_decoder_figures": "judge",

@@ -52,9 +52,11 @@ def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_
     from rtvla_edge.checkpoint import load_checkpoint
     from rtvla_edge.profiling.targets import load_target
     from rtvla_edge.quantize.bundle import quantize_bundle
+    from rtvla_edge.quantize.precision import int8_reduce_range
 
     out = Path(output)
     check_output_dir(out, force)
+    reduce_range = int8_reduce_range(options.get("int8_weights", "auto"))  # refused before minutes of export
     scratch = out.parent / f".{out.name}.auto-{uuid.uuid4().hex[:8]}"
     scratch.mkdir()
     try:
@@ -74,7 +76,7 @@ def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_
             table += measure_candidate(source, scratch / precision, precision, loaded.model, profile, calibration,
                                        target, converted, samples=options.get("samples", 4),
                                        images=options.get("images"), trained_judge=options.get("trained_judge", True),
-                                       progress=progress)
+                                       reduce_range=reduce_range, progress=progress)
         overrides = user_bounds(max_path_error, min_token_agreement)
         choice = decide(table, overrides)
         progress("auto: chose " + ", ".join(f"{g} {p}" for g, p in choice.items()))
@@ -94,7 +96,8 @@ def user_bounds(max_path_error: float, min_token_agreement: float | None) -> dic
 
 
 def measure_candidate(source: Path, directory: Path, precision: str, model, profile, calibration, target,
-                      converted: dict, *, samples: int, images, trained_judge: bool, progress) -> list[dict]:
+                      converted: dict, *, samples: int, images, trained_judge: bool, reduce_range: bool,
+                      progress) -> list[dict]:
     """One row per graph that `precision` changes: its figures, whether they pass, its speed.
 
     `converted` maps (graph, graph precision) to (file, recipe) already made for an earlier candidate
@@ -116,7 +119,7 @@ def measure_candidate(source: Path, directory: Path, precision: str, model, prof
         own = GRAPH_PRECISION[precision][graph]  # int4 bundles carry an int8 driving graph and resampler
         if (graph, own) not in converted:
             recipe = convert_graph(graph, own, fp32.root / entry["file"], directory / entry["file"], calibration,
-                                   limits, decoder=DecoderSource.of(model.decoder, fp32))
+                                   limits, decoder=DecoderSource.of(model.decoder, fp32), reduce_range=reduce_range)
             converted[graph, own] = (directory / entry["file"], recipe)
         else:
             shutil.copyfile(converted[graph, own][0], directory / entry["file"])
@@ -177,11 +180,11 @@ def graph_speeds(bundle, target, warmup: int = 3, iters: int = 10) -> dict[str, 
     """ms per call of each graph alone; the decoder as prefill + DECODE_TOKENS x ms/token."""
     from rtvla_edge.parity_runs import driving_feed
     from rtvla_edge.runtime.language import LanguageRunner
-    from rtvla_edge.runtime.session import open_session
+    from rtvla_edge.runtime.session import open_graph
 
     config = target.session_config()
     feed = driving_feed(bundle, 1, None)
-    driving, _ = open_session(bundle.path("driving"), config)
+    driving, _ = open_graph(bundle, "driving", config)
     driving_ms = _median_ms(lambda: driving.run(None, feed), warmup, iters)
     language = LanguageRunner(bundle, config)
     visual = driving.run(["visual_tokens"], feed)[0]

@@ -24,7 +24,7 @@ import onnx
 from rtvla_edge.errors import BundleError, ExportError, ParityError, PrecisionError
 from rtvla_edge.quantize.gates import GateReport, GateCheck, METRICS, judge
 from rtvla_edge.quantize.language import DECODER_LAYOUT, quantize_decoder, quantize_weights
-from rtvla_edge.quantize.precision import GRAPH_PRECISION, GRAPHS, check_precision, check_target
+from rtvla_edge.quantize.precision import GRAPH_PRECISION, GRAPHS, check_precision, check_target, int8_reduce_range
 
 GATES_NAME = "gates.json"
 DEFAULT_CALIBRATION_SAMPLES = 32
@@ -45,7 +45,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
                     calibration_samples: int = DEFAULT_CALIBRATION_SAMPLES, samples: int = 4,
                     images: str | Path | None = None, tokens: int = 32, target: str = "cpu",
                     trained_judge: bool = True, force: bool = False, limit_overrides: dict | None = None,
-                    calibration_feeds: "_Calibration | None" = None, sign: str | Path | None = None,
+                    int8_weights: str = "auto", calibration_feeds: "_Calibration | None" = None, sign: str | Path | None = None,
                     progress=lambda message: None) -> QuantizeResult:
     """Derive a `precision` bundle from the fp32 bundle `source`; gates judged against `checkpoint`.
 
@@ -53,6 +53,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
     limit_overrides: graph -> bounds the user set (auto's --max-path-error, --min-token-agreement),
     applied on top of the profile's gates, the stricter of the two winning.
     sign: an Ed25519 private key file; the bundle then carries manifest.sig (as `export --sign`).
+    int8_weights: the int8 driving graph's weight range, auto | 7bit | 8bit (precision.INT8_WEIGHTS).
     Published as export publishes (rtvla_edge.publish): guarded --force, staged, swapped in.
     """
     from rtvla_edge.bundle import check_output_dir
@@ -67,6 +68,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
     if not per_graph:
         raise PrecisionError(f"precision {precision!r} needs per-graph precisions (what --precision auto measures)")
     _check_target_precisions(per_graph, target)
+    reduce_range = int8_reduce_range(int8_weights)
     out = Path(out)
     for line in remove_stale(out):
         progress(line)
@@ -89,7 +91,8 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
         built = staging(out)
         try:
             derivation = _Derivation(fp32, loaded, per_graph, limits_profile, calibration, precision, target,
-                                     Path(checkpoint), samples, images, tokens, trained_judge, limit_overrides)
+                                     Path(checkpoint), samples, images, tokens, trained_judge, limit_overrides,
+                                     reduce_range)
             manifest, report = derivation.into(built, progress)
             if signing_key is not None:
                 from rtvla_edge.runtime.signature import sign_manifest
@@ -130,6 +133,7 @@ class _Derivation:
     tokens: int
     trained_judge: bool
     limit_overrides: dict | None
+    reduce_range: bool  # the int8 driving graph's 7-bit weights (precision.int8_reduce_range)
 
     def into(self, staging: Path, progress) -> tuple[dict, GateReport]:
         """Convert every graph into `staging`, bind and hash them, run the gates; the manifest and report.
@@ -152,7 +156,7 @@ class _Derivation:
             graph_precision = self.per_graph[graph]
             progress(f"{graph}: {graph_precision}")
             recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], staging / entry["file"],
-                                   self.calibration, limits[graph], decoder=decoder)
+                                   self.calibration, limits[graph], decoder=decoder, reduce_range=self.reduce_range)
             set_precision_metadata(staging / entry["file"], graph_precision)
             describe_graph(entry, graph_precision, recipe)
             if graph == "driving" and graph_precision == "int8":
@@ -189,6 +193,7 @@ def export_quantized(checkpoint: str | Path, out: str | Path, *, precision: str,
 
     check_precision(precision)
     _check_target_precisions(GRAPH_PRECISION.get(precision, {}), options.get("target", "cpu"))
+    int8_reduce_range(options.get("int8_weights", "auto"))  # refused before the fp32 export's minutes
     out = Path(out)
     check_output_dir(out, force)
     export_options = {k: options.pop(k) for k in ("opset", "tokenizer", "fuse_rope", "vocab") if k in options}
@@ -292,9 +297,10 @@ def describe_graph(entry: dict, precision: str, recipe: dict) -> None:
 
 
 def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration: "_Calibration",
-                  limits: dict, *, decoder: DecoderSource | None = None) -> dict:
+                  limits: dict, *, decoder: DecoderSource | None = None, reduce_range: bool | None = None) -> dict:
     """Write `dst` as `src` at `precision`; returns the recipe the manifest records. An int8/int4
-    decoder is rebuilt from `decoder` in the fused layout (quantize/language.quantize_decoder)."""
+    decoder is rebuilt from `decoder` in the fused layout (quantize/language.quantize_decoder);
+    reduce_range: the int8 driving graph's 7-bit weights (None: chosen for this CPU)."""
     if precision == "fp32":
         shutil.copyfile(src, dst)
         return {"precision": "fp32"}
@@ -309,7 +315,7 @@ def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration:
 
         feeds = calibration.feeds()
         return quantize_driving_int8(src, dst, feeds, reference_feeds=feeds[:SWEEP_REFERENCE_SAMPLES],
-                                     max_path_error_m=limits.get("path_max_m"))
+                                     max_path_error_m=limits.get("path_max_m"), reduce_range=reduce_range)
     bits = {"int8": 8, "int4": 4}[precision]
     why_not = None
     if graph == "decoder":

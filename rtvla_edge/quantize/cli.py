@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import click
 
-from rtvla_edge.quantize.precision import CHOICES
+from rtvla_edge.quantize.precision import CHOICES, INT8_WEIGHTS
 
 precision_option = click.option(
     "--precision", default="fp32", show_default=True, metavar="|".join(CHOICES),
@@ -32,6 +32,10 @@ def quantize_options(command):
                           "scenes]; fewer readable frames than --calibration-samples is an error."),
         click.option("--calibration-samples", default=32, show_default=True, type=click.IntRange(1, 4096),
                      help="Frames the int8 driving graph is calibrated on."),
+        click.option("--int8-weights", type=click.Choice(INT8_WEIGHTS), default="auto", show_default=True,
+                     help="The int8 driving graph's weights: auto (7 bits where this CPU's int8 kernels would saturate "
+                          "8 bits: AVX2 without VNNI), 7bit (runs exactly on any x86 CPU, for a mixed fleet) or 8bit "
+                          "(VNNI/AMX CPUs only; refused where it would saturate)."),
         click.option("--target", default="cpu", show_default=True, metavar="TARGET",
                      help="Where the bundle will run (cpu, cuda, tensorrt or a target .toml): fp16 needs a GPU target."),
         click.option("--max-path-error", type=click.FloatRange(min=0, min_open=True), metavar="METRES",

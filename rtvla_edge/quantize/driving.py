@@ -44,6 +44,7 @@ import numpy as np
 import onnx
 
 from rtvla_edge.errors import ExportError, InputError
+from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 from rtvla_edge.quantize.qdq_units import QUANTIZED_OP_TYPES, fuse_bias_into_integer_matmul, quantized_nodes, quantized_only
 from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div, unpack_split_matmuls
 
@@ -57,9 +58,9 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
                           reduce_range: bool | None = None) -> dict:
     """Quantize `fp32_model` to `out_model` (written atomically) and return the recipe.
 
-    reduce_range: 7-bit weights (-64..63). None: chosen for the CPU this runs on, True where it
-    has no VNNI/AMX (see `weight_range_for`). A graph made for a VNNI machine and run on an AVX2
-    one can saturate there; the recipe records which it was made for.
+    reduce_range: 7-bit weights (-64..63). None: chosen for the CPU this runs on, True where its
+    int8 kernels saturate 8-bit weights (`runtime.cpu`: AVX2 without VNNI). The runtime refuses an
+    8-bit-weight graph on such a CPU (`runtime.cpu_guard`); 7-bit graphs run exactly everywhere.
     """
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -75,7 +76,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         raise InputError("calibration: expected at least one feed, found none")
     cpu = cpu_int8_support()
     if reduce_range is None:
-        reduce_range = weight_range_for(cpu)
+        reduce_range = saturates_8bit_weights(cpu)
     out_model.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out_model.parent, prefix=f".{out_model.name}.") as tmp:
         tmp = Path(tmp)
@@ -287,48 +288,3 @@ def session_from_model(model: onnx.ModelProto, threads: int, *, flush_denormals:
     if flush_denormals:
         options.add_session_config_entry("session.set_denormal_as_zero", "1")
     return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
-
-
-# --- the CPU: which int8 kernels onnxruntime can use here ------------------------------------------
-def cpu_int8_support(flags: set[str] | None = None) -> dict:
-    """The x86 features onnxruntime's int8 (U8S8) and bf16 kernels dispatch on, from /proc/cpuinfo.
-
-    amx: AMX-INT8 tiles (Sapphire Rapids and later), the fastest int8 path; vnni: AVX-512 VNNI or
-    AVX-VNNI 8-bit dot products; avx2: no 8-bit dot product, MLAS multiplies u8 x s8 through 16-bit
-    pmaddubsw (int8 there is a smaller gain, not measured by this project); none: no int8 path.
-    """
-    if flags is None:
-        flags = _cpu_flags()
-    support = {name: name in flags for name in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8", "amx_bf16")}
-    if support["amx_int8"]:
-        path = "amx"
-    elif support["avx512_vnni"] or support["avx_vnni"]:
-        path = "vnni"
-    elif support["avx2"]:
-        path = "avx2"
-    else:
-        path = "none"
-    support["int8_fast_path"] = path
-    return support
-
-
-def weight_range_for(cpu: dict) -> bool:
-    """Whether int8 weights should use a 7-bit range on this CPU (onnxruntime's reduce_range).
-
-    Without VNNI, onnxruntime's x86 U8S8 kernels multiply with AVX2's vpmaddubsw, which sums two
-    u8 x s8 products into a saturating int16: 255 * 127 * 2 overflows it. 7-bit weights keep the
-    pair sum in range (onnxruntime's own advice for per-channel models on non-VNNI machines).
-    VNNI and AMX accumulate in int32 and need no such headroom.
-    """
-    return cpu["int8_fast_path"] in ("avx2", "none")
-
-
-def _cpu_flags() -> set[str]:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()

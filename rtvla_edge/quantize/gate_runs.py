@@ -15,7 +15,7 @@ from rtvla_edge.quantize.gates import (divergence_margins, forced_agreement, gre
                                       waypoint_errors)
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import Bundle
-from rtvla_edge.runtime.session import SessionConfig, open_session
+from rtvla_edge.runtime.session import SessionConfig, open_graph
 
 
 def driving_figures(expected: dict, found: dict) -> dict:
@@ -59,7 +59,7 @@ def student_figures(model, bundle: Bundle, samples: int, images=None, tokens: in
     feed = driving_feed(bundle, samples, images)  # preprocessed as the manifest says, as the runtime does
     with torch.no_grad():
         expected = {k: v.numpy() for k, v in model(**{k: torch.from_numpy(v) for k, v in feed.items()}).items()}
-    driving, _ = open_session(bundle.path("driving"), session_config)
+    driving, _ = open_graph(bundle, "driving", session_config)
     names = [o.name for o in driving.get_outputs()]
     found = dict(zip(names, driving.run(names, feed)))
     figures = {"driving": driving_figures(expected, found)}

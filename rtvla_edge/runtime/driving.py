@@ -34,7 +34,7 @@ from rtvla_edge.errors import BundleError, InputError
 from rtvla_edge.runtime.denormals import flush_denormals_on_this_thread
 from rtvla_edge.runtime.manifest import Bundle, GraphInfo, as_bundle
 from rtvla_edge.runtime.preprocess import Preprocessor
-from rtvla_edge.runtime.session import SessionConfig, open_session
+from rtvla_edge.runtime.session import SessionConfig, open_graph
 from rtvla_edge.runtime.checks import count, positive_number
 
 # A speed above this is a sensor fault or a unit error (mm/s, cm/s), not driving: 100 m/s is
@@ -193,7 +193,7 @@ class DrivingRunner:
         self.session_config = merge_session_config(session_config, providers, allow_downgrade, threads)
         self.bundle: Bundle = as_bundle(bundle, trusted_keys)  # hashes (and signature) before any graph loads
         self.graph = driving_graph(self.bundle)
-        self.session, self.status = open_session(self.bundle.path("driving"), self.session_config)
+        self.session, self.status = open_graph(self.bundle, "driving", self.session_config)
         check_session_matches(self.session, self.graph, self.bundle.root)
         self.deadline_ms = float(deadline_ms)
         self._log = StepLog(stats_window, self.deadline_ms)

@@ -34,7 +34,7 @@ import onnxruntime as ort
 from rtvla_edge.errors import InputError, VocabError
 from rtvla_edge.runtime.denormals import flush_denormals_on_this_thread
 from rtvla_edge.runtime.manifest import Bundle, as_bundle
-from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_session
+from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_graph
 from rtvla_edge.tokens import before_stop
 from rtvla_edge.vocab import bundle_vocabulary
 
@@ -333,8 +333,8 @@ class LanguageRunner:
     def __init__(self, bundle: "str | Path | Bundle", session_config: SessionConfig = SessionConfig(), *,
                  trusted_keys=None):
         self.bundle = bundle = as_bundle(bundle, trusted_keys)
-        self.resampler, status_r = open_session(bundle.path("resampler"), one_shot(session_config))
-        self.decoder, status_d = open_session(bundle.path("decoder"), session_config)
+        self.resampler, status_r = open_graph(bundle, "resampler", one_shot(session_config))
+        self.decoder, status_d = open_graph(bundle, "decoder", session_config)
         self.status: tuple[SessionStatus, ...] = (status_r, status_d)
         self.kv = KVDecoder(self.decoder, bundle.manifest["graphs"]["decoder"])
         self.layers, self.kv_heads = self.kv.layers, self.kv.kv_heads

@@ -17,6 +17,7 @@ import onnxruntime as ort
 
 from rtvla_edge.errors import ProviderError
 from rtvla_edge.runtime import denormals
+from rtvla_edge.runtime.cpu import check_int8_weights_fit
 
 log = logging.getLogger("rtvla_edge.runtime")
 
@@ -119,6 +120,14 @@ def session_options(config: SessionConfig) -> ort.SessionOptions:
         options.enable_profiling = True
         options.profile_file_prefix = config.profile_prefix or "ort_profile"
     return options
+
+
+def open_graph(bundle, name: str, config: SessionConfig) -> tuple[ort.InferenceSession, SessionStatus]:
+    """A session on graph `name` of an opened bundle, once its recipe is known to run right on this
+    CPU (an int8 graph whose weights this CPU's kernels would saturate is refused, runtime/cpu.py)."""
+    if resolve_providers(config.providers)[0] == "CPUExecutionProvider":
+        check_int8_weights_fit(name, bundle.manifest["graphs"][name], bundle.root)
+    return open_session(bundle.path(name), config)
 
 
 def open_session(path, config: SessionConfig) -> tuple[ort.InferenceSession, SessionStatus]:

@@ -21,7 +21,7 @@ from rtvla_edge.errors import InputError
 from rtvla_edge.runtime.language import KVCache, KVDecoder, check_new_tokens, greedy
 from rtvla_edge.runtime.denormals import flush_denormals_on_this_thread
 from rtvla_edge.runtime.manifest import Bundle
-from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_session
+from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_graph
 from rtvla_edge.tokens import before_stop
 
 
@@ -64,9 +64,9 @@ def check_speed(speed: np.ndarray, integer_digits: int) -> None:
 class TeacherRunner:
     def __init__(self, bundle: Bundle, session_config: SessionConfig = SessionConfig()):
         self.bundle = bundle
-        self.prefix_session, status_p = open_session(bundle.path("prefix"), one_shot(session_config))
-        decoder, status_d = open_session(bundle.path("decoder"), session_config)
-        self.heads, status_h = open_session(bundle.path("waypoint_heads"), one_shot(session_config))
+        self.prefix_session, status_p = open_graph(bundle, "prefix", one_shot(session_config))
+        decoder, status_d = open_graph(bundle, "decoder", session_config)
+        self.heads, status_h = open_graph(bundle, "waypoint_heads", one_shot(session_config))
         self.status: tuple[SessionStatus, ...] = (status_p, status_d, status_h)
         graphs = bundle.manifest["graphs"]
         self.kv = KVDecoder(decoder, graphs["decoder"])

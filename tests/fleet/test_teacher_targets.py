@@ -60,11 +60,12 @@ def test_cached_targets_give_the_live_teachers_first_step_losses(workspace, tmp_
     cached_loss, cached_terms = first_step(workspace, tmp_path / "cached", stage, workspace / "full")
     assert cached_terms.keys() == live_terms.keys()
     # The teacher ran on batches of 2 (distill-data) and of 3 (the step). Measured (torch 2.13 CPU,
-    # one thread): stage 1's terms and both totals bit-identical, stage 2's KL 8e-6 relative, since it
-    # sums the same 151,655 x 7 terms in another order (sorted by teacher logit). The tolerance
-    # allows float32 rounding on a CPU whose GEMM kernels block rows by batch size differently.
+    # one thread): stage 1's terms and both totals bit-identical, stage 2's KL 8e-6 relative on the AMX
+    # Xeon and 1.9e-5 on the AVX2 EPYC, since it sums the same 151,655 x 7 terms in another order
+    # (sorted by teacher logit; float32 summation over ~1e6 terms drifts by ~sqrt(N) ulps). The
+    # tolerance allows that rounding on either CPU, with 5x headroom over the larger.
     for name in live_terms:
-        assert cached_terms[name] == pytest.approx(live_terms[name], rel=1e-5, abs=1e-7), name
+        assert cached_terms[name] == pytest.approx(live_terms[name], rel=1e-4, abs=1e-7), name
     assert cached_loss == pytest.approx(live_loss, rel=1e-5)
 
 

@@ -19,8 +19,9 @@ import pytest
 
 from rtvla_edge.errors import CalibrationError, InputError
 from rtvla_edge.quantize.calibration import CALIBRATION_SEED, calibration_feeds, calibration_source
-from rtvla_edge.quantize.driving import cpu_int8_support, driving_errors, quantize_driving_int8, weight_range_for
+from rtvla_edge.quantize.driving import driving_errors, quantize_driving_int8
 from rtvla_edge.quantize.fp16 import convert_fp16
+from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 from rtvla_edge.runtime.preprocess import Preprocessor
 from rtvla_edge.scenes import ego_state, synthetic_frame
 
@@ -143,7 +144,7 @@ def test_cpu_detection_names_the_int8_path_each_cpu_kind_gets():
     amx = cpu_int8_support(sapphire)
     assert amx["int8_fast_path"] == "amx" and amx["amx_bf16"] and amx["avx512_vnni"]
     assert cpu_int8_support(set())["int8_fast_path"] == "none"
-    assert weight_range_for(cpu_int8_support(epyc_avx2)) and not weight_range_for(amx)
+    assert saturates_8bit_weights(cpu_int8_support(epyc_avx2)) and not saturates_8bit_weights(amx)
 
 
 def test_reduce_range_keeps_int8_weights_in_7_bits_for_cpus_without_vnni(tiny_bundle, manifest, reference, tmp_path):

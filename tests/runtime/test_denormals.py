@@ -15,7 +15,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper
 
-from rtvla_edge.runtime import denormals
+from rtvla_edge.runtime import cpu, denormals
 from rtvla_edge.runtime.denormals import FTZ_DAZ
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.language import LanguageRunner
@@ -56,28 +56,48 @@ def test_a_thread_that_existed_before_the_runners_opened_runs_them_flushed(tiny_
     assert after & FTZ_DAZ == FTZ_DAZ
 
 
-def test_the_flag_is_what_makes_a_masked_softmax_run_without_denormals():
-    """The effect itself: a causal softmax's masked exponentials are denormal unless flushed."""
-    rows = np.random.default_rng(0).standard_normal((1, 2, 64, 64)).astype(np.float32)
-    rows[..., np.triu(np.ones((64, 64), bool), 1)] = -95.0  # exp(-95) is below float32's normal range
-    graph = helper.make_graph([helper.make_node("Softmax", ["x"], ["y"], axis=-1)], "softmax",
-                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, rows.shape)],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, rows.shape)])
+def one_op_session(op: str, shape: tuple[int, ...], inputs: int = 1, **attributes):
+    """A single-op graph on one intra-op thread, so the calling thread computes all of it."""
+    names = "ab"[:inputs]
+    graph = helper.make_graph([helper.make_node(op, list(names), ["y"], **attributes)], op.lower(),
+                              [helper.make_tensor_value_info(n, TensorProto.FLOAT, shape) for n in names],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, shape)])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     model.ir_version = 9
     options = ort.SessionOptions()
-    options.intra_op_num_threads = 1  # the calling thread computes every row
-    session = ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    options.intra_op_num_threads = 1
+    return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
 
-    def denormal_outputs():
-        y = session.run(None, {"x": rows})[0]
-        return int(np.count_nonzero((y != 0) & (np.abs(y) < np.finfo(np.float32).tiny)))
 
+def denormal_count(y: np.ndarray) -> int:
+    return int(np.count_nonzero((y != 0) & (np.abs(y) < np.finfo(np.float32).tiny)))
+
+
+def unflushed_and_flushed(work) -> tuple[int, int]:
+    """`work()`'s denormal count on a thread without FTZ/DAZ, and on one the runtime flushed."""
     denormals.request()
-    assert unflushed_thread_result(denormal_outputs) > 0
 
     def flushed_then_run():
         denormals.flush_denormals_on_this_thread()
-        return denormal_outputs()
+        return work()
 
-    assert unflushed_thread_result(flushed_then_run) == 0
+    return unflushed_thread_result(work), unflushed_thread_result(flushed_then_run)
+
+
+def test_the_flush_is_what_turns_denormal_arithmetic_into_zeros():
+    """The effect itself, on any x86 CPU: a product below float32's normal range (1e-20 squared)."""
+    session, tiny = one_op_session("Mul", (1, 256), inputs=2), np.full((1, 256), 1e-20, np.float32)
+    unflushed, flushed = unflushed_and_flushed(lambda: denormal_count(session.run(None, {"a": tiny, "b": tiny})[0]))
+    assert unflushed == 256 and flushed == 0
+
+
+def test_a_masked_softmax_makes_denormals_where_mlas_uses_its_avx512_exp():
+    """The driving LM's case: a causal softmax's masked exponentials (exp(-95) is below the normal
+    range). MLAS's AVX-512 softmax returns them as denormals unless flushed, as on the AMX Xeon; its
+    AVX2 kernel returns 0 for them (measured on the AVX2 EPYC), so there the flush has none to remove."""
+    rows = np.random.default_rng(0).standard_normal((1, 2, 64, 64)).astype(np.float32)
+    rows[..., np.triu(np.ones((64, 64), bool), 1)] = -95.0
+    session = one_op_session("Softmax", rows.shape, axis=-1)
+    unflushed, flushed = unflushed_and_flushed(lambda: denormal_count(session.run(None, {"a": rows})[0]))
+    assert (unflushed > 0) == cpu.cpu_int8_support()["avx512f"], unflushed
+    assert flushed == 0
