@@ -12,6 +12,9 @@ a runtime setting, not part of the graph): the driving LM's causal softmax produ
 Then, where the CPU has AMX-BF16, the same checkpoint under `torch.compile` + bf16 autocast, timed
 after the onnxruntime runs (interleaved, torch's OpenMP pool and onnxruntime's threads compete).
 Path errors are the int8 graph's against the fp32 graph in metres, on the reference frames.
+Where this CPU's int8 kernels saturate 8-bit weights (AVX2 without VNNI: runtime/cpu.py), the pass
+is run a second time with 8-bit weights, as a VNNI/AMX machine makes the graph, and that graph is
+timed and measured here too: what running such a bundle on this CPU would give.
 Default bundle and checkpoint: benchmarks/_bundle.py's rtvla-small (a random init: the errors
 measure what quantization changes, not driving quality).
 """
@@ -32,7 +35,7 @@ from _stamp import format_stamp, stamp
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.quantize.calibration import calibration_feeds
 from rtvla_edge.quantize.driving import prepare_fp32, quantize_driving_int8, session_from_model
-from rtvla_edge.runtime.cpu import cpu_int8_support
+from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 from rtvla_edge.runtime.manifest import open_bundle
 
 MIN_RUNS = 20
@@ -116,17 +119,28 @@ def main() -> None:
                  f"judged on {args.reference_samples} reference frames)")
         recipe = quantize_driving_int8(bundle.path("driving"), int8_path, calibration, reference_feeds=reference,
                                        max_path_error_m=args.max_path_error, threads=args.threads)
+        saturating = saturates_8bit_weights(cpu)
+        if saturating:
+            # The graph a VNNI/AMX machine would make (8-bit weights), every node int8 (an unbounded
+            # budget skips the sweep), measured on this CPU's saturating kernels: the runtime refuses
+            # it here (runtime/cpu.py), and this row says why.
+            progress("this CPU's int8 kernels saturate 8-bit weights: also quantizing with them, every node int8")
+            recipe_8bit = quantize_driving_int8(bundle.path("driving"), Path(tmp) / "driving.int8-8bit.onnx",
+                                                calibration, reference_feeds=reference, max_path_error_m=1e6,
+                                                threads=args.threads, reduce_range=False)
         # fp32 with the recipe's fp32 rewrites alone (fused RoPE and RMSNorm): how much of the
         # speedup is the rewrites and how much is int8.
         prepared_with = prepare_fp32(bundle.path("driving"), Path(tmp) / "prepared.onnx")
         graphs = {"fp32": onnx.load(bundle.path("driving")), "fp32_prepared": onnx.load(Path(tmp) / "prepared.onnx"),
                   "int8": onnx.load(int8_path)}
+        if saturating:
+            graphs["int8_8bit"] = onnx.load(Path(tmp) / "driving.int8-8bit.onnx")
         sessions = {name: session_from_model(graph, args.threads) for name, graph in graphs.items()}
         # The same graphs with denormals flushed to zero (see session_from_model): a runtime setting.
         sessions.update({f"{name}_ftz": session_from_model(graphs[name], args.threads, flush_denormals=True)
                          for name in ("fp32", "int8")})
         del graphs
-    progress(f"timing fp32, fused fp32, int8 and both with denormals flushed, interleaved, {args.runs} runs each")
+    progress(f"timing {', '.join(sessions)}, interleaved, {args.runs} runs each")
     times = interleaved_ms(sessions, reference[0], args.runs)
     del sessions
     peer = {"skipped": "--no-torch"} if args.no_torch else torch_bf16_peer(checkpoint, reference[0], args.threads,
@@ -145,6 +159,9 @@ def main() -> None:
         "ms": times,
         "torch_compile_bf16": peer,
         "recipe": recipe,
+        "int8_8bit_weights": {"p50_ms": float(np.median(times["int8_8bit"])), "errors": recipe_8bit["errors"]}
+        if saturating else {"skipped": f"this CPU's int8 path ({cpu['int8_fast_path']}) accumulates in int32: "
+                                       f"8-bit weights are what it runs"},
     }
     if args.save:
         Path(args.save).write_text(json.dumps(record, indent=2) + "\n")
@@ -185,6 +202,18 @@ def report(record: dict, args) -> None:
           f"p99 {errors['path_p99_m']:.4f} m; speed waypoints max {errors['speed_waypoints_max_m']:.4f} m, "
           f"p99 {errors['speed_waypoints_p99_m']:.4f} m; visual-token cosine min {errors['visual_tokens_cosine_min']:.5f} "
           f"(the fp32 paths reach {errors['path_extent_m']:.2f} m)")
+    all_int8 = recipe["all_int8_errors"]
+    print(f"  every node int8 (before the sweep kept any fp32): path max {all_int8['path_max_m']:.4f} m, "
+          f"p99 {all_int8['path_p99_m']:.4f} m")
+    eight = record["int8_8bit_weights"]
+    if "skipped" in eight:
+        print(f"8-bit weights on this CPU: not a separate row: {eight['skipped']}")
+    else:
+        e = eight["errors"]
+        print(f"the same pass with 8-bit weights (as a VNNI/AMX machine makes it), every node int8, run on this CPU's "
+              f"saturating kernels: {eight['p50_ms']:.1f} ms/frame, path max {e['path_max_m']:.4f} m, p99 "
+              f"{e['path_p99_m']:.4f} m; visual-token cosine min {e['visual_tokens_cosine_min']:.5f} "
+              f"(the runtime refuses such a graph here)")
     print(f"recipe: {recipe['weights']}, {recipe['bias_fused_matmuls']} MatMuls with their bias fused; "
           f"prepared: {recipe['prepared_with']}")
     print(f"recipe: {recipe['nodes_int8']} nodes int8 ({', '.join(recipe['op_types'])}), "

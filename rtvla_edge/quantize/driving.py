@@ -151,6 +151,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
                        f"needs keeping fp32, so no node was swept"},
         "max_path_error_m": budget,
         "errors": errors,
+        "all_int8_errors": all_int8_errors,  # every node int8, before any is kept: what the sweep started from
         "reference_samples": len(reference_feeds),
         "cpu": cpu,
         "onnxruntime": ort.__version__,

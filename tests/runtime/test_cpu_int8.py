@@ -12,10 +12,11 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 from click.testing import CliRunner
-from onnx import TensorProto, helper
+from onnx import TensorProto, helper, numpy_helper
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_USAGE, main
 from rtvla_edge.errors import PrecisionError
+from rtvla_edge.quantize.language import quantize_weights
 from rtvla_edge.quantize.precision import int8_reduce_range
 from rtvla_edge.runtime import cpu
 from rtvla_edge.runtime.driving import DrivingRunner
@@ -55,6 +56,32 @@ def test_the_cpu_model_says_where_this_machines_u8s8_kernels_saturate():
         pytest.skip("no x86 int8 path on this CPU: onnxruntime runs MatMulInteger in plain code")
     assert u8s8_error(-64, 64) == 0
     assert (u8s8_error(-128, 128) > 0) == cpu.saturates_8bit_weights(here), here
+
+
+@pytest.mark.parametrize("bits", [8, 4])
+def test_matmulnbits_int8_compute_needs_no_guard_on_any_cpu(bits):
+    """The decoder's kernels (accuracy_level 4: activations quantized to int8 per block) against the
+    same quantized weights computed in fp32 (accuracy_level 0): only the activations' rounding apart
+    (0.5% for 8-bit on the AVX2 EPYC), not a saturated sum (8% for U8S8 there)."""
+    rng = np.random.default_rng(0)
+    k, n = 512, 256
+    x = (rng.standard_normal((4, k)) * 3).astype(np.float32)
+    weights = rng.standard_normal((k, n)).astype(np.float32)
+    outputs = {}
+    for level in (0, 4):
+        graph = helper.make_graph(
+            [helper.make_node("MatMul", ["x", "w"], ["y"], name="matmul")], "nbits",
+            [helper.make_tensor_value_info("x", TensorProto.FLOAT, [4, k])],
+            [helper.make_tensor_value_info("y", TensorProto.FLOAT, [4, n])],
+            initializer=[numpy_helper.from_array(weights, "w")])
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+        model.ir_version = 9
+        quantize_weights(model, bits, accuracy_level=level, pack_siblings=False)
+        assert [node.op_type for node in model.graph.node] == ["MatMulNBits"]
+        session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+        outputs[level] = session.run(None, {"x": x})[0]
+    error = np.abs(outputs[4] - outputs[0]).max() / np.abs(outputs[0]).max()
+    assert error <= 0.02
 
 
 @pytest.fixture(scope="module")
