@@ -8,7 +8,8 @@ on seeded scenes at CALIBRATION_SEED, judged on parity's seeds 0..N-1), then fp3
 timed interleaved (run fp32, run int8, repeat; spinning off, so neither pool steals the other's
 cores), each the graph run alone on one preprocessed frame. The figure: fp32 median / int8 median.
 fp32 and int8 are timed again with denormals flushed to zero (onnxruntime's session.set_denormal_as_zero,
-a runtime setting, not part of the graph): the driving LM's causal softmax produces denormals.
+a runtime setting, not part of the graph): the driving LM's causal softmax produces denormals
+where MLAS runs its AVX-512 exp (its AVX2 kernel returns 0 for the masked entries).
 Then, where the CPU has AMX-BF16, the same checkpoint under `torch.compile` + bf16 autocast, timed
 after the onnxruntime runs (interleaved, torch's OpenMP pool and onnxruntime's threads compete).
 Path errors are the int8 graph's against the fp32 graph in metres, on the reference frames.

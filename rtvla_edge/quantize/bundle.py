@@ -315,7 +315,7 @@ def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration:
 
         feeds = calibration.feeds()
         return quantize_driving_int8(src, dst, feeds, reference_feeds=feeds[:SWEEP_REFERENCE_SAMPLES],
-                                     max_path_error_m=limits.get("path_max_m"), reduce_range=reduce_range)
+                                     limits=limits, reduce_range=reduce_range)  # the gate's driving bounds
     bits = {"int8": 8, "int4": 4}[precision]
     why_not = None
     if graph == "decoder":

@@ -6,9 +6,10 @@
         int8 per output channel, MatMul/Gemm outputs left fp32 (see below)--> every node int8
       --all int8 within the budget? then done; otherwise
       --sweep: for each quantized node, the prepared graph with ONLY that node int8, run on the
-        first reference feeds: its path error in metres against fp32 is its sensitivity
-      --keep: nodes back to fp32, most sensitive first, until the whole graph's max path error on
-        the reference feeds is within the budget--> out_model
+        first reference feeds: the largest share of its bound any budget metric reaches (path and
+        speed waypoints in metres, visual-token cosine; the driving gate's metrics) is its sensitivity
+      --keep: nodes back to fp32, most sensitive first, until the whole graph meets every bound on
+        the reference feeds--> out_model
 
 Why U8S8: onnxruntime's fast x86 int8 GEMMs (AVX2, AVX-512 VNNI, AMX) multiply uint8 activations
 by int8 weights; S8S8 falls back to a slow path (63 vs 3,000 GOP/s measured on this project's
@@ -54,21 +55,23 @@ SWEEP_SAMPLES = 2
 
 def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterable[dict[str, np.ndarray]], *,
                           reference_feeds: list[dict], max_path_error_m: float | None = None,
-                          threads: int = 2, sweep_samples: int = SWEEP_SAMPLES,
+                          limits: dict | None = None, threads: int = 2, sweep_samples: int = SWEEP_SAMPLES,
                           reduce_range: bool | None = None) -> dict:
     """Quantize `fp32_model` to `out_model` (written atomically) and return the recipe.
 
+    The budget the graph must meet on the reference feeds: `limits`, the driving gate's bounds
+    (any of BUDGET_METRICS, as the profile's [gates.int8] names them), with `max_path_error_m` as
+    path_max_m on top; neither given: path_max_m = DEFAULT_MAX_PATH_ERROR_M.
     reduce_range: 7-bit weights (-64..63). None: chosen for the CPU this runs on, True where its
     int8 kernels saturate 8-bit weights (`runtime.cpu`: AVX2 without VNNI). The runtime refuses an
-    8-bit-weight graph on such a CPU (`runtime.cpu_guard`); 7-bit graphs run exactly everywhere.
+    8-bit-weight graph on such a CPU (`runtime.cpu.check_int8_weights_fit`); 7-bit graphs run
+    exactly everywhere.
     """
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     fp32_model, out_model = Path(fp32_model), Path(out_model)
-    budget = DEFAULT_MAX_PATH_ERROR_M if max_path_error_m is None else float(max_path_error_m)
-    if not budget > 0:
-        raise InputError(f"max_path_error_m: expected a positive number of metres, found {max_path_error_m!r}")
+    budget = driving_budget(limits, max_path_error_m)
     if not reference_feeds:
         raise InputError("reference_feeds: expected at least one feed to measure the int8 graph on, found none")
     calibration = list(calibration)
@@ -102,14 +105,14 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
 
         sweep_feeds = min(sweep_samples, len(reference_feeds))
         all_int8_errors = evaluate(int8_nodes(candidates))
-        if all_int8_errors["path_max_m"] <= budget:
+        if over_budget(all_int8_errors, budget) <= 1:
             # Nothing needs keeping: the sweep (one graph per node, ~90 for rtvla-small) would only rank
             # nodes none of which stays fp32, so it is skipped and the recipe says so.
             sensitivity, ranking, kept = None, list(candidates), 0
         else:
             sensitivity = {name: evaluate(int8_nodes([name]), sweep_feeds) for name in candidates}
-            ranking = sorted(candidates, key=lambda name: -sensitivity[name]["path_max_m"])
-            kept = _smallest_fp32_prefix(len(ranking), budget, lambda k: evaluate(int8_nodes(ranking[k:])))
+            ranking = sorted(candidates, key=lambda name: -over_budget(sensitivity[name], budget))
+            kept = _smallest_fp32_prefix(len(ranking), lambda k: over_budget(evaluate(int8_nodes(ranking[k:])), budget) <= 1)
         final = int8_nodes(ranking[kept:])
         biases_fused = fuse_bias_into_integer_matmul(final)
         errors = evaluate(final)  # what the written file computes
@@ -137,19 +140,22 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "nodes_int8": len(ranking) - kept,
         "kept_fp32": [{
             "node": name, "op_type": op_types[name], "weight_shape": weight_shape[name],
-            "why": (f"alone at int8 it moves the path by {sensitivity[name]['path_max_m']:.4g} m (max over "
-                    f"{sweep_feeds} reference frames); keeping the {kept} most sensitive nodes fp32 is the "
-                    f"smallest such set that meets the {budget:g} m budget"),
+            "why": (f"alone at int8 it uses {over_budget(sensitivity[name], budget):.0%} of the budget "
+                    f"({worst_metric(sensitivity[name], budget)}; max over {sweep_feeds} reference frames); "
+                    f"keeping the {kept} most sensitive nodes fp32 is the smallest such set that meets it"),
+            "budget_share": over_budget(sensitivity[name], budget),
             "path_error_m": sensitivity[name]["path_max_m"],
         } for name in kept_nodes],
-        "sensitivity": {"measure": "path max error (m) with only this node int8, others fp32",
+        "sensitivity": {"measure": "the largest share of its bound any budget metric reaches with only this "
+                                   "node int8, others fp32 (1 = at the bound)",
                         "reference_samples": sweep_feeds,
-                        "nodes": {name: round(sensitivity[name]["path_max_m"], 6) for name in ranking}}
+                        "nodes": {name: round(over_budget(sensitivity[name], budget), 6) for name in ranking}}
         if sensitivity is not None else {
-            "skipped": f"every node int8 moves the path by {all_int8_errors['path_max_m']:.4g} m (max over "
-                       f"{len(reference_feeds)} reference frames), within the {budget:g} m budget: no node "
-                       f"needs keeping fp32, so no node was swept"},
-        "max_path_error_m": budget,
+            "skipped": f"every node int8 uses {over_budget(all_int8_errors, budget):.0%} of the budget "
+                       f"({worst_metric(all_int8_errors, budget)}; max over {len(reference_feeds)} reference "
+                       f"frames): no node needs keeping fp32, so no node was swept"},
+        "budget": budget,
+        "max_path_error_m": budget.get("path_max_m"),
         "errors": errors,
         "all_int8_errors": all_int8_errors,  # every node int8, before any is kept: what the sweep started from
         "reference_samples": len(reference_feeds),
@@ -202,14 +208,57 @@ def activation_products(model: onnx.ModelProto) -> list[str]:
     return [n.name for n in model.graph.node if n.op_type == "MatMul" and n.input[1] not in constants]
 
 
-def _smallest_fp32_prefix(candidates: int, budget: float, errors_with_fp32_prefix) -> int:
+# The driving gate's metrics (quantize/gates.METRICS, as profiles name them) -> driving_errors' keys.
+BUDGET_METRICS = {"path_max_m": "path_max_m", "path_p99_m": "path_p99_m", "speed_max_m": "speed_waypoints_max_m",
+                  "speed_p99_m": "speed_waypoints_p99_m", "visual_cosine_min": "visual_tokens_cosine_min"}
+
+
+def driving_budget(limits: dict | None, max_path_error_m: float | None) -> dict[str, float]:
+    """The bounds the int8 graph must meet: the gate's driving limits, max_path_error_m as path_max_m.
+
+    Why all of them and not the path alone: the gate holds the bundle to each, so a pass that
+    watched only the path could hand over a graph the gate then refuses (rtvla-small with 7-bit
+    weights on the AVX2 EPYC failed its int8 gate on speed waypoints alone: p99 0.1501 m of 0.15)."""
+    budget = {name: float(value) for name, value in (limits or {}).items() if name in BUDGET_METRICS}
+    if max_path_error_m is not None:
+        budget["path_max_m"] = float(max_path_error_m)
+    if not budget:
+        budget["path_max_m"] = DEFAULT_MAX_PATH_ERROR_M
+    for name, value in budget.items():
+        cosine = name == "visual_cosine_min"
+        if not (0 < value < 1 if cosine else value > 0):
+            given = max_path_error_m if name == "path_max_m" and max_path_error_m is not None else value
+            what = "a cosine between 0 and 1" if cosine else "a positive number of metres"
+            raise InputError(f"{'max_path_error_m' if name == 'path_max_m' else name}: expected {what}, found {given!r}")
+    return budget
+
+
+def _shares(errors: dict, budget: dict) -> dict[str, float]:
+    """Each budget metric's share of its bound (1 = at it): metres over metres, a cosine's distance
+    from 1 over the bound's."""
+    return {name: ((1 - errors[BUDGET_METRICS[name]]) / (1 - bound) if name == "visual_cosine_min"
+                   else errors[BUDGET_METRICS[name]] / bound) for name, bound in budget.items()}
+
+
+def over_budget(errors: dict, budget: dict) -> float:
+    """The largest share of its bound any budget metric reaches: within the budget iff <= 1."""
+    return max(_shares(errors, budget).values())
+
+
+def worst_metric(errors: dict, budget: dict) -> str:
+    shares = _shares(errors, budget)
+    name = max(shares, key=shares.get)
+    return f"{name} {errors[BUDGET_METRICS[name]]:.4g} of {budget[name]:g}"
+
+
+def _smallest_fp32_prefix(candidates: int, meets_budget_with_fp32_prefix) -> int:
     """Smallest k >= 1 such that keeping the k most sensitive nodes fp32 meets the budget, by binary
     search (errors shrink as more nodes stay fp32), given that k = 0 (all int8) is known to fail;
     k = candidates is all fp32 and always passes."""
     low, high = 1, candidates  # invariant: prefix low - 1 fails, prefix high passes
     while low < high:
         middle = (low + high) // 2
-        if errors_with_fp32_prefix(middle)["path_max_m"] <= budget:
+        if meets_budget_with_fp32_prefix(middle):
             high = middle
         else:
             low = middle + 1

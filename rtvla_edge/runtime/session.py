@@ -56,7 +56,8 @@ class SessionConfig:
     # latency; turn it off where memory is the tighter budget.
     prepack_weights: bool = True
     # FTZ/DAZ: x86 arithmetic on denormals is many times slower, and the driving LM's causal
-    # softmaxes make them on every frame (exp of the finfo.min mask). onnxruntime's flag covers its
+    # softmaxes make them on every frame where MLAS runs its AVX-512 exp (exp of the finfo.min mask; its
+    # AVX2 kernel returns 0 there, but any op may still make them). onnxruntime's flag covers its
     # pool and the thread that opens the session; the runners set it on whichever thread calls them
     # (runtime/denormals.py). On a thread that existed before the open, rtvla-small's int8 frame took
     # 116.0 ms with onnxruntime's flag alone and 105.0 with both (benchmarks/denormal_threads.py).

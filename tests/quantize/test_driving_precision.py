@@ -98,7 +98,7 @@ def test_int8_path_stays_within_tolerance_and_the_recipe_reports_what_the_file_c
     assert recipe["reference_samples"] == len(reference)
     # Within the default budget with every node int8: nothing to keep, so no sweep ran, and it says so.
     assert recipe["errors"]["path_max_m"] <= recipe["max_path_error_m"] and recipe["kept_fp32"] == []
-    assert recipe["sensitivity"]["skipped"].startswith("every node int8 moves the path by ")
+    assert recipe["sensitivity"]["skipped"].startswith("every node int8 uses ")
     assert recipe["sensitivity"]["skipped"].endswith("no node needs keeping fp32, so no node was swept")
     json.dumps(recipe)  # the manifest stores it
 
@@ -116,12 +116,25 @@ def test_a_tight_budget_keeps_the_most_sensitive_nodes_fp32_and_records_them(int
     figures = recipe["sensitivity"]["nodes"]
     int8_figures = [v for name, v in figures.items() if name not in kept]
     assert min(figures[name] for name in kept) >= max(int8_figures)  # the most sensitive ones
-    assert all(k["why"] and k["path_error_m"] == pytest.approx(figures[k["node"]], abs=1e-6)
+    assert all(k["why"] and k["budget_share"] == pytest.approx(figures[k["node"]], abs=1e-6)
                for k in recipe["kept_fp32"])
     assert not set(kept) & dequantized_readers(onnx.load(out)), "a kept node still reads int8"
     measured = driving_errors(run(tiny_bundle / "driving.onnx", reference), run(out, reference))
     assert measured["path_max_m"] <= budget
     assert recipe["nodes_int8"] == len(figures) - len(kept)
+
+
+def test_the_budget_is_every_driving_gate_bound_not_the_path_alone(int8, tiny_bundle, manifest, reference, tmp_path):
+    """A graph within its path bound but over a speed-waypoint bound is swept too: the gate would refuse it."""
+    _, loose = int8
+    limits = {"path_max_m": 10.0, "speed_p99_m": loose["errors"]["speed_waypoints_p99_m"] / 3,
+              "visual_cosine_min": 0.5, "latents_cosine_min": 0.99}  # a resampler bound: not this pass's
+    calibration = calibration_feeds(manifest, images_dir=None, samples=8)
+    recipe = quantize_driving_int8(tiny_bundle / "driving.onnx", tmp_path / "driving.onnx", calibration,
+                                   reference_feeds=reference, limits=limits)
+    assert recipe["budget"] == {"path_max_m": 10.0, "speed_p99_m": limits["speed_p99_m"], "visual_cosine_min": 0.5}
+    assert recipe["kept_fp32"], "a speed bound below the all-int8 figure must keep some node fp32"
+    assert recipe["errors"]["speed_waypoints_p99_m"] <= limits["speed_p99_m"]
 
 
 def test_bad_arguments_are_typed_errors_and_write_nothing(tiny_bundle, reference, tmp_path):
@@ -131,6 +144,9 @@ def test_bad_arguments_are_typed_errors_and_write_nothing(tiny_bundle, reference
     with pytest.raises(InputError, match=r"max_path_error_m: expected a positive number of metres, found -1"):
         quantize_driving_int8(tiny_bundle / "driving.onnx", out, reference, reference_feeds=reference,
                               max_path_error_m=-1)
+    with pytest.raises(InputError, match=r"^visual_cosine_min: expected a cosine between 0 and 1, found 1.5$"):
+        quantize_driving_int8(tiny_bundle / "driving.onnx", out, reference, reference_feeds=reference,
+                              limits={"visual_cosine_min": 1.5})
     with pytest.raises(InputError, match=r"reference_feeds: expected at least one feed"):
         quantize_driving_int8(tiny_bundle / "driving.onnx", out, reference, reference_feeds=[])
     assert list(tmp_path.iterdir()) == []
