@@ -172,6 +172,12 @@ def main() -> None:
     report(record, args)
 
 
+def described(errors: dict) -> str:
+    return (f"path max {errors['path_max_m']:.4f} m, p99 {errors['path_p99_m']:.4f} m; speed waypoints max "
+            f"{errors['speed_waypoints_max_m']:.4f} m, p99 {errors['speed_waypoints_p99_m']:.4f} m; visual-token "
+            f"cosine min {errors['visual_tokens_cosine_min']:.5f}")
+
+
 def report(record: dict, args) -> None:
     s, recipe, errors = record["stamp"], record["recipe"], record["recipe"]["errors"]
     load = s["machine_load"]["others_cpu_share"]
@@ -199,22 +205,16 @@ def report(record: dict, args) -> None:
     else:
         print(f"  torch.compile bf16      {peer['p50_ms']:8.1f} ms/frame   {record['fp32_p50_ms'] / peer['p50_ms']:.2f}x fp32 "
               f"(torch {peer['torch']}, compiled in {peer['compile_s']} s, timed after the onnxruntime runs)")
-    print(f"int8 vs fp32 on {recipe['reference_samples']} reference frames: path max {errors['path_max_m']:.4f} m, "
-          f"p99 {errors['path_p99_m']:.4f} m; speed waypoints max {errors['speed_waypoints_max_m']:.4f} m, "
-          f"p99 {errors['speed_waypoints_p99_m']:.4f} m; visual-token cosine min {errors['visual_tokens_cosine_min']:.5f} "
+    print(f"int8 vs fp32 on {recipe['reference_samples']} reference frames: {described(errors)} "
           f"(the fp32 paths reach {errors['path_extent_m']:.2f} m)")
-    all_int8 = recipe["all_int8_errors"]
-    print(f"  every node int8 (before the sweep kept any fp32): path max {all_int8['path_max_m']:.4f} m, "
-          f"p99 {all_int8['path_p99_m']:.4f} m")
+    print(f"  every node int8 (before the sweep kept any fp32): {described(recipe['all_int8_errors'])}")
     eight = record["int8_8bit_weights"]
     if "skipped" in eight:
         print(f"8-bit weights on this CPU: not a separate row: {eight['skipped']}")
     else:
-        e = eight["errors"]
         print(f"the same pass with 8-bit weights (as a VNNI/AMX machine makes it), every node int8, run on this CPU's "
-              f"saturating kernels: {eight['p50_ms']:.1f} ms/frame, path max {e['path_max_m']:.4f} m, p99 "
-              f"{e['path_p99_m']:.4f} m; visual-token cosine min {e['visual_tokens_cosine_min']:.5f} "
-              f"(the runtime refuses such a graph here)")
+              f"saturating kernels: {eight['p50_ms']:.1f} ms/frame, {described(eight['errors'])} (the runtime "
+              f"refuses such a graph here)")
     print(f"recipe: {recipe['weights']}, {recipe['bias_fused_matmuls']} MatMuls with their bias fused; "
           f"prepared: {recipe['prepared_with']}")
     print(f"recipe: {recipe['nodes_int8']} nodes int8 ({', '.join(recipe['op_types'])}), "

@@ -72,13 +72,14 @@ def ungated_copy(fp32_dir: Path, out: Path, precision: str, report, checkpoint: 
 
     from rtvla_edge.bundle import write_manifest
     from rtvla_edge.checkpoint import load_checkpoint
-    from rtvla_edge.quantize.bundle import (DecoderSource, _Calibration, convert_graph, copy_extras, describe_graph,
-                                            set_precision_metadata)
+    from rtvla_edge.quantize.bundle import (DecoderSource, _Calibration, _limits_profile, convert_graph, copy_extras,
+                                            describe_graph, limits_for, set_precision_metadata)
     from rtvla_edge.quantize.precision import GRAPH_PRECISION
     from rtvla_edge.runtime.binding import bind_graphs
 
     fp32 = open_bundle(fp32_dir)
-    decoder = load_checkpoint(checkpoint).model.decoder
+    loaded = load_checkpoint(checkpoint)
+    decoder, profile = loaded.model.decoder, _limits_profile(loaded, None)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
     copy_extras(fp32, out)
@@ -86,8 +87,9 @@ def ungated_copy(fp32_dir: Path, out: Path, precision: str, report, checkpoint: 
     manifest = json.loads(json.dumps(fp32.manifest))
     for graph, graph_precision in GRAPH_PRECISION[precision].items():
         entry = manifest["graphs"][graph]
-        recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], out / entry["file"], calibration, {},
-                               decoder=DecoderSource.of(decoder, fp32))
+        # the gate's own limits, as the derivation used: the graphs that failed it, not others
+        recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], out / entry["file"], calibration,
+                               limits_for(profile, graph_precision), decoder=DecoderSource.of(decoder, fp32))
         describe_graph(entry, graph_precision, recipe)
         set_precision_metadata(out / entry["file"], graph_precision)  # drops the fp32 manifest's digest
     manifest.update(precision=precision, files={}, parity={"passed": False, "kind": "ungated copy for timing"})
