@@ -8,8 +8,8 @@
       --sweep: for each quantized node, the prepared graph with ONLY that node int8, run on the
         first reference feeds: the largest share of its bound any budget metric reaches (path and
         speed waypoints in metres, visual-token cosine; the driving gate's metrics) is its sensitivity
-      --keep: nodes back to fp32, most sensitive first, until the whole graph meets every bound on
-        the reference feeds--> out_model
+      --keep: nodes back to fp32, most sensitive first, until the whole graph stays within
+        BUDGET_SHARE of every bound on the reference feeds (the gate measures others)--> out_model
 
 Why U8S8: onnxruntime's fast x86 int8 GEMMs (AVX2, AVX-512 VNNI, AMX) multiply uint8 activations
 by int8 weights; S8S8 falls back to a slow path (63 vs 3,000 GOP/s measured on this project's
@@ -50,6 +50,11 @@ from rtvla_edge.quantize.qdq_units import QUANTIZED_OP_TYPES, fuse_bias_into_int
 from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div, unpack_split_matmuls
 
 DEFAULT_MAX_PATH_ERROR_M = 0.05
+# The pass meets this share of each bound on its reference frames (calibration frames); the gate
+# then measures held-out frames (parity's seeds). rtvla-small with 7-bit weights on the AVX2 EPYC:
+# speed waypoints p99 0.149 m here and 0.1501 m at the gate, of a 0.15 bound. 0.9 leaves ten
+# times that gap.
+BUDGET_SHARE = 0.9
 SWEEP_SAMPLES = 2
 
 
@@ -105,14 +110,14 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
 
         sweep_feeds = min(sweep_samples, len(reference_feeds))
         all_int8_errors = evaluate(int8_nodes(candidates))
-        if over_budget(all_int8_errors, budget) <= 1:
+        if within_budget(all_int8_errors, budget):
             # Nothing needs keeping: the sweep (one graph per node, ~90 for rtvla-small) would only rank
             # nodes none of which stays fp32, so it is skipped and the recipe says so.
             sensitivity, ranking, kept = None, list(candidates), 0
         else:
             sensitivity = {name: evaluate(int8_nodes([name]), sweep_feeds) for name in candidates}
             ranking = sorted(candidates, key=lambda name: -over_budget(sensitivity[name], budget))
-            kept = _smallest_fp32_prefix(len(ranking), lambda k: over_budget(evaluate(int8_nodes(ranking[k:])), budget) <= 1)
+            kept = _smallest_fp32_prefix(len(ranking), lambda k: within_budget(evaluate(int8_nodes(ranking[k:])), budget))
         final = int8_nodes(ranking[kept:])
         biases_fused = fuse_bias_into_integer_matmul(final)
         errors = evaluate(final)  # what the written file computes
@@ -142,7 +147,8 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
             "node": name, "op_type": op_types[name], "weight_shape": weight_shape[name],
             "why": (f"alone at int8 it uses {over_budget(sensitivity[name], budget):.0%} of the budget "
                     f"({worst_metric(sensitivity[name], budget)}; max over {sweep_feeds} reference frames); "
-                    f"keeping the {kept} most sensitive nodes fp32 is the smallest such set that meets it"),
+                    f"keeping the {kept} most sensitive nodes fp32 is the smallest such set that keeps the graph "
+                    f"within {BUDGET_SHARE:.0%} of it"),
             "budget_share": over_budget(sensitivity[name], budget),
             "path_error_m": sensitivity[name]["path_max_m"],
         } for name in kept_nodes],
@@ -153,7 +159,8 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         if sensitivity is not None else {
             "skipped": f"every node int8 uses {over_budget(all_int8_errors, budget):.0%} of the budget "
                        f"({worst_metric(all_int8_errors, budget)}; max over {len(reference_feeds)} reference "
-                       f"frames): no node needs keeping fp32, so no node was swept"},
+                       f"frames; the pass allows {BUDGET_SHARE:.0%}): no node needs keeping fp32, so no node "
+                       f"was swept"},
         "budget": budget,
         "max_path_error_m": budget.get("path_max_m"),
         "errors": errors,
@@ -241,8 +248,12 @@ def _shares(errors: dict, budget: dict) -> dict[str, float]:
 
 
 def over_budget(errors: dict, budget: dict) -> float:
-    """The largest share of its bound any budget metric reaches: within the budget iff <= 1."""
+    """The largest share of its bound any budget metric reaches (1 = at the bound)."""
     return max(_shares(errors, budget).values())
+
+
+def within_budget(errors: dict, budget: dict) -> bool:
+    return over_budget(errors, budget) <= BUDGET_SHARE
 
 
 def worst_metric(errors: dict, budget: dict) -> str:

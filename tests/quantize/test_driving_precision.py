@@ -19,7 +19,7 @@ import pytest
 
 from rtvla_edge.errors import CalibrationError, InputError
 from rtvla_edge.quantize.calibration import CALIBRATION_SEED, calibration_feeds, calibration_source
-from rtvla_edge.quantize.driving import driving_errors, quantize_driving_int8
+from rtvla_edge.quantize.driving import BUDGET_SHARE, driving_errors, quantize_driving_int8
 from rtvla_edge.quantize.fp16 import convert_fp16
 from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 from rtvla_edge.runtime.preprocess import Preprocessor
@@ -134,7 +134,7 @@ def test_the_budget_is_every_driving_gate_bound_not_the_path_alone(int8, tiny_bu
                                    reference_feeds=reference, limits=limits)
     assert recipe["budget"] == {"path_max_m": 10.0, "speed_p99_m": limits["speed_p99_m"], "visual_cosine_min": 0.5}
     assert recipe["kept_fp32"], "a speed bound below the all-int8 figure must keep some node fp32"
-    assert recipe["errors"]["speed_waypoints_p99_m"] <= limits["speed_p99_m"]
+    assert recipe["errors"]["speed_waypoints_p99_m"] <= BUDGET_SHARE * limits["speed_p99_m"]
 
 
 def test_bad_arguments_are_typed_errors_and_write_nothing(tiny_bundle, reference, tmp_path):
