@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 GGUF_NAME = "SmolLM2-135M-Instruct.Q4_1.gguf"
-RECIPE_VERSION = 3  # bump when a language recipe changes: cached figures of older recipes are ignored
+RECIPE_VERSION = 4  # bump when a language recipe changes: cached figures of older recipes are ignored
 JUDGE_OPSET = 18  # the judge's fp32 export, and so its fused candidates
 FIGURES_VERSION = 2  # bump when the figures measured change (their cached graphs stay valid)
 PROMPTS = (  # driving questions in SmolLM2's chat format; the answers are the model's own

@@ -179,10 +179,21 @@ def quantize_decoder(decoder, bits: int, *, max_positions: int, kept_ids: tuple[
     from rtvla_edge.exporters.fused_decoder import fused_decoder_graph, head_writes_logits
 
     model = fused_decoder_graph(decoder, max_positions=max_positions, kept_ids=kept_ids, opset=opset)
-    recipe = quantize_weights(model, bits)
+    recipe = quantize_weights(model, bits, symmetric=symmetric_weights(bits))
     head_writes_logits(model)
     drop_unused_initializers(model)  # the two Reshapes' shapes
     return model, {"layout": DECODER_LAYOUT, **recipe}
+
+
+def symmetric_weights(bits: int) -> bool:
+    """Whether the fused decoder's `bits`-bit weights go without zero points.
+
+    4-bit: symmetric, as onnxruntime-genai's CPU int4. Measured on the AVX2 EPYC (an ad-hoc
+    interleaved probe of one-row MatMulNBits at rtvla-small's decode shapes), 4-bit ran 1.11-1.16x
+    faster without zero points (the LM head, 512 x 151,655: 2.12 vs 2.45 ms); 8-bit ran level
+    (0.97-1.00x), so 8-bit keeps its zero points and their finer fit.
+    """
+    return bits == 4
 
 
 def _share_embedding(model: onnx.ModelProto, table: str, head_weight: str, bits: int, block_size: int) -> str:
