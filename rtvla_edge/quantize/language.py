@@ -188,10 +188,10 @@ def quantize_decoder(decoder, bits: int, *, max_positions: int, kept_ids: tuple[
 def symmetric_weights(bits: int) -> bool:
     """Whether the fused decoder's `bits`-bit weights go without zero points.
 
-    4-bit: symmetric, as onnxruntime-genai's CPU int4. Measured on the AVX2 EPYC (an ad-hoc
-    interleaved probe of one-row MatMulNBits at rtvla-small's decode shapes), 4-bit ran 1.11-1.16x
-    faster without zero points (the LM head, 512 x 151,655: 2.12 vs 2.45 ms); 8-bit ran level
-    (0.97-1.00x), so 8-bit keeps its zero points and their finer fit.
+    4-bit: symmetric, as onnxruntime-genai's CPU int4. Measured on the AVX2 EPYC
+    (benchmarks/int8_kernels.py: one-row MatMulNBits at rtvla-small's decode shapes, interleaved),
+    4-bit ran 1.07-1.17x faster without zero points (the LM head, 512 x 151,655: 1.83 vs 2.11 ms);
+    8-bit ran level (0.98-1.01x), so 8-bit keeps its zero points and their finer fit.
     """
     return bits == 4
 

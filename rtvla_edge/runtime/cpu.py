@@ -6,8 +6,8 @@ Which int8 GEMM onnxruntime's MLAS runs depends on the CPU, and so does its exac
     vnni   AVX-512 VNNI or AVX-VNNI 8-bit dot products: int32 accumulation
     avx2   no 8-bit dot product: u8 x s8 pairs are summed by vpmaddubsw into a SATURATING int16,
            so 8-bit weights overflow it (255 * 127 * 2 > 32767). Measured on this project's AMD EPYC
-           (Zen 3, AVX2 only): a U8S8 MatMulInteger over random uint8 x int8 operands was off by up to
-           8% of its largest output; with weights in 7 bits (-64..63) it was exact.
+           (Zen 3, AVX2 only): a U8S8 MatMulInteger over random uint8 x int8 operands was off by 12% of
+           its largest output; with weights in 7 bits (-64..63) it was exact (benchmarks/int8_kernels.py).
     none   no int8 fast path
 
 Torch- and onnx-free: the runtime checks a bundle's int8 recipe against it before running it.

@@ -49,8 +49,9 @@ def u8s8_error(weights_low: int, weights_high: int) -> int:
 
 
 def test_the_cpu_model_says_where_this_machines_u8s8_kernels_saturate():
-    """On the AVX2 EPYC 8-bit weights came out up to 8% off; on the AMX Xeon they are exact. Either
-    way the model must agree with the kernels it runs on, and 7-bit weights are exact everywhere."""
+    """On the AVX2 EPYC 8-bit weights came out 12% off; where VNNI or AMX accumulate in int32 they
+    must be exact. Either way the model must agree with the kernels it runs on, and 7-bit weights
+    are exact everywhere."""
     here = cpu.cpu_int8_support()
     if here["int8_fast_path"] == "none":
         pytest.skip("no x86 int8 path on this CPU: onnxruntime runs MatMulInteger in plain code")
@@ -62,7 +63,7 @@ def test_the_cpu_model_says_where_this_machines_u8s8_kernels_saturate():
 def test_matmulnbits_int8_compute_needs_no_guard_on_any_cpu(bits):
     """The decoder's kernels (accuracy_level 4: activations quantized to int8 per block) against the
     same quantized weights computed in fp32 (accuracy_level 0): only the activations' rounding apart
-    (0.5% for 8-bit on the AVX2 EPYC), not a saturated sum (8% for U8S8 there)."""
+    (0.5% for 8-bit on the AVX2 EPYC), not a saturated sum (12% for U8S8 there)."""
     rng = np.random.default_rng(0)
     k, n = 512, 256
     x = (rng.standard_normal((4, k)) * 3).astype(np.float32)
