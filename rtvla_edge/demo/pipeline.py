@@ -179,7 +179,7 @@ def build_students(students: tuple[DemoModel, ...], root: Path) -> list[dict]:
             reduced[precision] = reduced_bundle(artefacts.bundle.parent, precision)
             if not derived_from(reduced[precision], artefacts.bundle):
                 t0, cpu = time.perf_counter(), time.process_time()
-                derive_reduced(artefacts, precision, reduced[precision])
+                derive_reduced(artefacts, precision, reduced[precision], reduced)
                 seconds[precision], cpu_seconds[precision] = time.perf_counter() - t0, time.process_time() - cpu
                 built.append(f"{precision} bundle")
         results.append({"checkpoint": str(artefacts.checkpoint), "bundle": str(artefacts.bundle),
@@ -194,13 +194,18 @@ def reduced_bundle(directory: Path, precision: str) -> Path:
     return directory / f"bundle-{precision}"
 
 
-def derive_reduced(artefacts, precision: str, out: Path) -> None:
-    """One reduced-precision bundle of the student, through the gated path `rtvla-edge quantize` takes."""
+def derive_reduced(artefacts, precision: str, out: Path, derived: dict[str, Path]) -> None:
+    """One reduced-precision bundle of the student, through the gated path `rtvla-edge quantize` takes.
+    int4 reuses the int8 bundle's driving graph and resampler (both int8 in either), so the driving
+    graph's calibration and sweep run once (`quantize_bundle(reuse_graphs=)`)."""
     from rtvla_edge.quantize.bundle import quantize_bundle
 
+    earlier = [derived[p] for p in REDUCED_PRECISIONS[:REDUCED_PRECISIONS.index(precision)]]
+    reuse = next((path for path in earlier if derived_from(path, artefacts.bundle)), None)
     _lane_progress(f"derive {precision} {out} from {artefacts.bundle}")
     quantize_bundle(artefacts.bundle, out, precision=precision, checkpoint=artefacts.checkpoint, force=True,
-                    calibration_samples=REDUCED_CALIBRATION_SAMPLES, trained_judge=False, progress=_lane_progress)
+                    calibration_samples=REDUCED_CALIBRATION_SAMPLES, trained_judge=False, reuse_graphs=reuse,
+                    progress=_lane_progress)
 
 
 def derived_from(bundle: Path, fp32: Path) -> bool:

@@ -45,7 +45,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
                     calibration_samples: int = DEFAULT_CALIBRATION_SAMPLES, samples: int = 4,
                     images: str | Path | None = None, tokens: int = 32, target: str = "cpu",
                     trained_judge: bool = True, force: bool = False, limit_overrides: dict | None = None,
-                    int8_weights: str = "auto", calibration_feeds: "_Calibration | None" = None, sign: str | Path | None = None,
+                    int8_weights: str = "auto", reuse_graphs: str | Path | None = None, calibration_feeds: "_Calibration | None" = None, sign: str | Path | None = None,
                     progress=lambda message: None) -> QuantizeResult:
     """Derive a `precision` bundle from the fp32 bundle `source`; gates judged against `checkpoint`.
 
@@ -54,6 +54,10 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
     applied on top of the profile's gates, the stricter of the two winning.
     sign: an Ed25519 private key file; the bundle then carries manifest.sig (as `export --sign`).
     int8_weights: the int8 driving graph's weight range, auto | 7bit | 8bit (precision.INT8_WEIGHTS).
+    reuse_graphs: a reduced bundle derived from the same fp32 bundle; each of its graphs at the
+    precision this derivation needs, made from the same calibration and weight range, is copied
+    instead of converted again (int4 after int8: the driving graph's sweep and the resampler). A
+    graph that does not match is converted as usual; the gates judge the new bundle either way.
     Published as export publishes (rtvla_edge.publish): guarded --force, staged, swapped in.
     """
     from rtvla_edge.bundle import check_output_dir
@@ -79,6 +83,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
         raise BundleError(f"bundle {source}: expected an fp32 bundle to derive from, found precision "
                           f"{fp32.manifest['precision']!r}")
     calibration = calibration_feeds or _Calibration(fp32.manifest, calibrate_images, calibration_samples)
+    reusable = _reusable_graphs(reuse_graphs, fp32, per_graph) if reuse_graphs is not None else {}
     progress(f"load {checkpoint}")
     loaded = load_checkpoint(checkpoint, profile)
     if not isinstance(loaded.config, StudentConfig):
@@ -92,7 +97,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
         try:
             derivation = _Derivation(fp32, loaded, per_graph, limits_profile, calibration, precision, target,
                                      Path(checkpoint), samples, images, tokens, trained_judge, limit_overrides,
-                                     reduce_range)
+                                     reduce_range, reusable)
             manifest, report = derivation.into(built, progress)
             if signing_key is not None:
                 from rtvla_edge.runtime.signature import sign_manifest
@@ -105,6 +110,21 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
             if built.exists():
                 shutil.rmtree(built, ignore_errors=True)
     return QuantizeResult(out, manifest, report, time.perf_counter() - start)
+
+
+def _reusable_graphs(other: str | Path, fp32, per_graph: dict[str, str]) -> dict:
+    """graph -> (file, manifest entry) of the reduced bundle `other` for each graph whose precision
+    is the one `per_graph` asks for; refused (BundleError) unless `other` was derived from `fp32` as
+    it is now (another source's graphs would be judged against the wrong checkpoint)."""
+    from rtvla_edge.runtime.manifest import MANIFEST_NAME, open_bundle, sha256_file
+
+    bundle = open_bundle(other)
+    made_from = (bundle.manifest.get("derived_from") or {}).get("manifest_sha256")
+    if made_from != sha256_file(fp32.root / MANIFEST_NAME):
+        raise BundleError(f"--reuse-graphs {other}: expected a bundle derived from {fp32.root} as it is now, "
+                          f"found one derived from {'another fp32 bundle' if made_from else 'none'}")
+    return {graph: (bundle.path(graph), bundle.manifest["graphs"][graph]) for graph, precision in per_graph.items()
+            if precision != "fp32" and bundle.manifest["graphs"][graph].get("precision") == precision}
 
 
 def _signing_key(sign):
@@ -134,6 +154,24 @@ class _Derivation:
     trained_judge: bool
     limit_overrides: dict | None
     reduce_range: bool  # the int8 driving graph's 7-bit weights (precision.int8_reduce_range)
+    reusable: dict  # graph -> (file, manifest entry) of another derivation's (_reusable_graphs)
+
+    def _reuse(self, graph: str, progress):
+        """(file, entry) to copy for `graph`, or None: the int8 driving graph only where it was made
+        from this calibration with this weight range (other graphs need no calibration)."""
+        found = self.reusable.get(graph)
+        if found is None:
+            return None
+        entry = found[1]
+        if graph == "driving":
+            if entry.get("calibration") != self.calibration.source():
+                progress(f"{graph}: not reused from {found[0].parent}: it was calibrated on other frames")
+                return None
+            if entry["recipe"].get("reduce_range") != self.reduce_range:
+                progress(f"{graph}: not reused from {found[0].parent}: its int8 weights have another range")
+                return None
+        progress(f"{graph}: reused from {found[0].parent}")
+        return found
 
     def into(self, staging: Path, progress) -> tuple[dict, GateReport]:
         """Convert every graph into `staging`, bind and hash them, run the gates; the manifest and report.
@@ -155,8 +193,13 @@ class _Derivation:
                 raise ExportError(f"graph {graph}: external data is not supported by the precision passes")
             graph_precision = self.per_graph[graph]
             progress(f"{graph}: {graph_precision}")
-            recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], staging / entry["file"],
-                                   self.calibration, limits[graph], decoder=decoder, reduce_range=self.reduce_range)
+            reused = self._reuse(graph, progress)
+            if reused is not None:
+                shutil.copyfile(reused[0], staging / entry["file"])
+                recipe = reused[1]["recipe"]
+            else:
+                recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], staging / entry["file"],
+                                       self.calibration, limits[graph], decoder=decoder, reduce_range=self.reduce_range)
             set_precision_metadata(staging / entry["file"], graph_precision)
             describe_graph(entry, graph_precision, recipe)
             if graph == "driving" and graph_precision == "int8":

@@ -107,6 +107,10 @@ def run_quantized(*, source=None, checkpoint, output, precision, force, as_json,
 @click.option("--samples", default=4, show_default=True, type=click.IntRange(1, 256), help="Gate samples.")
 @click.option("--images", type=click.Path(file_okay=False), help="Folder of camera frames for the gates.")
 @quantize_options
+@click.option("--reuse-graphs", type=click.Path(file_okay=False), metavar="BUNDLE",
+              help="A reduced bundle derived from the same BUNDLE: its graphs at the precisions needed here (made "
+                   "from the same calibration and int8 weights) are copied, not converted again; the gates still "
+                   "judge the result. int4 after int8 skips the driving graph's calibration and sweep.")
 @click.option("--force", is_flag=True, help="Replace an existing, non-empty output directory.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
 def quantize_cmd(bundle, output, checkpoint, precision, profile, samples, images, force, as_json, **options) -> None:

@@ -190,3 +190,36 @@ def test_auto_keeps_per_graph_the_fastest_precision_that_passes_and_prints_its_t
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["precision"] == "auto" and manifest["graph_precisions"] == table["choice"]
     assert manifest["parity"]["gates"]["driving"]["checks"]["path_max_m"]["limit"] <= 0.05  # the user's bound applied
+
+
+def test_int4_reuses_an_int8_derivations_driving_graph_and_resampler(tiny_bundle, tiny_ckpt, tmp_path):
+    """--reuse-graphs copies the graphs whose precision, calibration and weight range match: the
+    int4 bundle's int8 driving graph and resampler are the int8 bundle's bytes, its decoder its own,
+    and its gates are still run on it."""
+    int8, int4 = tmp_path / "int8", tmp_path / "int4"
+    common = ("--ckpt", tiny_ckpt, "--samples", 2, "--no-trained-judge", *CALIBRATION)
+    assert run("quantize", tiny_bundle, "-o", int8, "--precision", "int8", *common).exit_code == EXIT_OK
+    result = run("quantize", tiny_bundle, "-o", int4, "--precision", "int4", *common, "--reuse-graphs", int8)
+    assert result.exit_code == EXIT_OK, result.output
+    assert f"driving: reused from {int8}" in result.stderr and f"resampler: reused from {int8}" in result.stderr
+    assert "decoder: int4" in result.stderr
+    manifest = json.loads((int4 / "manifest.json").read_text())
+    source = json.loads((int8 / "manifest.json").read_text())
+    for graph in ("driving", "resampler"):
+        ours, theirs = onnx.load(int4 / f"{graph}.onnx"), onnx.load(int8 / f"{graph}.onnx")
+        assert [t.raw_data for t in ours.graph.initializer] == [t.raw_data for t in theirs.graph.initializer]
+        assert manifest["graphs"][graph]["recipe"] == source["graphs"][graph]["recipe"]
+    assert manifest["parity"]["passed"] and manifest["graphs"]["decoder"]["precision"] == "int4"
+    other = run("quantize", tiny_bundle, "-o", tmp_path / "int4b", "--precision", "int4", *common[:-2],
+                "--calibration-samples", 3, "--reuse-graphs", int8)
+    assert other.exit_code == EXIT_OK
+    assert f"driving: not reused from {int8}: it was calibrated on other frames" in other.stderr
+
+
+def test_reuse_refuses_graphs_derived_from_another_fp32_bundle(int4_bundle, tiny_bundle, tiny_ckpt, tmp_path):
+    result = run("quantize", tiny_bundle, "-o", tmp_path / "x", "--precision", "int8", "--ckpt", tiny_ckpt,
+                 "--reuse-graphs", int4_bundle[0])
+    assert result.exit_code == EXIT_ERROR
+    assert result.stderr == (f"error: --reuse-graphs {int4_bundle[0]}: expected a bundle derived from {tiny_bundle} "
+                             f"as it is now, found one derived from another fp32 bundle\n")
+    assert not (tmp_path / "x").exists()
