@@ -45,7 +45,8 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
                     calibration_samples: int = DEFAULT_CALIBRATION_SAMPLES, samples: int = 4,
                     images: str | Path | None = None, tokens: int = 32, target: str = "cpu",
                     trained_judge: bool = True, force: bool = False, limit_overrides: dict | None = None,
-                    int8_weights: str = "auto", reuse_graphs: str | Path | None = None, calibration_feeds: "_Calibration | None" = None, sign: str | Path | None = None,
+                    int8_weights: str = "auto", reuse_graphs: str | Path | None = None,
+                    calibration_feeds: "_Calibration | None" = None, sign: str | Path | None = None,
                     progress=lambda message: None) -> QuantizeResult:
     """Derive a `precision` bundle from the fp32 bundle `source`; gates judged against `checkpoint`.
 

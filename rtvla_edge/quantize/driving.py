@@ -45,9 +45,9 @@ import numpy as np
 import onnx
 
 from rtvla_edge.errors import ExportError, InputError
-from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 from rtvla_edge.quantize.qdq_units import QUANTIZED_OP_TYPES, fuse_bias_into_integer_matmul, quantized_nodes, quantized_only
 from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div, unpack_split_matmuls
+from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 
 DEFAULT_MAX_PATH_ERROR_M = 0.05
 # The pass meets this share of each bound on its reference frames (calibration frames); the gate
