@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+from rtvla_edge.errors import PrecisionError
+
 FEATURES = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8", "amx_bf16")
 
 
@@ -79,8 +81,6 @@ def check_int8_weights_fit(name: str, entry: dict, root) -> None:
     here = cpu_int8_support()
     if not saturates_8bit_weights(here):
         return
-    from rtvla_edge.errors import PrecisionError
-
     made_on = (recipe.get("cpu") or {}).get("int8_fast_path", "unknown")
     raise PrecisionError(
         f"bundle {root}: graph {name!r} is int8 with 8-bit weights (quantized where the int8 path is {made_on}), "

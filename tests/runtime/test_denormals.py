@@ -2,7 +2,7 @@
 
 onnxruntime's own option flushes the thread that opens a session; a thread that already existed
 computes its share of each kernel with denormals. Each test runs on a thread that starts without
-the bits, and reads its MXCSR after a step, or a bare softmax's outputs."""
+the bits, and reads its MXCSR after a step, or a bare Mul's or softmax's outputs."""
 
 from __future__ import annotations
 
