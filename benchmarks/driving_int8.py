@@ -35,7 +35,7 @@ from _bundle import bench_dir, default_bundle, progress
 from _stamp import format_stamp, stamp
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.quantize.calibration import calibration_feeds
-from rtvla_edge.quantize.driving import prepare_fp32, quantize_driving_int8, session_from_model
+from rtvla_edge.quantize.driving import prepare_fp32, quantize_driving_int8, cpu_session
 from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 from rtvla_edge.runtime.manifest import open_bundle
 
@@ -136,9 +136,9 @@ def main() -> None:
                   "int8": onnx.load(int8_path)}
         if saturating:
             graphs["int8_8bit"] = onnx.load(Path(tmp) / "driving.int8-8bit.onnx")
-        sessions = {name: session_from_model(graph, args.threads) for name, graph in graphs.items()}
-        # The same graphs with denormals flushed to zero (see session_from_model): a runtime setting.
-        sessions.update({f"{name}_ftz": session_from_model(graphs[name], args.threads, flush_denormals=True)
+        sessions = {name: cpu_session(graph, args.threads) for name, graph in graphs.items()}
+        # The same graphs with denormals flushed to zero (see cpu_session): a runtime setting.
+        sessions.update({f"{name}_ftz": cpu_session(graphs[name], args.threads, flush_denormals=True)
                          for name in ("fp32", "int8")})
         del graphs
     progress(f"timing {', '.join(sessions)}, interleaved, {args.runs} runs each")

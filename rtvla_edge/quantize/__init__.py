@@ -3,7 +3,8 @@ bundle, each result proven by task-level gates against the fp32 checkpoint (desi
 
     precision      the ladder as data; which target runs which precision
     language       decoder/resampler weights as MatMulNBits (8/4-bit), LM head, shared embedding table
-    driving        the driving graph as static QDQ int8 (calibrated), with a sensitivity sweep
+    driving        the driving graph as static QDQ int8 (calibrated), some nodes kept fp32 by
+    sensitivity    a best-first search over groups of nodes for the shortest list to keep fp32
     fp16           fp16 graphs for GPU targets (norms, softmax, residual sums kept fp32)
     rewrites       exact respellings applied before a pass (RMSNorm as onnxruntime fuses it)
     calibration    calibration feeds: seeded synthetic scenes or a folder of frames

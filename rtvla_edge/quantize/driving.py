@@ -1,13 +1,14 @@
-"""int8 static QDQ of the driving graph, with the layers kept fp32 chosen by a sensitivity sweep.
+"""int8 static QDQ of the driving graph, with the layers kept fp32 chosen by a measured sensitivity search.
 
     driving.onnx (fp32)
       --prepare (RoPE and RMSNorm respelled for onnxruntime's fused kernels, constants folded)--> prepared
       --quantize_static: MinMax ranges on the calibration feeds, QDQ, activations uint8, weights
         int8 per output channel, MatMul/Gemm outputs left fp32 (see below)--> every node int8
       --all int8 within the budget? then done; otherwise
-      --sweep: for each quantized node, the prepared graph with ONLY that node int8, run on the
-        first reference feeds: the largest share of its bound any budget metric reaches (path and
-        speed waypoints in metres, visual-token cosine; the driving gate's metrics) is its sensitivity
+      --sensitivity: the prepared graph with ONLY some nodes int8, run on the first reference feeds:
+        the largest share of its bound any budget metric reaches (path and speed waypoints in
+        metres, visual-token cosine; the driving gate's metrics) is their sensitivity; measured for
+        groups of nodes, split best-first down to the nodes that rank first (quantize/sensitivity.py)
       --keep: nodes back to fp32, most sensitive first, until the whole graph stays within
         BUDGET_SHARE of every bound on the reference feeds (the gate measures others)--> out_model
 
@@ -27,10 +28,10 @@ a loaded machine): kernel time 264 ms with them int8 vs 257 ms without, and the 
 vs 0.053 m: uint8 per-tensor softmax probabilities (~1/500 each over 513 keys, one step 1/255)
 round to a few levels.
 
-Why a sweep and not a name list: which layers a random-init or a trained model cannot quantize is
-a property of its weights and activations, not of their names. Each node's figure is measured with
-all other nodes fp32, so figures do not mask each other; keeping nodes back stops at the smallest
-prefix of that ranking that meets the budget (checked on the whole graph, since errors add up).
+Why measured and not a name list: which layers a random-init or a trained model cannot quantize is
+a property of its weights and activations, not of their names. Each figure is measured with all
+nodes outside it fp32, so figures do not mask each other; keeping nodes back stops at the smallest
+prefix of the ranking that meets the budget (checked on the whole graph, since errors add up).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ import onnx
 from rtvla_edge.errors import ExportError, InputError
 from rtvla_edge.quantize.qdq_units import QUANTIZED_OP_TYPES, fuse_bias_into_integer_matmul, quantized_nodes, quantized_only
 from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div, unpack_split_matmuls
+from rtvla_edge.quantize.sensitivity import GROUP_SIZE, search_fp32_keep
 from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 
 DEFAULT_MAX_PATH_ERROR_M = 0.05
@@ -61,7 +63,7 @@ SWEEP_SAMPLES = 2
 def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterable[dict[str, np.ndarray]], *,
                           reference_feeds: list[dict], max_path_error_m: float | None = None,
                           limits: dict | None = None, threads: int = 2, sweep_samples: int = SWEEP_SAMPLES,
-                          reduce_range: bool | None = None) -> dict:
+                          reduce_range: bool | None = None, group_size: int = GROUP_SIZE) -> dict:
     """Quantize `fp32_model` to `out_model` (written atomically) and return the recipe.
 
     The budget the graph must meet on the reference feeds: `limits`, the driving gate's bounds
@@ -71,6 +73,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     int8 kernels saturate 8-bit weights (`runtime.cpu`: AVX2 without VNNI). The runtime refuses an
     8-bit-weight graph on such a CPU (`runtime.cpu.check_int8_weights_fit`); 7-bit graphs run
     exactly everywhere.
+    group_size: the sensitivity search's first groups (quantize/sensitivity.py; 1 = every node alone).
     """
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -101,33 +104,43 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
             nodes_to_exclude=activation_products(onnx.load(prepared_path)),
             extra_options={"OpTypesToExcludeOutputQuantization": list(QUANTIZED_OP_TYPES)},
         )
-        prepared, all_int8 = onnx.load(prepared_path), onnx.load(all_int8_path)
+        prepared = _weights_apart(prepared_path, "prepared.weights")
+        all_int8 = _weights_apart(all_int8_path, "all_int8.weights")
         candidates = quantized_nodes(all_int8)
-        evaluate = _Evaluator(onnx.load(fp32_model), reference_feeds, threads)  # against the graph as exported
+        evaluate = _Evaluator(fp32_model, reference_feeds, threads, tmp / "candidate.onnx")  # against the graph as exported
 
         def int8_nodes(names) -> onnx.ModelProto:
             return quantized_only(prepared, all_int8, set(names))
 
         sweep_feeds = min(sweep_samples, len(reference_feeds))
         all_int8_errors = evaluate(int8_nodes(candidates))
-        if within_budget(all_int8_errors, budget):
-            # Nothing needs keeping: the sweep (one graph per node, ~90 for rtvla-small) would only rank
-            # nodes none of which stays fp32, so it is skipped and the recipe says so.
-            sensitivity, ranking, kept = None, list(candidates), 0
-        else:
-            sensitivity = {name: evaluate(int8_nodes([name]), sweep_feeds) for name in candidates}
-            ranking = sorted(candidates, key=lambda name: -over_budget(sensitivity[name], budget))
-            kept = _smallest_fp32_prefix(len(ranking), lambda k: within_budget(evaluate(int8_nodes(ranking[k:])), budget))
-        final = int8_nodes(ranking[kept:])
+        errors_alone: dict[str, dict] = {}  # a ranked node's errors with only it int8
+
+        def share_alone(names: list[str]) -> float:
+            errors = evaluate(int8_nodes(names), sweep_feeds)
+            if len(names) == 1:
+                errors_alone[names[0]] = errors
+            return over_budget(errors, budget)
+
+        def meets_budget(kept_fp32: list[str]) -> bool:
+            return within_budget(evaluate(int8_nodes(set(candidates) - set(kept_fp32))), budget)
+
+        # Nothing needs keeping when every node int8 is within budget: the search would only rank
+        # nodes none of which stays fp32, so it is skipped and the recipe says so.
+        search = None if within_budget(all_int8_errors, budget) else \
+            search_fp32_keep(candidates, share_alone, meets_budget, group_size)
+        kept_nodes = search.ranking[:search.kept] if search else []
+        final = int8_nodes(set(candidates) - set(kept_nodes))
         biases_fused = fuse_bias_into_integer_matmul(final)
         errors = evaluate(final)  # what the written file computes
+        onnx.load_external_data_for_model(final, str(tmp))  # the written graph holds its weights
         _save_atomically(final, out_model)
         seconds = time.perf_counter() - started
 
     op_types = {node.name: node.op_type for node in prepared.graph.node}
     shapes = {t.name: list(t.dims) for t in prepared.graph.initializer}
     weight_shape = {node.name: shapes.get(node.input[1]) for node in prepared.graph.node if len(node.input) > 1}
-    kept_nodes = ranking[:kept]
+    int8_names = [name for name in candidates if name not in kept_nodes]
     return {
         "precision": "int8",
         "format": "QDQ (onnxruntime fuses it into MatMulIntegerToFloat / QGemm); MatMul + bias as MatMulIntegerToFloat",
@@ -135,28 +148,33 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "weights": f"int8 (symmetric, per output channel{', 7-bit range' if reduce_range else ''})",
         "reduce_range": reduce_range,
         "per_channel": True,
-        "op_types": sorted({op_types[name] for name in ranking[kept:]}),
+        "op_types": sorted({op_types[name] for name in int8_names}),
         "outputs_quantized": False,
         "bias_fused_matmuls": biases_fused,
         "not_quantized": "activation x activation MatMuls (attention): no U8S8 kernel, see module docstring",
         "calibration_method": "MinMax",
         "calibration_samples": len(calibration),
         "prepared_with": prepared_with,
-        "nodes_int8": len(ranking) - kept,
+        "nodes_int8": len(int8_names),
         "kept_fp32": [{
             "node": name, "op_type": op_types[name], "weight_shape": weight_shape[name],
-            "why": (f"alone at int8 it uses {over_budget(sensitivity[name], budget):.0%} of the budget "
-                    f"({worst_metric(sensitivity[name], budget)}; max over {sweep_feeds} reference frames); "
-                    f"keeping the {kept} most sensitive nodes fp32 is the smallest such set that keeps the graph "
-                    f"within {BUDGET_SHARE:.0%} of it"),
-            "budget_share": over_budget(sensitivity[name], budget),
-            "path_error_m": sensitivity[name]["path_max_m"],
+            "why": (f"alone at int8 it uses {search.node_shares[name]:.0%} of the budget "
+                    f"({worst_metric(errors_alone[name], budget)}; max over {sweep_feeds} reference frames); "
+                    f"keeping the {search.kept} nodes ranked most sensitive fp32 is the shortest prefix of the "
+                    f"ranking that keeps the graph within {BUDGET_SHARE:.0%} of it"),
+            "budget_share": search.node_shares[name],
+            "path_error_m": errors_alone[name]["path_max_m"],
         } for name in kept_nodes],
-        "sensitivity": {"measure": "the largest share of its bound any budget metric reaches with only this "
-                                   "node int8, others fp32 (1 = at the bound)",
-                        "reference_samples": sweep_feeds,
-                        "nodes": {name: round(over_budget(sensitivity[name], budget), 6) for name in ranking}}
-        if sensitivity is not None else {
+        "sensitivity": {
+            "measure": "the largest share of its bound any budget metric reaches with only these nodes int8, "
+                       "others fp32 (1 = at the bound)",
+            "search": f"groups of {group_size} consecutive nodes, the most sensitive split in halves until a "
+                      f"single node is ranked (quantize/sensitivity.py)",
+            "reference_samples": sweep_feeds,
+            "nodes": {name: round(share, 6) for name, share in search.node_shares.items()},  # in ranked order
+            "groups": [{"nodes": names, "share": round(share, 6)} for names, share in search.group_shares],
+            "evaluations": search.evaluations}
+        if search is not None else {
             "skipped": f"every node int8 uses {over_budget(all_int8_errors, budget):.0%} of the budget "
                        f"({worst_metric(all_int8_errors, budget)}; max over {len(reference_feeds)} reference "
                        f"frames; the pass allows {BUDGET_SHARE:.0%}): no node needs keeping fp32, so no node "
@@ -164,7 +182,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "budget": budget,
         "max_path_error_m": budget.get("path_max_m"),
         "errors": errors,
-        "all_int8_errors": all_int8_errors,  # every node int8, before any is kept: what the sweep started from
+        "all_int8_errors": all_int8_errors,  # every node int8, before any is kept: what the search started from
         "reference_samples": len(reference_feeds),
         "cpu": cpu,
         "onnxruntime": ort.__version__,
@@ -185,7 +203,7 @@ def prepare_fp32(src: Path, dst: Path) -> dict:
        SimplifiedLayerNormFusion matches: each norm then runs as one kernel instead of seven passes.
     4. A MatMul whose product is only split apart (EVA-02's packed SwiGLU fc1) becomes one MatMul per
        part (`rewrites.unpack_split_matmuls`): the same int8 weights, no Split pass.
-    Each step is exact up to float rounding; the sweep's errors are measured against the original.
+    Each step is exact up to float rounding; the errors are measured against the original.
     """
     import onnxruntime as ort
 
@@ -262,35 +280,36 @@ def worst_metric(errors: dict, budget: dict) -> str:
     return f"{name} {errors[BUDGET_METRICS[name]]:.4g} of {budget[name]:g}"
 
 
-def _smallest_fp32_prefix(candidates: int, meets_budget_with_fp32_prefix) -> int:
-    """Smallest k >= 1 such that keeping the k most sensitive nodes fp32 meets the budget, by binary
-    search (errors shrink as more nodes stay fp32), given that k = 0 (all int8) is known to fail;
-    k = candidates is all fp32 and always passes."""
-    low, high = 1, candidates  # invariant: prefix low - 1 fails, prefix high passes
-    while low < high:
-        middle = (low + high) // 2
-        if meets_budget_with_fp32_prefix(middle):
-            high = middle
-        else:
-            low = middle + 1
-    return low
-
-
 class _Evaluator:
-    """Runs a candidate graph on the reference feeds and compares it with the fp32 graph."""
+    """Runs a candidate graph on the reference feeds and compares it with the fp32 graph.
 
-    def __init__(self, fp32: onnx.ModelProto, feeds: list[dict], threads: int):
-        self.feeds, self.threads = feeds, threads
-        self.expected = self._run(fp32, len(feeds))
+    A candidate is written as a graph file beside the weight files its initializers reference
+    (`_weights_apart`), and opened from there: building and serializing a 140 MB graph in memory
+    for each of the search's ~50 graphs cost 0.6 s of its ~1.4 s on the AVX2 EPYC (rtvla-small), a
+    graph of references 0.01 s; the outputs are bit-identical (an ad-hoc probe, session 6).
+    """
+
+    def __init__(self, fp32_path: Path, feeds: list[dict], threads: int, candidate_path: Path):
+        self.feeds, self.threads, self.candidate_path = feeds, threads, candidate_path
+        self.expected = self._run(fp32_path, len(feeds))
 
     def __call__(self, model: onnx.ModelProto, samples: int | None = None) -> dict:
         samples = len(self.feeds) if samples is None else samples
-        return driving_errors(self.expected[:samples], self._run(model, samples))
+        onnx.save(model, self.candidate_path)
+        return driving_errors(self.expected[:samples], self._run(self.candidate_path, samples))
 
-    def _run(self, model: onnx.ModelProto, samples: int) -> list[dict[str, np.ndarray]]:
-        session = session_from_model(model, self.threads)
+    def _run(self, path: Path, samples: int) -> list[dict[str, np.ndarray]]:
+        session = cpu_session(path, self.threads)
         names = [o.name for o in session.get_outputs()]
         return [dict(zip(names, session.run(names, feed))) for feed in self.feeds[:samples]]
+
+
+def _weights_apart(path: Path, weights_name: str) -> onnx.ModelProto:
+    """The graph at `path` rewritten with its weights in the file `weights_name` beside it; -> the
+    graph with its initializers as references to that file (their data not loaded)."""
+    onnx.save_model(onnx.load(path), path, save_as_external_data=True, all_tensors_to_one_file=True,
+                    location=weights_name)
+    return onnx.load(path, load_external_data=False)
 
 
 class _Feeds:
@@ -332,8 +351,9 @@ def driving_errors(expected: list[dict[str, np.ndarray]], found: list[dict[str, 
     return errors
 
 
-def session_from_model(model: onnx.ModelProto, threads: int, *, flush_denormals: bool = False):
-    """A CPU session on an in-memory graph; idle threads do not spin (sessions here run in turns).
+def cpu_session(graph: onnx.ModelProto | Path, threads: int, *, flush_denormals: bool = False):
+    """A CPU session on an in-memory graph or a graph file; idle threads do not spin (sessions here
+    run in turns).
 
     flush_denormals: onnxruntime's session.set_denormal_as_zero (FTZ/DAZ on its threads). The
     driving LM's causal mask makes half of each softmax row exp(-3.4e38 - max), which MLAS's exp
@@ -348,4 +368,5 @@ def session_from_model(model: onnx.ModelProto, threads: int, *, flush_denormals:
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     if flush_denormals:
         options.add_session_config_entry("session.set_denormal_as_zero", "1")
-    return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    source = str(graph) if isinstance(graph, Path) else graph.SerializeToString()
+    return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])

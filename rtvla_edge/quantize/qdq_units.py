@@ -65,7 +65,7 @@ def quantized_only(fp32: onnx.ModelProto, int8: onnx.ModelProto, names: set[str]
         nodes.append(unit)
     used = {name for node in nodes for name in node.input} | {o.name for o in fp32.graph.output}
     model = onnx.ModelProto()
-    model.CopyFrom(fp32)  # a memory copy, ~0.1 s for rtvla-small's 140 MB; the caller's graph stays intact
+    model.CopyFrom(fp32)  # the caller's graph stays intact (cheap where initializers reference files, as the pass's do)
     for field in (model.graph.node, model.graph.initializer, model.graph.value_info):
         del field[:]
     del model.opset_import[:]

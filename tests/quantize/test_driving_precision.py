@@ -113,15 +113,18 @@ def test_a_tight_budget_keeps_the_most_sensitive_nodes_fp32_and_records_them(int
                                    max_path_error_m=budget)
     kept = [k["node"] for k in recipe["kept_fp32"]]
     assert kept, "a budget below the all-int8 error must keep some node fp32"
-    figures = recipe["sensitivity"]["nodes"]
-    int8_figures = [v for name, v in figures.items() if name not in kept]
-    assert min(figures[name] for name in kept) >= max(int8_figures)  # the most sensitive ones
+    figures = recipe["sensitivity"]["nodes"]  # nodes measured alone, in the order the search ranked them
+    assert kept == list(figures)[:len(kept)]  # the first ranked (quantize/sensitivity.py ranks them)
     assert all(k["why"] and k["budget_share"] == pytest.approx(figures[k["node"]], abs=1e-6)
                for k in recipe["kept_fp32"])
+    grouped = [name for group in recipe["sensitivity"]["groups"] for name in group["nodes"]]
+    assert not set(grouped) & set(figures)
+    counted = recipe["sensitivity"]["evaluations"]
+    assert counted["groups_alone"] >= len(figures) and counted["whole_graph"] >= 1
     assert not set(kept) & dequantized_readers(onnx.load(out)), "a kept node still reads int8"
     measured = driving_errors(run(tiny_bundle / "driving.onnx", reference), run(out, reference))
     assert measured["path_max_m"] <= budget
-    assert recipe["nodes_int8"] == len(figures) - len(kept)
+    assert recipe["nodes_int8"] == len(figures) + len(grouped) - len(kept)  # every candidate accounted for
 
 
 def test_the_budget_is_every_driving_gate_bound_not_the_path_alone(int8, tiny_bundle, manifest, reference, tmp_path):
