@@ -72,18 +72,20 @@ def ungated_copy(fp32_dir: Path, out: Path, precision: str, report, checkpoint: 
 
     from rtvla_edge.bundle import write_manifest
     from rtvla_edge.checkpoint import load_checkpoint
-    from rtvla_edge.quantize.bundle import (DecoderSource, _Calibration, _limits_profile, convert_graph, copy_extras,
-                                            describe_graph, limits_for, set_precision_metadata)
+    from rtvla_edge.quantize.bundle import copy_extras
+    from rtvla_edge.quantize.calibration import Calibration
+    from rtvla_edge.quantize.convert import DecoderSource, convert_graph, describe_graph, set_precision_metadata
+    from rtvla_edge.quantize.gates import limits_for, limits_profile
     from rtvla_edge.quantize.precision import GRAPH_PRECISION
     from rtvla_edge.runtime.binding import bind_graphs
 
     fp32 = open_bundle(fp32_dir)
     loaded = load_checkpoint(checkpoint)
-    decoder, profile = loaded.model.decoder, _limits_profile(loaded, None)
+    decoder, profile = loaded.model.decoder, limits_profile(loaded, None)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
     copy_extras(fp32, out)
-    calibration = _Calibration(fp32.manifest, None, 32)
+    calibration = Calibration(fp32.manifest, None, 32)
     manifest = json.loads(json.dumps(fp32.manifest))
     for graph, graph_precision in GRAPH_PRECISION[precision].items():
         entry = manifest["graphs"][graph]

@@ -78,7 +78,7 @@ def pruned_bundle(tokenizer: Path, size: int) -> Path:
 
 def int4_bundle(source: Path) -> Path:
     """`source` with its decoder through the precision ladder's int4 decoder conversion
-    (`rtvla_edge.quantize.bundle.convert_graph`: the fused graph rebuilt from the seed-0 checkpoint,
+    (`rtvla_edge.quantize.convert.convert_graph`: the fused graph rebuilt from the seed-0 checkpoint,
     MatMulNBits 4-bit, block 32, accuracy level 4, the LM head included, the lookup served from its
     bytes), cached as <source>-int4-decoder.
 
@@ -91,7 +91,7 @@ def int4_bundle(source: Path) -> Path:
     from rtvla_edge.bundle import write_manifest
     from rtvla_edge.checkpoint import load_checkpoint
     from rtvla_edge.errors import BundleError
-    from rtvla_edge.quantize.bundle import DecoderSource, convert_graph, describe_graph, set_precision_metadata
+    from rtvla_edge.quantize.convert import DecoderSource, convert_graph, describe_graph, set_precision_metadata
     from rtvla_edge.quantize.language import DECODER_LAYOUT
     from rtvla_edge.runtime.binding import bind_graphs
     from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file

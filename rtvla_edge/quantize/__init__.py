@@ -8,7 +8,9 @@ bundle, each result proven by task-level gates against the fp32 checkpoint (desi
     fp16           fp16 graphs for GPU targets (norms, softmax, residual sums kept fp32)
     rewrites       exact respellings applied before a pass (RMSNorm as onnxruntime fuses it)
     calibration    calibration feeds: seeded synthetic scenes or a folder of frames
-    gates          the task-level metrics and their verdicts (pure); gate_runs: torch vs bundle
+    convert        one graph at a precision: the pass that makes it, its manifest entry and metadata
+    gates          the task-level metrics, their verdicts and limits (pure); gate_runs: torch vs
+                   bundle, and the gates run on a bundle
     judge          the trained-decoder judge (SmolLM2-135M-Instruct): token agreement per precision
     bundle         derive / export / validate a reduced-precision bundle, atomically
     auto           --precision auto: measure every precision here, keep per graph the fastest that passes

@@ -24,9 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rtvla_edge.quantize.bundle import (GRAPHS, DecoderSource, _Calibration, _limits_profile, convert_graph,
-                                       copy_extras, describe_graph, limits_for, set_precision_metadata)
-from rtvla_edge.quantize.gates import METRICS, judge
+from rtvla_edge.quantize.bundle import copy_extras
+from rtvla_edge.quantize.calibration import Calibration
+from rtvla_edge.quantize.convert import DecoderSource, convert_graph, describe_graph, set_precision_metadata
+from rtvla_edge.quantize.gates import METRICS, judge, limits_for, limits_profile
+from rtvla_edge.quantize.precision import GRAPHS
 
 DECODE_TOKENS = 64  # the decoder's figure of merit: prefill + 64 tokens, as the speed goals count it
 
@@ -67,8 +69,8 @@ def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_
                           samples=options.get("samples", 4), progress=progress, **export_options)
         target = load_target(options.get("target", "cpu"))
         loaded = load_checkpoint(checkpoint, options.get("profile"))
-        profile = _limits_profile(loaded, options.get("profile"))
-        calibration = _Calibration(_manifest(source), options.get("calibrate_images"),
+        profile = limits_profile(loaded, options.get("profile"))
+        calibration = Calibration(_manifest(source), options.get("calibrate_images"),
                                    options.get("calibration_samples", 32))
         table, converted = [], {}
         for precision in candidates(target.providers):

@@ -19,16 +19,14 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-import onnx
-
 from rtvla_edge.errors import BundleError, ExportError, ParityError, PrecisionError
-from rtvla_edge.quantize.gates import GateReport, GateCheck, METRICS, judge
-from rtvla_edge.quantize.language import DECODER_LAYOUT, quantize_decoder, quantize_weights
+from rtvla_edge.quantize.calibration import Calibration
+from rtvla_edge.quantize.convert import DecoderSource, convert_graph, describe_graph, set_precision_metadata
+from rtvla_edge.quantize.gates import GateReport, limits_for, limits_profile
 from rtvla_edge.quantize.precision import GRAPH_PRECISION, GRAPHS, check_precision, check_target, int8_reduce_range
 
 GATES_NAME = "gates.json"
 DEFAULT_CALIBRATION_SAMPLES = 32
-SWEEP_REFERENCE_SAMPLES = 8  # calibration frames the driving sweep measures on (the gates use others)
 
 
 @dataclass
@@ -46,7 +44,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
                     images: str | Path | None = None, tokens: int = 32, target: str = "cpu",
                     trained_judge: bool = True, force: bool = False, limit_overrides: dict | None = None,
                     int8_weights: str = "auto", reuse_graphs: str | Path | None = None,
-                    calibration_feeds: "_Calibration | None" = None, sign: str | Path | None = None,
+                    calibration_feeds: Calibration | None = None, sign: str | Path | None = None,
                     progress=lambda message: None) -> QuantizeResult:
     """Derive a `precision` bundle from the fp32 bundle `source`; gates judged against `checkpoint`.
 
@@ -83,7 +81,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
     if fp32.manifest["precision"] != "fp32":
         raise BundleError(f"bundle {source}: expected an fp32 bundle to derive from, found precision "
                           f"{fp32.manifest['precision']!r}")
-    calibration = calibration_feeds or _Calibration(fp32.manifest, calibrate_images, calibration_samples)
+    calibration = calibration_feeds or Calibration(fp32.manifest, calibrate_images, calibration_samples)
     reusable = _reusable_graphs(reuse_graphs, fp32, per_graph) if reuse_graphs is not None else {}
     progress(f"load {checkpoint}")
     loaded = load_checkpoint(checkpoint, profile)
@@ -92,11 +90,11 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
     if sha256_file(Path(checkpoint)) != fp32.manifest["model"]["checkpoint"]["sha256"]:
         raise BundleError(f"checkpoint {checkpoint} is not the one bundle {source} was exported from "
                           f"(sha256 differs): the gates compare against the fp32 checkpoint of that bundle")
-    limits_profile = _limits_profile(loaded, profile)
+    gate_profile = limits_profile(loaded, profile)
     with terminate_as_exit():  # SIGTERM unwinds like SIGINT: the finally below removes the staging dir
         built = staging(out)
         try:
-            derivation = _Derivation(fp32, loaded, per_graph, limits_profile, calibration, precision, target,
+            derivation = _Derivation(fp32, loaded, per_graph, gate_profile, calibration, precision, target,
                                      Path(checkpoint), samples, images, tokens, trained_judge, limit_overrides,
                                      reduce_range, reusable)
             manifest, report = derivation.into(built, progress)
@@ -144,8 +142,8 @@ class _Derivation:
     fp32: object  # the opened fp32 Bundle
     loaded: object  # the loaded checkpoint (its model is the gates' reference)
     per_graph: dict
-    limits_profile: object
-    calibration: "_Calibration"
+    gate_profile: object  # whose gate limits the graphs meet (gates.limits_profile)
+    calibration: Calibration
     precision: str
     target: str
     checkpoint: Path
@@ -180,13 +178,14 @@ class _Derivation:
         The gates' results go under `parity` (as fp32 parity's summary does): they are measured on the
         bound, hashed graphs, so they cannot be part of the digest those graphs carry."""
         from rtvla_edge.bundle import write_manifest
+        from rtvla_edge.quantize.gate_runs import run_gates  # torch: imported only once a bundle is made
         from rtvla_edge.runtime.binding import bind_graphs
         from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
 
         fp32 = self.fp32
         manifest = copy.deepcopy(fp32.manifest)
         copy_extras(fp32, staging)
-        limits = {graph: limits_for(self.limits_profile, p) for graph, p in self.per_graph.items()}
+        limits = {graph: limits_for(self.gate_profile, p) for graph, p in self.per_graph.items()}
         decoder = DecoderSource.of(self.loaded.model.decoder, fp32)
         for graph in GRAPHS:
             entry = manifest["graphs"][graph]
@@ -217,7 +216,7 @@ class _Derivation:
         progress(f"gates: against {self.checkpoint.name} on {self.samples} samples, {self.tokens} tokens")
         report = run_gates(self.loaded.model, staging, self.per_graph, limits, samples=self.samples,
                            images=self.images, tokens=self.tokens, trained_judge=self.trained_judge,
-                           source=self.limits_profile.name, overrides=self.limit_overrides, progress=progress)
+                           source=self.gate_profile.name, overrides=self.limit_overrides, progress=progress)
         (staging / GATES_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
         if not report.passed:
             raise ParityError(f"{self.precision}: gate failed, no bundle written: " + "; ".join(report.failures()),
@@ -260,171 +259,6 @@ def copy_extras(fp32, directory: Path) -> None:
             shutil.copyfile(fp32.root / name, directory / name)
 
 
-def limits_for(profile, precision: str) -> dict[str, float]:
-    """Gate limits of one graph precision; an fp32 graph inside a mixed bundle meets fp16's (tightest)."""
-    return profile.gate_limits("fp16" if precision == "fp32" else precision)
-
-
-def run_gates(model, bundle_dir: Path, per_graph: dict[str, str], limits: dict[str, dict], *, samples: int,
-              images, tokens: int, trained_judge: bool, source: str, overrides: dict | None = None,
-              progress=lambda m: None) -> GateReport:
-    from rtvla_edge.quantize.gate_runs import student_figures
-    from rtvla_edge.runtime.manifest import open_bundle
-
-    decoder_limits = limits["decoder"]
-    figures = student_figures(model, open_bundle(bundle_dir), samples, images, tokens,
-                              clear_margin=decoder_limits.get("clear_margin", 0.0))
-    notes = []
-    if per_graph["decoder"] == "fp32":
-        notes.append("trained-decoder judge not needed: the decoder is fp32 (held to fp32 parity at export)")
-    elif trained_judge:
-        from rtvla_edge.quantize.judge import trained_decoder_figures
-
-        found, note = trained_decoder_figures(per_graph["decoder"], tokens=tokens,
-                                              clear_margin=decoder_limits.get("trained_clear_margin", 1.0),
-                                              progress=progress)
-        figures["decoder"].update(found)
-        notes += [note] if note else []
-    else:
-        notes.append("trained-decoder judge (SmolLM2-135M) not run: switched off by the caller")
-    checks: list[GateCheck] = []
-    for graph, precision in per_graph.items():
-        graph_limits = {m: v for m, v in limits[graph].items() if m in METRICS and METRICS[m][0] == graph}
-        # SmolLM2 sits on a 4-bit grid already: its int4 agreement is reported, not gated; an fp32
-        # decoder (auto may keep one) was proven by fp32 parity and is not re-judged.
-        if precision in ("int4", "fp32"):
-            graph_limits = {m: v for m, v in graph_limits.items() if not m.startswith("trained_")}
-        for metric, bound in (overrides or {}).get(graph, {}).items():
-            if metric == "greedy_agreement_for_auto":  # the trained judge's where it ran, else the bundle's own
-                metric = "trained_greedy_agreement" if "trained_greedy_agreement" in figures["decoder"] else "greedy_agreement"
-            stricter = min if METRICS[metric][1] == "max" else max
-            graph_limits[metric] = stricter(graph_limits.get(metric, bound), bound)
-        missing = sorted(m for m in graph_limits if m not in figures.get(graph, {}))
-        notes += [f"{graph}: {m} has a limit but was not measured (see the notes above)" for m in missing]
-        checks += judge(precision, samples, {graph: figures.get(graph, {})}, graph_limits).checks
-    bundle_precision = "+".join(sorted(set(per_graph.values())))
-    return GateReport(bundle_precision, samples, checks, figures, source, notes)
-
-
-@dataclass(frozen=True)
-class DecoderSource:
-    """What a reduced-precision decoder is rebuilt from (its fused graph is built from weights, not
-    derived from the traced fp32 graph): the checkpoint's decoder and the bundle's language contract."""
-
-    decoder: object  # rtvla_edge.models.decoder.Decoder
-    max_positions: int
-    kept_ids: tuple[int, ...] | None
-    opset: int  # the fp32 export's: the fused graph keeps it
-
-    @classmethod
-    def of(cls, decoder, fp32) -> "DecoderSource":
-        from rtvla_edge.vocab import bundle_vocabulary
-
-        vocab = bundle_vocabulary(fp32.root, fp32.language)
-        return cls(decoder, int(fp32.language["max_positions"]), None if vocab is None else tuple(vocab.ids),
-                   int(fp32.manifest["opset"]))
-
-
-FUSED_ATTENTION = "GroupQueryAttention"
-FUSED_MASK = ("1 for every past and new position to attend to: ones, then zeros on the right only "
-              "(GroupQueryAttention attends to each sequence's first sum(mask) positions)")
-
-
-def describe_graph(entry: dict, precision: str, recipe: dict) -> None:
-    """A converted graph's manifest entry: its precision, recipe and, for a fused decoder, the attention
-    it runs and the narrower attention_mask it takes."""
-    entry["precision"], entry["recipe"] = precision, recipe
-    if recipe.get("layout") == DECODER_LAYOUT:
-        entry["attention"] = FUSED_ATTENTION
-        entry["inputs"] = [{**t, "description": FUSED_MASK} if t["name"] == "attention_mask" else t
-                           for t in entry["inputs"]]
-
-
-def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration: "_Calibration",
-                  limits: dict, *, decoder: DecoderSource | None = None, reduce_range: bool | None = None) -> dict:
-    """Write `dst` as `src` at `precision`; returns the recipe the manifest records. An int8/int4
-    decoder is rebuilt from `decoder` in the fused layout (quantize/language.quantize_decoder);
-    reduce_range: the int8 driving graph's 7-bit weights (None: chosen for this CPU)."""
-    if precision == "fp32":
-        shutil.copyfile(src, dst)
-        return {"precision": "fp32"}
-    if precision == "fp16":
-        from rtvla_edge.quantize.fp16 import convert_fp16
-
-        return convert_fp16(src, dst)
-    if graph == "driving":
-        if precision != "int8":
-            raise PrecisionError(f"driving graph: {precision} is not on its ladder (fp32, fp16, int8)")
-        from rtvla_edge.quantize.driving import quantize_driving_int8
-
-        feeds = calibration.feeds()
-        return quantize_driving_int8(src, dst, feeds, reference_feeds=feeds[:SWEEP_REFERENCE_SAMPLES],
-                                     limits=limits, reduce_range=reduce_range)  # the gate's driving bounds
-    bits = {"int8": 8, "int4": 4}[precision]
-    why_not = None
-    if graph == "decoder":
-        from rtvla_edge.exporters.fused_decoder import unfusable_reason
-
-        if decoder is None:
-            raise PrecisionError(f"decoder graph at {precision}: the fused graph is built from the checkpoint's "
-                                 f"decoder, and none was given")
-        why_not = unfusable_reason(decoder.decoder.cfg.transformer)
-        if why_not is None:
-            model, recipe = quantize_decoder(decoder.decoder, bits, max_positions=decoder.max_positions,
-                                             kept_ids=decoder.kept_ids, opset=decoder.opset)
-            onnx.save_model(model, str(dst))
-            return {"precision": precision, **recipe}
-    model = onnx.load(str(src))
-    recipe = quantize_weights(model, bits)
-    if why_not is not None:  # the traced decoder, quantized alike; the recipe says why (slower, not wrong)
-        recipe = {"layout": f"traced: {why_not}", **recipe}
-    onnx.save_model(model, str(dst))
-    return {"precision": precision, **recipe}
-
-
-def set_precision_metadata(path: Path, precision: str) -> None:
-    """Record the graph's precision; drop the fp32 manifest's digest (the derived manifest binds anew)."""
-    from rtvla_edge.runtime.binding import BINDING_KEY
-
-    model = onnx.load(str(path))
-    props = {p.key: p.value for p in model.metadata_props if p.key != BINDING_KEY}
-    props["rtvla_edge.precision"] = precision
-    del model.metadata_props[:]
-    for key, value in props.items():
-        model.metadata_props.add(key=key, value=value)
-    onnx.save_model(model, str(path))
-
-
-class _Calibration:
-    """Calibration feeds, made once and only when a graph needs them."""
-
-    def __init__(self, manifest: dict, images_dir, samples: int):
-        self.manifest, self.images_dir, self.samples = manifest, images_dir, samples
-        self._feeds = None
-        if images_dir is not None:  # a bad folder fails before minutes of work, not after
-            self.feeds()
-
-    def feeds(self) -> list:
-        from rtvla_edge.quantize.calibration import calibration_feeds
-
-        if self._feeds is None:
-            self._feeds = calibration_feeds(self.manifest, images_dir=self.images_dir, samples=self.samples)
-        return self._feeds
-
-    def source(self) -> dict:
-        from rtvla_edge.quantize.calibration import calibration_source
-
-        return calibration_source(self.feeds(), images_dir=self.images_dir)
-
-
-def _limits_profile(loaded, profile: str | None):
-    from rtvla_edge.bundle import tolerance_for
-    from rtvla_edge.profiles import load_profile
-
-    _, name = tolerance_for(loaded, profile, "fp32")
-    return load_profile(profile or name)
-
-
 def _check_target_precisions(per_graph: dict[str, str], target: str) -> None:
     from rtvla_edge.profiling.targets import load_target
 
@@ -441,6 +275,7 @@ def validate_quantized(bundle_dir: str | Path, checkpoint: str | Path, *, profil
     `report_path` when given."""
     from rtvla_edge.bundle import ValidateResult, check_report_path, write_report
     from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.quantize.gate_runs import run_gates
     from rtvla_edge.runtime.manifest import open_bundle, sha256_file
     from rtvla_edge.scenes import read_image_folder
 
@@ -455,10 +290,10 @@ def validate_quantized(bundle_dir: str | Path, checkpoint: str | Path, *, profil
     if not matches:
         progress(f"warning: {checkpoint} is not the checkpoint this bundle was exported from")
     per_graph = {g: bundle.manifest["graphs"][g].get("precision", "fp32") for g in GRAPHS}
-    limits_profile = _limits_profile(loaded, profile)
-    limits = {graph: limits_for(limits_profile, p) for graph, p in per_graph.items()}
+    gate_profile = limits_profile(loaded, profile)
+    limits = {graph: limits_for(gate_profile, p) for graph, p in per_graph.items()}
     progress(f"gates ({bundle.manifest['precision']}) on {samples} samples")
     report = run_gates(loaded.model, bundle_dir, per_graph, limits, samples=samples, images=images, tokens=tokens,
-                       trained_judge=trained_judge, source=limits_profile.name, progress=progress)
+                       trained_judge=trained_judge, source=gate_profile.name, progress=progress)
     write_report(report_path, {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches})
     return ValidateResult(report, report_path, matches)

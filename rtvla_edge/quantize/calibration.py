@@ -102,3 +102,21 @@ def _folder_frames(directory: Path, samples: int) -> list[np.ndarray]:
     raise CalibrationError(f"{flag} {directory}: expected at least {samples} readable images for "
                            f"{samples} calibration samples, found {len(frames)}{skipped} "
                            f"(lower --calibration-samples or add frames)")
+
+
+class Calibration:
+    """Calibration feeds, made once and only when a graph needs them."""
+
+    def __init__(self, manifest: dict, images_dir, samples: int):
+        self.manifest, self.images_dir, self.samples = manifest, images_dir, samples
+        self._feeds = None
+        if images_dir is not None:  # a bad folder fails before minutes of work, not after
+            self.feeds()
+
+    def feeds(self) -> list:
+        if self._feeds is None:
+            self._feeds = calibration_feeds(self.manifest, images_dir=self.images_dir, samples=self.samples)
+        return self._feeds
+
+    def source(self) -> dict:
+        return calibration_source(self.feeds(), images_dir=self.images_dir)

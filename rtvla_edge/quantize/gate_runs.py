@@ -7,14 +7,17 @@ model's own visual tokens, so a driving-graph error is not counted twice.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
 from rtvla_edge.parity_runs import PARITY_TOKENS, driving_feed
-from rtvla_edge.quantize.gates import (divergence_margins, forced_agreement, greedy_agreement, token_cosine,
+from rtvla_edge.quantize.gates import (METRICS, GateCheck, GateReport, divergence_margins, forced_agreement,
+                                      greedy_agreement, judge, token_cosine,
                                       waypoint_errors)
 from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.manifest import Bundle
+from rtvla_edge.runtime.manifest import Bundle, open_bundle
 from rtvla_edge.runtime.session import SessionConfig, open_graph
 
 
@@ -80,3 +83,44 @@ def student_figures(model, bundle: Bundle, samples: int, images=None, tokens: in
     forced = teacher_forced_logits(language, latents, ref_tokens)
     figures["decoder"] = language_figures(ref_tokens, ref_logits, greedy.tokens, forced, clear_margin)
     return figures
+
+
+def run_gates(model, bundle_dir: Path, per_graph: dict[str, str], limits: dict[str, dict], *, samples: int,
+              images, tokens: int, trained_judge: bool, source: str, overrides: dict | None = None,
+              progress=lambda m: None) -> GateReport:
+    """The gates of each graph's precision on the bundle at `bundle_dir`, against `model` (the fp32
+    checkpoint's), with the trained-decoder judge where it applies; `overrides` (graph -> bounds the
+    user set) tighten the limits, the stricter of the two winning."""
+    decoder_limits = limits["decoder"]
+    figures = student_figures(model, open_bundle(bundle_dir), samples, images, tokens,
+                              clear_margin=decoder_limits.get("clear_margin", 0.0))
+    notes = []
+    if per_graph["decoder"] == "fp32":
+        notes.append("trained-decoder judge not needed: the decoder is fp32 (held to fp32 parity at export)")
+    elif trained_judge:
+        from rtvla_edge.quantize.judge import trained_decoder_figures
+
+        found, note = trained_decoder_figures(per_graph["decoder"], tokens=tokens,
+                                              clear_margin=decoder_limits.get("trained_clear_margin", 1.0),
+                                              progress=progress)
+        figures["decoder"].update(found)
+        notes += [note] if note else []
+    else:
+        notes.append("trained-decoder judge (SmolLM2-135M) not run: switched off by the caller")
+    checks: list[GateCheck] = []
+    for graph, precision in per_graph.items():
+        graph_limits = {m: v for m, v in limits[graph].items() if m in METRICS and METRICS[m][0] == graph}
+        # SmolLM2 sits on a 4-bit grid already: its int4 agreement is reported, not gated; an fp32
+        # decoder (auto may keep one) was proven by fp32 parity and is not re-judged.
+        if precision in ("int4", "fp32"):
+            graph_limits = {m: v for m, v in graph_limits.items() if not m.startswith("trained_")}
+        for metric, bound in (overrides or {}).get(graph, {}).items():
+            if metric == "greedy_agreement_for_auto":  # the trained judge's where it ran, else the bundle's own
+                metric = "trained_greedy_agreement" if "trained_greedy_agreement" in figures["decoder"] else "greedy_agreement"
+            stricter = min if METRICS[metric][1] == "max" else max
+            graph_limits[metric] = stricter(graph_limits.get(metric, bound), bound)
+        missing = sorted(m for m in graph_limits if m not in figures.get(graph, {}))
+        notes += [f"{graph}: {m} has a limit but was not measured (see the notes above)" for m in missing]
+        checks += judge(precision, samples, {graph: figures.get(graph, {})}, graph_limits).checks
+    bundle_precision = "+".join(sorted(set(per_graph.values())))
+    return GateReport(bundle_precision, samples, checks, figures, source, notes)

@@ -173,3 +173,19 @@ def format_gates(report: GateReport) -> str:
     lines += [f"  note: {n}" for n in report.notes]
     lines.append("PASS" if report.passed else "FAIL: " + "; ".join(report.failures()))
     return "\n".join(lines)
+
+
+# --- limits: the bounds each graph precision meets (from the model profiles) ---------------------
+def limits_for(profile, precision: str) -> dict[str, float]:
+    """Gate limits of one graph precision; an fp32 graph inside a mixed bundle meets fp16's (tightest)."""
+    return profile.gate_limits("fp16" if precision == "fp32" else precision)
+
+
+def limits_profile(loaded, profile: str | None):
+    """The profile whose gate limits a bundle of checkpoint `loaded` meets: `profile` if named, else
+    the one the checkpoint was made with (its kind's default for a custom TOML)."""
+    from rtvla_edge.bundle import tolerance_for
+    from rtvla_edge.profiles import load_profile
+
+    _, name = tolerance_for(loaded, profile, "fp32")
+    return load_profile(profile or name)

@@ -110,7 +110,7 @@ def _measure(path: Path, cache: Path, precision: str, tokens: int, clear_margin:
     from rtvla_edge.exporters.decoder import decoder_spec
     from rtvla_edge.models.decoder import greedy_generate
     from rtvla_edge.bundle import MAX_POSITIONS
-    from rtvla_edge.quantize.bundle import DecoderSource, convert_graph
+    from rtvla_edge.quantize.convert import DecoderSource, convert_graph
     from rtvla_edge.quantize.gate_runs import language_figures
     from rtvla_edge.runtime.language import KVDecoder, greedy
     from rtvla_edge.runtime.session import SessionConfig, session_options
