@@ -7,7 +7,8 @@ fastest one that passes, then build that bundle through the normal gated path.
     per graph: the fastest candidate whose figures pass the profile's gates of that precision and
                the user's bounds (--max-path-error on the driving graph, --min-token-agreement on
                the decoder: the trained judge's greedy agreement where it ran, else the bundle's own)
-    quantize_bundle(..., graph_precisions=choice, limit_overrides=the user's bounds)
+    quantize_bundle(..., graph_precisions=choice, limit_overrides=the user's bounds,
+                    reuse_graphs=the candidates: the chosen graphs are copied, not converted again)
 
 Speed is each graph alone (driving: ms/frame; resampler: ms/call; decoder: prefill + ms/token
 over 16 tokens, combined as prompt + 64 tokens), medians after warm-up, in one process.
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtvla_edge.quantize.bundle import copy_extras
+from rtvla_edge.quantize.bundle import copy_extras, derived_from
 from rtvla_edge.quantize.calibration import Calibration
 from rtvla_edge.quantize.convert import DecoderSource, convert_graph, describe_graph, set_precision_metadata
 from rtvla_edge.quantize.gates import METRICS, judge, limits_for, limits_profile
@@ -72,19 +73,20 @@ def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_
         profile = limits_profile(loaded, options.get("profile"))
         calibration = Calibration(_manifest(source), options.get("calibrate_images"),
                                    options.get("calibration_samples", 32))
-        table, converted = [], {}
+        table, converted, measured = [], {}, []
         for precision in candidates(target.providers):
             progress(f"auto: measure {precision}")
             table += measure_candidate(source, scratch / precision, precision, loaded.model, profile, calibration,
                                        target, converted, samples=options.get("samples", 4),
                                        images=options.get("images"), trained_judge=options.get("trained_judge", True),
                                        reduce_range=reduce_range, progress=progress)
+            measured.append(scratch / precision)
         overrides = user_bounds(max_path_error, min_token_agreement)
         choice = decide(table, overrides)
         progress("auto: chose " + ", ".join(f"{g} {p}" for g, p in choice.items()))
         result = quantize_bundle(source, out, precision="auto", checkpoint=checkpoint, graph_precisions=choice,
                                  limit_overrides=overrides, calibration_feeds=calibration, force=force,
-                                 progress=progress, **options)
+                                 reuse_graphs=measured, progress=progress, **options)
         return result, {"rows": table, "choice": choice, "bounds": overrides}
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -126,8 +128,12 @@ def measure_candidate(source: Path, directory: Path, precision: str, model, prof
         else:
             shutil.copyfile(converted[graph, own][0], directory / entry["file"])
         describe_graph(entry, own, converted[graph, own][1])
+        if graph == "driving" and own == "int8":
+            entry["calibration"] = calibration.source()
         set_precision_metadata(directory / entry["file"], own)  # drops the digest of the manifest it came with
         graphs[graph] = own
+    # A derived bundle as quantize_bundle writes one (but ungated), so the final build reuses its graphs.
+    manifest.update(precision=precision, graph_precisions=graphs, derived_from=derived_from(fp32))
     bind_graphs(directory, manifest)
     write_manifest(directory, manifest)
     bundle = open_bundle(directory)

@@ -43,7 +43,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
                     calibration_samples: int = DEFAULT_CALIBRATION_SAMPLES, samples: int = 4,
                     images: str | Path | None = None, tokens: int = 32, target: str = "cpu",
                     trained_judge: bool = True, force: bool = False, limit_overrides: dict | None = None,
-                    int8_weights: str = "auto", reuse_graphs: str | Path | None = None,
+                    int8_weights: str = "auto", reuse_graphs: str | Path | list | tuple | None = None,
                     calibration_feeds: Calibration | None = None, sign: str | Path | None = None,
                     progress=lambda message: None) -> QuantizeResult:
     """Derive a `precision` bundle from the fp32 bundle `source`; gates judged against `checkpoint`.
@@ -53,10 +53,11 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
     applied on top of the profile's gates, the stricter of the two winning.
     sign: an Ed25519 private key file; the bundle then carries manifest.sig (as `export --sign`).
     int8_weights: the int8 driving graph's weight range, auto | 7bit | 8bit (precision.INT8_WEIGHTS).
-    reuse_graphs: a reduced bundle derived from the same fp32 bundle; each of its graphs at the
-    precision this derivation needs, made from the same calibration and weight range, is copied
-    instead of converted again (int4 after int8: the driving graph's sweep and the resampler). A
-    graph that does not match is converted as usual; the gates judge the new bundle either way.
+    reuse_graphs: a reduced bundle derived from the same fp32 bundle, or several (the first that
+    has a graph wins); each of its graphs at the precision this derivation needs, made from the
+    same calibration and weight range, is copied instead of converted again (int4 after int8: the
+    driving graph's search and the resampler; auto's choice from its candidates). A graph that does
+    not match is converted as usual; the gates judge the new bundle either way.
     Published as export publishes (rtvla_edge.publish): guarded --force, staged, swapped in.
     """
     from rtvla_edge.bundle import check_output_dir
@@ -82,7 +83,7 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
         raise BundleError(f"bundle {source}: expected an fp32 bundle to derive from, found precision "
                           f"{fp32.manifest['precision']!r}")
     calibration = calibration_feeds or Calibration(fp32.manifest, calibrate_images, calibration_samples)
-    reusable = _reusable_graphs(reuse_graphs, fp32, per_graph) if reuse_graphs is not None else {}
+    reusable = _reusable_graphs(reuse_graphs, fp32, per_graph)
     progress(f"load {checkpoint}")
     loaded = load_checkpoint(checkpoint, profile)
     if not isinstance(loaded.config, StudentConfig):
@@ -111,19 +112,35 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
     return QuantizeResult(out, manifest, report, time.perf_counter() - start)
 
 
-def _reusable_graphs(other: str | Path, fp32, per_graph: dict[str, str]) -> dict:
-    """graph -> (file, manifest entry) of the reduced bundle `other` for each graph whose precision
-    is the one `per_graph` asks for; refused (BundleError) unless `other` was derived from `fp32` as
-    it is now (another source's graphs would be judged against the wrong checkpoint)."""
-    from rtvla_edge.runtime.manifest import MANIFEST_NAME, open_bundle, sha256_file
+def _reusable_graphs(others, fp32, per_graph: dict[str, str]) -> dict:
+    """graph -> (file, manifest entry) of the first reduced bundle of `others` (a path, several, or
+    None) whose graph has the precision `per_graph` asks for; refused (BundleError) unless each was
+    derived from `fp32` as it is now (another source's graphs would be judged against the wrong
+    checkpoint)."""
+    from rtvla_edge.runtime.manifest import open_bundle
 
-    bundle = open_bundle(other)
-    made_from = (bundle.manifest.get("derived_from") or {}).get("manifest_sha256")
-    if made_from != sha256_file(fp32.root / MANIFEST_NAME):
-        raise BundleError(f"--reuse-graphs {other}: expected a bundle derived from {fp32.root} as it is now, "
-                          f"found one derived from {'another fp32 bundle' if made_from else 'none'}")
-    return {graph: (bundle.path(graph), bundle.manifest["graphs"][graph]) for graph, precision in per_graph.items()
-            if precision != "fp32" and bundle.manifest["graphs"][graph].get("precision") == precision}
+    if others is None:
+        return {}
+    found = {}
+    for other in [others] if isinstance(others, (str, Path)) else others:
+        bundle = open_bundle(other)
+        made_from = (bundle.manifest.get("derived_from") or {}).get("manifest_sha256")
+        if made_from != derived_from(fp32)["manifest_sha256"]:
+            raise BundleError(f"--reuse-graphs {other}: expected a bundle derived from {fp32.root} as it is now, "
+                              f"found one derived from {'another fp32 bundle' if made_from else 'none'}")
+        for graph, precision in per_graph.items():
+            if graph not in found and precision != "fp32" \
+                    and bundle.manifest["graphs"][graph].get("precision") == precision:
+                found[graph] = (bundle.path(graph), bundle.manifest["graphs"][graph])
+    return found
+
+
+def derived_from(fp32) -> dict:
+    """What a reduced bundle's manifest records of the fp32 bundle it was derived from."""
+    from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
+
+    return {"precision": "fp32", "manifest_sha256": sha256_file(fp32.root / MANIFEST_NAME),
+            "created": fp32.manifest.get("created")}
 
 
 def _signing_key(sign):
@@ -180,7 +197,6 @@ class _Derivation:
         from rtvla_edge.bundle import write_manifest
         from rtvla_edge.quantize.gate_runs import run_gates  # torch: imported only once a bundle is made
         from rtvla_edge.runtime.binding import bind_graphs
-        from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
 
         fp32 = self.fp32
         manifest = copy.deepcopy(fp32.manifest)
@@ -208,8 +224,7 @@ class _Derivation:
         manifest["graph_precisions"] = self.per_graph
         manifest["target"] = self.target
         manifest["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        manifest["derived_from"] = {"precision": "fp32", "manifest_sha256": sha256_file(fp32.root / MANIFEST_NAME),
-                                    "created": fp32.manifest.get("created")}
+        manifest["derived_from"] = derived_from(fp32)
         manifest["files"], manifest["parity"] = {}, None
         bind_graphs(staging, manifest)  # the fp32 graphs' digest was dropped with set_precision_metadata
         write_manifest(staging, manifest)

@@ -61,6 +61,9 @@ def run_quantized(*, source=None, checkpoint, output, precision, force, as_json,
 
         if max_path_error is None:
             raise click.UsageError("--precision auto needs --max-path-error METRES")
+        if options.pop("reuse_graphs", None) is not None:
+            raise click.UsageError("--reuse-graphs applies to a fixed precision; --precision auto builds its "
+                                   "bundle from the graphs it measured")
         result, table = choose_auto(source, checkpoint, output, max_path_error=max_path_error,
                                     min_token_agreement=min_agreement, force=force, progress=progress, **options)
         click.echo(format_table(table), err=as_json)

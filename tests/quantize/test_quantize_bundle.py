@@ -171,6 +171,11 @@ def test_auto_bounds_belong_to_auto(tiny_bundle, tiny_ckpt, tmp_path):
     assert result.exit_code == EXIT_USAGE and "--precision auto needs --max-path-error METRES" in result.stderr
     result = run("export", tiny_ckpt, "-o", tmp_path / "x", "--calibrate-images", tmp_path)
     assert result.exit_code == EXIT_USAGE and "--calibrate-images apply to a reduced precision" in result.stderr
+    result = run("quantize", tiny_bundle, "-o", tmp_path / "x", "--precision", "auto", "--max-path-error", 0.1,
+                 "--ckpt", tiny_ckpt, "--reuse-graphs", tiny_bundle)
+    assert result.exit_code == EXIT_USAGE and ("--reuse-graphs applies to a fixed precision; --precision auto "
+                                               "builds its bundle from the graphs it measured") in result.stderr
+    assert not (tmp_path / "x").exists()
 
 
 def test_auto_keeps_per_graph_the_fastest_precision_that_passes_and_prints_its_table(tiny_bundle, tiny_ckpt, tmp_path):
@@ -187,6 +192,9 @@ def test_auto_keeps_per_graph_the_fastest_precision_that_passes_and_prints_its_t
         passing = [r for r in rows if r["passes"]]
         assert chosen == min(passing, key=lambda r: r["ms"])["precision"]
         assert [r["precision"] for r in rows if r["chosen"]] == [chosen]
+        if chosen != "fp32":  # the measured candidate's graph is built into the bundle, not converted again
+            assert f"{graph}: reused from " in result.stderr, result.stderr
+    assert "not reused" not in result.stderr
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["precision"] == "auto" and manifest["graph_precisions"] == table["choice"]
     assert manifest["parity"]["gates"]["driving"]["checks"]["path_max_m"]["limit"] <= 0.05  # the user's bound applied
