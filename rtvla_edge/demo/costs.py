@@ -1,12 +1,12 @@
 """What a demo run will cost, said before it starts: time, disk, memory; and a refusal when the
 machine cannot take it.
 
-Time comes from per-phase wall times measured on a reference machine (`REFERENCE`, filled from a
-cold `rtvla-edge demo` run and stamped with it), scaled by a quick probe of this machine (~0.3 s):
-a single-threaded Python loop for the phases that are mostly tracing and graph rewriting (torch's
-exporter, onnxscript's optimizer), a single-threaded fp32 GEMM for the phases that are mostly
-arithmetic (random init, parity runs, profiling; they use every core, and the machines this is
-for have two). Profiling is not estimated but budgeted: it gets what the
+Time comes from per-phase wall times measured on a reference machine of this CPU's int8 kind
+(`demo.reference`, each filled from a cold `rtvla-edge demo` run and stamped with it), scaled by a
+quick probe of this machine (~0.3 s): a single-threaded Python loop for the phases that are mostly
+tracing and graph rewriting (torch's exporter, onnxscript's optimizer), a single-threaded fp32
+GEMM for the phases that are mostly arithmetic (random init, parity runs, profiling; they use
+every core, and the machines this is for have two). Profiling is not estimated but budgeted: it gets what the
 other phases leave of the demo's budget, and at least its minimum (one timed run per teacher mode).
 
 Disk is the size of the artefacts not cached yet, from the parameter counts (fp32: 4 bytes per

@@ -1,15 +1,21 @@
-"""The cold-run figures `demo.costs.estimate` scales: one measured `rtvla-edge demo` run.
+"""The cold-run figures `demo.costs.estimate` scales: one measured `rtvla-edge demo` run per CPU kind.
 
-Source: the cold run named in `stamp` (`RTVLA_EDGE_CACHE=<empty dir> rtvla-edge demo`), its
-per-step wall times and its peak RSS (`/usr/bin/time -v`); its output is
-benchmarks/results/demo.txt. The probe is `costs.probe_machine` on
-the same machine. Re-measure and replace all of it together when a phase changes.
+Source: the cold run named in each `stamp` (`RTVLA_EDGE_CACHE=<empty dir> rtvla-edge demo`), its
+per-step wall times and its peak RSS (`/usr/bin/time -v`); the probe is `costs.probe_machine` on
+the same machine. Re-measure and replace a reference all together when a phase changes.
+
+Why one per CPU kind and not one scaled: the probe scales speed, but the int8 recipe itself differs
+by CPU (runtime/cpu.py). On an AVX2-only CPU the driving graph carries 7-bit weights, its all-int8
+graph misses the gate's budget, and the derivation searches for the nodes to keep fp32: 142.8 s
+there against 39.1 s on the AMX Xeon, where no search runs, far beyond the two probes' ratio.
 """
 
 from rtvla_edge.demo.costs import Phase, Probe, Reference
 
-REFERENCE = Reference(
+XEON_AMX = Reference(
     machine="Intel Xeon, 2 cores (AVX-512, AMX)",
+    # Before the int4 derivation reused the int8 one's graphs (its 46.0 s is now ~10-25 s) and the
+    # grouped search: the student lane, which it over-estimates, is not the longer lane there.
     stamp="cold run 2026-12-15T13:30Z, the side-by-side lanes and the int8/int4 rows; "
           "other processes used 2% of the machine's CPU meanwhile; probe measured at its start",
     probe=Probe(python_mops=35.0, gemm_gflops=170.0),
@@ -35,3 +41,33 @@ REFERENCE = Reference(
     teacher_parameters=939_599_108,
     others_cpu_share=0.02,
 )
+
+EPYC_AVX2 = Reference(
+    machine="AMD EPYC, 2 cores (AVX2; no VNNI, AMX)",
+    stamp="cold run 2026-12-18T16:12Z (benchmarks/results/demo-amd-epyc-s6.txt), the grouped int8 search and "
+          "the int4 reuse; other processes used 1% of the machine's CPU meanwhile; probe measured at its start",
+    probe=Probe(python_mops=25.0, gemm_gflops=95.0),
+    phases=(
+        Phase("student init", 2.7, "gemm", "student checkpoint", "student"),
+        Phase("student export", 93.3, "python", "student bundle", "student"),
+        Phase("student validate", 9.0, "gemm", None, "student"),
+        Phase("student int8", 142.8, "gemm", "student int8 bundle", "student"),
+        Phase("student int4", 23.6, "gemm", "student int4 bundle", "student"),
+        Phase("teacher init", 20.7, "gemm", "teacher checkpoint", "teacher"),
+        Phase("teacher export", 274.6, "python", "teacher bundle", "teacher"),
+    ),
+    profile_min_s=126.3,  # what profiling took in that run, as XEON_AMX's
+    peak_rss_cold_bytes=9_458_512 * 1024,
+    peak_rss_warm_bytes=9_458_512 * 1024,
+    teacher_parameters=939_599_108,
+    others_cpu_share=0.01,
+)
+
+# By runtime.cpu's int8 fast path. "none" (no AVX2) has no measured run: the AVX2 one is nearest, as
+# it too runs the search; a VNNI CPU derives as the AMX one does (8-bit weights, no search needed).
+REFERENCES = {"amx": XEON_AMX, "vnni": XEON_AMX, "avx2": EPYC_AVX2, "none": EPYC_AVX2}
+
+
+def reference_for(int8_fast_path: str) -> Reference:
+    """The measured run whose int8 recipe this CPU's matches (runtime.cpu.cpu_int8_support)."""
+    return REFERENCES[int8_fast_path]
