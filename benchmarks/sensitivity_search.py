@@ -24,6 +24,7 @@ from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.quantize.convert import SWEEP_REFERENCE_SAMPLES
 from rtvla_edge.quantize.calibration import calibration_feeds
 from rtvla_edge.quantize.driving import quantize_driving_int8
+from rtvla_edge.runtime.cpu import cpu_int8_support
 from rtvla_edge.runtime.manifest import open_bundle
 
 
@@ -55,7 +56,7 @@ def main() -> None:
                          "budget": recipe["budget"], "skipped": search.get("skipped")})
             progress(f"  {recipe['seconds']} s, kept {rows[-1]['kept_fp32']}, measured {search.get('evaluations')}")
     record = {"stamp": stamp(threads=2, providers=["CPUExecutionProvider"], precision="int8",
-                             machine_load=contention.stop()), "bundle": str(bundle.root),
+                             machine_load=contention.stop(), cpu_int8=cpu_int8_support()), "bundle": str(bundle.root),
               "calibration_samples": args.calibration_samples, "rows": rows}
     if args.save:
         Path(args.save).write_text(json.dumps(record, indent=1))
@@ -66,7 +67,8 @@ def report(record: dict) -> str:
     rows = record["rows"]
     lines = [format_stamp(record["stamp"]),
              f"budget {rows[0]['budget']}; {record['calibration_samples']} calibration frames, the first "
-             f"{SWEEP_REFERENCE_SAMPLES} the reference; other processes' CPU share "
+             f"{SWEEP_REFERENCE_SAMPLES} the reference; CPU int8: "
+             f"{record['stamp'].get('cpu_int8', {}).get('int8_fast_path', 'not recorded')}; other processes' CPU share "
              f"{record['stamp']['machine_load']['others_cpu_share']}; each row one whole pass, in turn"]
     for row in rows:
         e, measured = row["errors"], row["evaluations"] or {}
