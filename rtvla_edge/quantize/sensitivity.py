@@ -2,8 +2,10 @@
 
 The question the int8 pass asks: the shortest list of nodes that, kept fp32, brings the whole graph
 within its budget. Ranking every node by its error alone (one graph per node) answers it, but costs
-one session and frames per node: rtvla-small's 97 matrices took 264 s on the AVX2 EPYC, the bulk of
-a cold demo, although only ~5 of them end up kept.
+one session and frames per node: for rtvla-small's 97 matrices on the AVX2 EPYC that was most of
+the int8 derivation in a cold demo (263.6 s), although only 5 of them end up kept. With this search
+the whole pass took 76.2 s against the full sweep's 107.8 s (both with candidates as graph files;
+benchmarks/sensitivity_search.py), keeping 5 nodes either way, 4 of them the same.
 
 The search measures groups first and splits only what may hold the next-ranked node:
 
@@ -16,7 +18,7 @@ The search measures groups first and splits only what may hold the next-ranked n
                                    as k needs), then the smallest passing k by bisection between the
                                    last failing and the first passing
 
-Why it ranks what the full sweep ranks: errors grow with the nodes at int8 (a group's share is at
+Why it ranks nearly what the full sweep ranks: errors grow with the nodes at int8 (a group's share is at
 least about its worst member's), so a group whose share is below the next ranked node's rarely holds
 a node above it. Where it does (errors of a group's members can cancel), that node is ranked later
 than the full sweep would, and the keep length grows; the budget still holds, because the keep
