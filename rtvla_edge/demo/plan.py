@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from rtvla_edge.demo.costs import Estimate, check_resources, estimate, probe_machine
 from rtvla_edge.demo.pipeline import STUDENTS, TEACHER, demo_root, missing_artefacts
-from rtvla_edge.demo.reference import reference_for
+from rtvla_edge.demo.reference import REFERENCES
 from rtvla_edge.runtime.cpu import cpu_int8_support
 
 
@@ -23,7 +23,7 @@ def model_sizes() -> dict[str, int]:
 def plan_demo(budget_s: float, *, check: bool = True) -> Estimate:
     """Probe this machine, estimate the run, and refuse it (ResourceError) when disk or memory lack."""
     root = demo_root()
-    reference = reference_for(cpu_int8_support()["int8_fast_path"])
+    reference = REFERENCES[cpu_int8_support()["int8_fast_path"]]  # the run whose int8 recipe matches
     plan = estimate(reference, probe_machine(), missing_artefacts(root), model_sizes(), budget_s)
     if check:
         check_resources(plan, root)

@@ -66,8 +66,3 @@ EPYC_AVX2 = Reference(
 # By runtime.cpu's int8 fast path. "none" (no AVX2) has no measured run: the AVX2 one is nearest, as
 # it too runs the search; a VNNI CPU derives as the AMX one does (8-bit weights, no search needed).
 REFERENCES = {"amx": XEON_AMX, "vnni": XEON_AMX, "avx2": EPYC_AVX2, "none": EPYC_AVX2}
-
-
-def reference_for(int8_fast_path: str) -> Reference:
-    """The measured run whose int8 recipe this CPU's matches (runtime.cpu.cpu_int8_support)."""
-    return REFERENCES[int8_fast_path]

@@ -121,11 +121,11 @@ def _reusable_graphs(others, fp32, per_graph: dict[str, str]) -> dict:
 
     if others is None:
         return {}
-    found = {}
+    found, expected = {}, derived_from(fp32)["manifest_sha256"]
     for other in [others] if isinstance(others, (str, Path)) else others:
         bundle = open_bundle(other)
         made_from = (bundle.manifest.get("derived_from") or {}).get("manifest_sha256")
-        if made_from != derived_from(fp32)["manifest_sha256"]:
+        if made_from != expected:
             raise BundleError(f"--reuse-graphs {other}: expected a bundle derived from {fp32.root} as it is now, "
                               f"found one derived from {'another fp32 bundle' if made_from else 'none'}")
         for graph, precision in per_graph.items():

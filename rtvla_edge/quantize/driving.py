@@ -130,7 +130,8 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         search = None if within_budget(all_int8_errors, budget) else \
             search_fp32_keep(candidates, share_alone, meets_budget, group_size)
         kept_nodes = search.ranking[:search.kept] if search else []
-        final = int8_nodes(set(candidates) - set(kept_nodes))
+        int8_names = [name for name in candidates if name not in kept_nodes]
+        final = int8_nodes(int8_names)
         biases_fused = fuse_bias_into_integer_matmul(final)
         errors = evaluate(final)  # what the written file computes
         onnx.load_external_data_for_model(final, str(tmp))  # the written graph holds its weights
@@ -140,7 +141,6 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     op_types = {node.name: node.op_type for node in prepared.graph.node}
     shapes = {t.name: list(t.dims) for t in prepared.graph.initializer}
     weight_shape = {node.name: shapes.get(node.input[1]) for node in prepared.graph.node if len(node.input) > 1}
-    int8_names = [name for name in candidates if name not in kept_nodes]
     return {
         "precision": "int8",
         "format": "QDQ (onnxruntime fuses it into MatMulIntegerToFloat / QGemm); MatMul + bias as MatMulIntegerToFloat",
