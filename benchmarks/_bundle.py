@@ -26,7 +26,7 @@ def bench_dir() -> Path:
 
 def default_bundle(profile: str = DEFAULT_PROFILE, *, rebuild: bool = False) -> Path:
     """A verified bundle of `profile` at seed 0, exported on first use (about a minute for rtvla-small)."""
-    from rtvla_edge.errors import BundleError
+    from rtvla_edge.core.errors import BundleError
     from rtvla_edge.runtime.manifest import open_bundle
 
     directory = bench_dir()
@@ -37,8 +37,8 @@ def default_bundle(profile: str = DEFAULT_PROFILE, *, rebuild: bool = False) -> 
             return bundle
         except BundleError as exc:  # a stale or broken cache is rebuilt, and said so
             progress(f"cached bundle {bundle} is unusable ({exc}); re-exporting")
-    from rtvla_edge.bundle import export_bundle
-    from rtvla_edge.checkpoint import init_checkpoint
+    from rtvla_edge.exporters.bundle import export_bundle
+    from rtvla_edge.models.checkpoint import init_checkpoint
 
     directory.mkdir(parents=True, exist_ok=True)
     checkpoint = directory / f"{profile}.pt"

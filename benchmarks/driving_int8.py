@@ -64,7 +64,7 @@ def torch_bf16_peer(checkpoint: Path, feed: dict, threads: int, runs: int, cpu: 
         import torch
     except ModuleNotFoundError:
         return {"skipped": "torch is not installed (pip install 'rtvla-edge[export]')"}
-    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.models.checkpoint import load_checkpoint
 
     torch.set_num_threads(threads)
     model = load_checkpoint(checkpoint).model.eval()

@@ -48,7 +48,7 @@ def main() -> None:
     import onnxruntime as ort
 
     from rtvla_edge.quantize.language import quantize_weights
-    from rtvla_edge.runtime.language import KVDecoder
+    from rtvla_edge.runtime.kv_decoder import KVDecoder
     from rtvla_edge.runtime.manifest import open_bundle
     from rtvla_edge.runtime.session import SessionConfig, session_options
 

@@ -37,6 +37,7 @@ import torch
 
 from _bundle import default_bundle, progress
 from _stamp import format_stamp, stamp
+from rtvla_edge.core.scenes import ego_state, synthetic_frame
 from rtvla_edge.fleet import EngineOptions, ResultsFile, explain_logs
 from rtvla_edge.fleet.explainer import ROW_FORMAT, FrameExplainer
 from rtvla_edge.fleet.logs import bundle_manifest_sha256
@@ -45,7 +46,6 @@ from rtvla_edge.runtime.carla_agent import as_recorded
 from rtvla_edge.runtime.cpu import feature_summary
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.recorder import Recorder
-from rtvla_edge.scenes import ego_state, synthetic_frame
 
 RUNS = {"local 1x1": ("local", 1, 1), "local 1x2": ("local", 1, 2), "ray 1x2": ("ray", 1, 2), "ray 2x1": ("ray", 2, 1)}
 
@@ -115,11 +115,11 @@ def append_rate(root: Path, rows: int = 2000, per_batch: int = 4) -> float:
 def distill_runs(root: Path, student: str, teacher: str, samples: int, steps: int, batch: int) -> dict:
     from click.testing import CliRunner
 
-    from rtvla_edge.checkpoint import init_checkpoint
     from rtvla_edge.cli import main
     from rtvla_edge.distill.schedule import TrainOptions
     from rtvla_edge.distill.trainer import distill_files
     from rtvla_edge.fleet.teacher_targets import teacher_targets
+    from rtvla_edge.models.checkpoint import init_checkpoint
 
     result = CliRunner().invoke(main, ["distill-data", "--synthetic", str(samples), "-o", str(root / "data"),
                                        "--student-profile", student, "--teacher-profile", teacher])

@@ -27,11 +27,11 @@ import numpy as np
 
 from _bundle import bench_dir, default_bundle
 from _stamp import format_stamp, stamp
-from rtvla_edge.parity_runs import driving_feed
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.runtime.cpu import cpu_int8_support
 from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.session import SessionConfig, open_session
+from rtvla_edge.validate.parity_runs import driving_feed
 
 ACCURACY_FRAMES = 4
 

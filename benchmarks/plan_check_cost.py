@@ -20,10 +20,10 @@ import numpy as np
 
 from _bundle import default_bundle
 from _stamp import format_stamp, stamp
+from rtvla_edge.core.scenes import synthetic_frame
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.runtime.driving import DrivingRunner, check_waypoints
 from rtvla_edge.runtime.session import physical_cores
-from rtvla_edge.scenes import synthetic_frame
 
 
 def main() -> None:

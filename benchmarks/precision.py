@@ -48,7 +48,7 @@ PROMPT, NEW_TOKENS = 96, 64  # the speed goal's generation: prompt + 64 greedy t
 def derived_bundles(fp32: Path, checkpoint: Path, rebuild: bool) -> tuple[dict[str, Path], dict[str, str]]:
     """The int8 and int4 bundles through the gated path; a precision whose gate fails is still timed,
     from an ungated copy of the same graphs, and its row says the gate failed and why."""
-    from rtvla_edge.errors import ParityError
+    from rtvla_edge.core.errors import ParityError
     from rtvla_edge.quantize.bundle import quantize_bundle
 
     bundles, failed = {"fp32": fp32}, {}
@@ -70,34 +70,29 @@ def ungated_copy(fp32_dir: Path, out: Path, precision: str, report, checkpoint: 
     """The precision's graphs and a manifest, for timing only; gates.json holds the failed report."""
     import shutil
 
-    from rtvla_edge.bundle import write_manifest
-    from rtvla_edge.checkpoint import load_checkpoint
-    from rtvla_edge.quantize.bundle import copy_extras
+    from rtvla_edge.models.checkpoint import load_checkpoint
     from rtvla_edge.quantize.calibration import Calibration
-    from rtvla_edge.quantize.convert import DecoderSource, convert_graph, describe_graph, set_precision_metadata
-    from rtvla_edge.quantize.gates import limits_for, limits_profile
+    from rtvla_edge.quantize.convert import DecoderSource, convert_graph
+    from rtvla_edge.quantize.derive import write_derived
     from rtvla_edge.quantize.precision import GRAPH_PRECISION
-    from rtvla_edge.runtime.binding import bind_graphs
+    from rtvla_edge.validate.tolerances import limits_for, reference_profile
 
     fp32 = open_bundle(fp32_dir)
     loaded = load_checkpoint(checkpoint)
-    decoder, profile = loaded.model.decoder, limits_profile(loaded, None)
+    profile = reference_profile(loaded, None)
+    decoder = DecoderSource.of(loaded.model.decoder, fp32)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir()
-    copy_extras(fp32, out)
-    calibration = Calibration(fp32.manifest, None, 32)
-    manifest = json.loads(json.dumps(fp32.manifest))
-    for graph, graph_precision in GRAPH_PRECISION[precision].items():
-        entry = manifest["graphs"][graph]
-        # the gate's own limits, as the derivation used: the graphs that failed it, not others
-        recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], out / entry["file"], calibration,
-                               limits_for(profile, graph_precision), decoder=DecoderSource.of(decoder, fp32))
-        describe_graph(entry, graph_precision, recipe)
-        set_precision_metadata(out / entry["file"], graph_precision)  # drops the fp32 manifest's digest
-    manifest.update(precision=precision, files={}, parity={"passed": False, "kind": "ungated copy for timing"})
     (out / "gates.json").write_text(json.dumps(report.to_json(), indent=2))
-    bind_graphs(out, manifest)
-    write_manifest(out, manifest)
+    calibration = Calibration(fp32.manifest, None, 32)
+
+    def make_graph(graph: str, graph_precision: str, destination: Path) -> dict:
+        # the gate's own limits, as the derivation used: the graphs that failed it, not others
+        return convert_graph(graph, graph_precision, fp32.path(graph), destination, calibration,
+                             limits_for(profile, graph_precision), decoder=decoder)
+
+    write_derived(fp32, out, GRAPH_PRECISION[precision], make_graph, calibration, precision=precision,
+                  parity={"passed": False, "kind": "ungated copy for timing"})
 
 
 class Decoding:
@@ -251,8 +246,8 @@ def main() -> None:
 
 def bf16_peer(checkpoint: Path, bundle, threads: int) -> dict:
     from driving_int8 import torch_bf16_peer
-    from rtvla_edge.parity_runs import driving_feed
     from rtvla_edge.runtime.cpu import cpu_int8_support
+    from rtvla_edge.validate.parity_runs import driving_feed
 
     feed = driving_feed(bundle, 1, None)
     return torch_bf16_peer(checkpoint, feed, threads, 20, cpu_int8_support())

@@ -30,10 +30,10 @@ import numpy as np
 
 from _bundle import default_bundle
 from _stamp import format_stamp, stamp
+from rtvla_edge.core.scenes import synthetic_frame
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.preprocess import Preprocessor
 from rtvla_edge.runtime.session import physical_cores
-from rtvla_edge.scenes import synthetic_frame
 
 TARGET_FRACTION = 0.05
 

@@ -19,10 +19,10 @@ from pathlib import Path
 
 from _bundle import default_bundle, progress
 from _stamp import format_stamp, stamp
-from rtvla_edge.profiles import load_profile
+from rtvla_edge.core.profiles import load_profile
 from rtvla_edge.profiling.stamp import CpuContention
-from rtvla_edge.quantize.convert import SWEEP_REFERENCE_SAMPLES
 from rtvla_edge.quantize.calibration import calibration_feeds
+from rtvla_edge.quantize.convert import SWEEP_REFERENCE_SAMPLES
 from rtvla_edge.quantize.driving import quantize_driving_int8
 from rtvla_edge.runtime.cpu import cpu_int8_support
 from rtvla_edge.runtime.manifest import open_bundle

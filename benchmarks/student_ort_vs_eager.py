@@ -21,9 +21,9 @@ from _stamp import format_stamp, stamp
 from rtvla_edge.profiling.eager import EagerDriving
 from rtvla_edge.profiling.modes import StudentModes
 from rtvla_edge.profiling.stamp import CpuContention
-from rtvla_edge.profiling.targets import load_target
 from rtvla_edge.profiling.timing import measure
 from rtvla_edge.runtime.session import physical_cores
+from rtvla_edge.runtime.targets import load_target
 
 MIN_ITERS = 20
 

@@ -5,7 +5,7 @@
 
 A thin front to `rtvla_edge.profiling.harness.run_profile` (what `rtvla-edge profile` runs), printing
 only the ratios: teacher p50 / student p50 per mode, from the same report. Default teacher: the
-true-size `simlingo` from the artefact cache (`rtvla_edge.profiling.cache`), exported on first use.
+true-size `simlingo` from the artefact cache (`rtvla_edge.exporters.cache`), exported on first use.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import json
 import sys
 
 from _bundle import default_bundle
-from rtvla_edge.profiling.cache import cached_artefacts
+from rtvla_edge.exporters.cache import cached_artefacts
 from rtvla_edge.profiling.harness import ProfileOptions, run_profile
 from rtvla_edge.profiling.report import stamp_lines
 

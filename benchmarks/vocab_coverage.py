@@ -26,8 +26,9 @@ from pathlib import Path
 
 from _stamp import format_stamp, stamp
 from commentary_text import PhraseSplit, utterances
-from rtvla_edge.config import LanguageConfig
-from rtvla_edge.vocab.build import build_vocabulary, coverage, load_tokenizer
+from rtvla_edge.core.config import LanguageConfig
+from rtvla_edge.runtime.tokenizer import load_tokenizer
+from rtvla_edge.vocab.build import build_vocabulary, coverage
 
 DEFAULT_TOKENIZER = Path(__file__).resolve().parents[2] / "shared" / "data" / "qwen2-tokenizer.json"
 MODEL_VOCAB = 151655

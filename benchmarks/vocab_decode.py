@@ -41,8 +41,9 @@ DEFAULT_TOKENIZER = Path(__file__).resolve().parents[2] / "shared" / "data" / "q
 
 
 def commentary_vocabulary(tokenizer_path: Path, size: int, directory: Path) -> Path:
-    from rtvla_edge.config import LanguageConfig
-    from rtvla_edge.vocab.build import build_vocabulary, load_tokenizer
+    from rtvla_edge.core.config import LanguageConfig
+    from rtvla_edge.runtime.tokenizer import load_tokenizer
+    from rtvla_edge.vocab.build import build_vocabulary
 
     path = directory / f"vocab-{size}.json"
     tokenizer = load_tokenizer(tokenizer_path)
@@ -56,8 +57,8 @@ def commentary_vocabulary(tokenizer_path: Path, size: int, directory: Path) -> P
 
 def pruned_bundle(tokenizer: Path, size: int) -> Path:
     """rtvla-small exported with a `size`-id vocabulary, re-exported when the cached one differs."""
-    from rtvla_edge.errors import BundleError, VocabError
-    from rtvla_edge.vocab import load_vocabulary
+    from rtvla_edge.core.errors import BundleError, VocabError
+    from rtvla_edge.runtime.vocabulary import load_vocabulary
 
     default_bundle()  # also makes the seed-0 checkpoint both bundles come from
     directory = bench_dir()
@@ -69,7 +70,7 @@ def pruned_bundle(tokenizer: Path, size: int) -> Path:
             return bundle
     except (BundleError, VocabError) as exc:  # a missing or stale cache is rebuilt, and said so
         progress(f"cached bundle {bundle} is unusable ({exc}); exporting")
-    from rtvla_edge.bundle import export_bundle
+    from rtvla_edge.exporters.bundle import export_bundle
 
     export_bundle(directory / "rtvla-small.pt", bundle, samples=1, force=True, tokenizer=tokenizer, vocab=vocab_path,
                   progress=progress)
@@ -88,13 +89,14 @@ def int4_bundle(source: Path) -> Path:
     """
     import shutil
 
-    from rtvla_edge.bundle import write_manifest
-    from rtvla_edge.checkpoint import load_checkpoint
-    from rtvla_edge.errors import BundleError
+    from rtvla_edge.core.errors import BundleError
+    from rtvla_edge.core.paths import sha256_file
+    from rtvla_edge.exporters.manifest import write_manifest
+    from rtvla_edge.models.checkpoint import load_checkpoint
     from rtvla_edge.quantize.convert import DecoderSource, convert_graph, describe_graph, set_precision_metadata
     from rtvla_edge.quantize.language import DECODER_LAYOUT
     from rtvla_edge.runtime.binding import bind_graphs
-    from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
+    from rtvla_edge.runtime.manifest import MANIFEST_NAME
 
     out = source.with_name(source.name + "-int4-decoder")
     source_hash = sha256_file(source / MANIFEST_NAME)

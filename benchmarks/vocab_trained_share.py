@@ -48,7 +48,8 @@ def main() -> None:
 
     from rtvla_edge.models.decoder import greedy_generate
     from rtvla_edge.quantize.judge import GGUF_NAME, gguf_path, load_trained_decoder
-    from rtvla_edge.vocab.build import build_vocabulary, coverage, tokenizer_from_json
+    from rtvla_edge.runtime.tokenizer import tokenizer_from_json
+    from rtvla_edge.vocab.build import build_vocabulary, coverage
 
     path = gguf_path()
     if path is None:

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from rtvla_edge.core.profiles import load_profile
 from rtvla_edge.models import init_random
-from rtvla_edge.profiles import load_profile
 
 SHARED_TOKENIZER = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "qwen2-tokenizer.json"
 
@@ -24,7 +24,7 @@ def tiny_student():
 
 @pytest.fixture(scope="session")
 def tiny_ckpt(tmp_path_factory) -> Path:
-    from rtvla_edge.checkpoint import init_checkpoint
+    from rtvla_edge.models.checkpoint import init_checkpoint
 
     path = tmp_path_factory.mktemp("ckpt") / "rtvla-tiny.pt"
     init_checkpoint("rtvla-tiny", path, seed=0)
@@ -34,7 +34,7 @@ def tiny_ckpt(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_export(tmp_path_factory, tiny_ckpt):
     """ExportResult of the tiny student, with the shared Qwen2 tokenizer when it is present."""
-    from rtvla_edge.bundle import export_bundle
+    from rtvla_edge.exporters.bundle import export_bundle
 
     out = tmp_path_factory.mktemp("bundles") / "tiny"
     tokenizer = SHARED_TOKENIZER if SHARED_TOKENIZER.is_file() else None

@@ -8,9 +8,8 @@ import pickle
 import pytest
 import torch
 
-from rtvla_edge.checkpoint import FORMAT, init_checkpoint, load_checkpoint, save_checkpoint
-from rtvla_edge.config import to_dict
-from rtvla_edge.errors import (
+from rtvla_edge.core.config import to_dict
+from rtvla_edge.core.errors import (
     CheckpointError,
     CheckpointNotFoundError,
     CheckpointTruncatedError,
@@ -21,8 +20,9 @@ from rtvla_edge.errors import (
     UnknownProfileError,
     UnsafeCheckpointError,
 )
+from rtvla_edge.core.profiles import load_profile
 from rtvla_edge.models import build_model
-from rtvla_edge.profiles import load_profile
+from rtvla_edge.models.checkpoint import FORMAT, init_checkpoint, load_checkpoint, save_checkpoint
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ from click.testing import CliRunner
 
 import rtvla_edge
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, EXIT_PARITY, EXIT_USAGE, main
-from rtvla_edge.errors import CheckpointNotFoundError, ParityError
-from rtvla_edge.profiles import builtin_profile_names
+from rtvla_edge.core.errors import CheckpointNotFoundError, ParityError
+from rtvla_edge.core.profiles import builtin_profile_names
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def test_exit_code_constants():
 
 
 def test_init_writes_an_untrained_checkpoint(ckpt):
-    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.models.checkpoint import load_checkpoint
 
     meta = load_checkpoint(ckpt).metadata
     assert meta["trained"] is False and meta["seed"] == 3 and meta["profile"] == "rtvla-tiny"
@@ -107,8 +107,8 @@ def test_profiles_json():
 
 
 def test_info(ckpt):
-    from rtvla_edge.checkpoint import load_checkpoint
-    from rtvla_edge.stats import count_parameters
+    from rtvla_edge.models.checkpoint import load_checkpoint
+    from rtvla_edge.models.stats import count_parameters
 
     params = count_parameters(load_checkpoint(ckpt).model)
     result = run("info", ckpt)
@@ -121,7 +121,7 @@ def test_info(ckpt):
 
 
 def test_info_bare_state_dict_needs_profile(ckpt, tmp_path):
-    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.models.checkpoint import load_checkpoint
 
     path = tmp_path / "bare.pt"
     torch.save(load_checkpoint(ckpt).model.state_dict(), path)

@@ -8,10 +8,11 @@ import os
 import pytest
 from click.testing import CliRunner
 
-from rtvla_edge.bundle import OPSETS, export_bundle
-from rtvla_edge.checkpoint import init_checkpoint
 from rtvla_edge.cli import EXIT_USAGE, EXPORT_OPSETS, main
-from rtvla_edge.errors import CheckpointNotFoundError, ConfigError, ExportError
+from rtvla_edge.core.errors import CheckpointNotFoundError, ConfigError, ExportError
+from rtvla_edge.exporters.bundle import export_bundle
+from rtvla_edge.exporters.manifest import OPSETS
+from rtvla_edge.models.checkpoint import init_checkpoint
 
 
 def run(*args):

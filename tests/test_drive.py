@@ -12,9 +12,9 @@ import pytest
 from click.testing import CliRunner
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, EXIT_USAGE, main
-from rtvla_edge.drive import drive
-from rtvla_edge.errors import ImageFolderError, OutputWriteError, VideoReadError
-from rtvla_edge.scenes import synthetic_frame
+from rtvla_edge.core.errors import ImageFolderError, OutputWriteError, VideoReadError
+from rtvla_edge.core.scenes import synthetic_frame
+from rtvla_edge.offline.drive import drive
 
 FRAMES = 5
 WIDTH, HEIGHT = 256, 128  # any size drives; small keeps the test fast
@@ -142,5 +142,5 @@ def test_bad_arguments(frame_folder, tiny_bundle):
 
 
 def test_drive_and_explain_import_without_torch_or_onnx():
-    code = "import sys; sys.modules['torch'] = sys.modules['onnx'] = None; import rtvla_edge.drive, rtvla_edge.explain"
+    code = "import sys; sys.modules['torch'] = sys.modules['onnx'] = None; import rtvla_edge.offline.drive, rtvla_edge.offline.explain"
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -9,14 +9,14 @@ import pytest
 from click.testing import CliRunner
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, EXIT_USAGE, main
-from rtvla_edge.errors import InputError, LogFormatError
-from rtvla_edge.explain import explain_frame, explain_log, parse_frames
+from rtvla_edge.core.errors import InputError, LogFormatError
+from rtvla_edge.core.scenes import ego_state, synthetic_frame
+from rtvla_edge.offline.explain import explain_frame, explain_log, parse_frames
 from rtvla_edge.runtime.carla_agent import as_recorded
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.log_reader import load_log
 from rtvla_edge.runtime.recorder import Recorder
-from rtvla_edge.scenes import ego_state, synthetic_frame
 
 FRAMES = 4
 MAX_TOKENS = 6

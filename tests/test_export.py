@@ -10,17 +10,18 @@ import onnx
 import pytest
 from click.testing import CliRunner
 
-from rtvla_edge.bundle import export_bundle
 from rtvla_edge.cli import EXIT_ERROR, EXIT_PARITY, main
-from rtvla_edge.errors import (
+from rtvla_edge.core.errors import (
     BundleIntegrityError,
     CheckpointTruncatedError,
     ImageFolderError,
     OutputDirError,
     ParityError,
 )
+from rtvla_edge.core.paths import sha256_file
+from rtvla_edge.exporters.bundle import export_bundle
 from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.manifest import open_bundle, sha256_file
+from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.session import SessionConfig, open_session
 
 from tests.decoder_feeds import decoder_feed

@@ -9,11 +9,12 @@ import onnx
 import pytest
 import torch
 
-from rtvla_edge.bundle import export_bundle
-from rtvla_edge.checkpoint import init_checkpoint
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.errors import InputError
+from rtvla_edge.core.paths import sha256_file
+from rtvla_edge.exporters.bundle import export_bundle
+from rtvla_edge.models.checkpoint import init_checkpoint
 from rtvla_edge.models.teacher import speed_text_ids
-from rtvla_edge.runtime.manifest import open_bundle, sha256_file
+from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.teacher import TeacherRunner
 
 from tests.decoder_feeds import decoder_feed
@@ -198,8 +199,8 @@ def test_parity_from_one_shared_prefix_still_catches_a_wrong_part(teacher_export
     disagrees with the checkpoint in any part must still fail where that part acts."""
     import copy
 
-    from rtvla_edge.parity_runs import teacher_parity
-    from rtvla_edge.profiles import load_profile
+    from rtvla_edge.core.profiles import load_profile
+    from rtvla_edge.validate.parity_runs import teacher_parity
 
     model = copy.deepcopy(teacher_ckpt[1])
     with torch.no_grad():

@@ -16,13 +16,13 @@ import pytest
 from click.testing import CliRunner
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_USAGE, main
-from rtvla_edge.errors import UnknownProfileError
+from rtvla_edge.core.errors import UnknownProfileError
+from rtvla_edge.core.paths import sha256_file
+from rtvla_edge.exporters.cache import cached_artefacts
 from rtvla_edge.profiling import timing as timing_module
-from rtvla_edge.profiling.cache import cached_artefacts
-from rtvla_edge.profiling.targets import load_target
 from rtvla_edge.profiling.timing import measure
 from rtvla_edge.profiling.trace import summarize_trace
-from rtvla_edge.runtime.manifest import sha256_file
+from rtvla_edge.runtime.targets import load_target
 
 MODES = ("student_vision", "student_vision_language", "student_eager", "teacher_vision", "teacher_kv", "teacher_shipped")
 ITERS, WARMUP, TOKENS = 3, 1, 4
@@ -211,8 +211,8 @@ def test_patch_rope_pass_keeps_the_driving_graph_s_outputs(tiny_bundle, tmp_path
     """The graph pass offered to the exporter (it shortens the driving graph by 12 nodes per q and k)."""
     import onnx
 
+    from rtvla_edge.core.profiles import load_profile
     from rtvla_edge.exporters.passes import fuse_patch_rope
-    from rtvla_edge.profiles import load_profile
 
     model = onnx.load(str(tiny_bundle / "driving.onnx"))
     before = len(model.graph.node)

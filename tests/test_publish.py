@@ -17,9 +17,10 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from rtvla_edge.bundle import check_output_dir, export_bundle
 from rtvla_edge.cli import main
-from rtvla_edge.errors import OutputDirError
+from rtvla_edge.core.errors import OutputDirError
+from rtvla_edge.exporters.bundle import export_bundle
+from rtvla_edge.exporters.publishing import check_output_dir
 from rtvla_edge.publish import check_target, remove_stale, staging, swap_in
 from rtvla_edge.runtime.manifest import is_bundle_dir
 
@@ -151,7 +152,7 @@ def test_a_signal_during_export_removes_the_staging_directory(tmp_path, tiny_ckp
     once its staging directory exists."""
     out = tmp_path / "bundle"
     code = textwrap.dedent(f"""
-        from rtvla_edge.bundle import export_bundle
+        from rtvla_edge.exporters.bundle import export_bundle
         export_bundle({str(tiny_ckpt)!r}, {str(out)!r}, samples=1)
     """)
     repo = Path(__file__).resolve().parents[1]

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from rtvla_edge.errors import ExportError
+from rtvla_edge.core.errors import ExportError
 from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec
 from rtvla_edge.exporters.side_by_side import ForkedExport
 

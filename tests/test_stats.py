@@ -6,10 +6,10 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from rtvla_edge.config import StudentConfig
+from rtvla_edge.core.config import StudentConfig
+from rtvla_edge.core.profiles import builtin_profile_names, load_profile
 from rtvla_edge.models import build_model
-from rtvla_edge.profiles import builtin_profile_names, load_profile
-from rtvla_edge.stats import count_parameters, frame_gflops, meta_model, model_stats, profile_summaries
+from rtvla_edge.models.stats import count_parameters, frame_gflops, meta_model, model_stats, profile_summaries
 
 TINY = ["rtvla-tiny", "simlingo-tiny"]
 

@@ -5,10 +5,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from rtvla_edge.errors import ConfigError
+from rtvla_edge.core.errors import ConfigError
+from rtvla_edge.core.profiles import load_profile
 from rtvla_edge.models import build_model
 from rtvla_edge.models.teacher import DRIVING_PROMPT_IDS, WAYPOINTS_IDS, pixel_shuffle, speed_text_ids
-from rtvla_edge.profiles import load_profile
 
 TOKENIZER = Path("/work/shared/data/qwen2-tokenizer.json")
 

@@ -8,10 +8,10 @@
     reference.py the per-phase figures of a measured cold run
     plan.py      what a run here must build, and its estimate
     pipeline.py  the two build lanes side by side, then profiling
-    cli.py       the click command
+    (the `demo` command: rtvla_edge/cli/demo.py)
 
-Names resolve on first use: `rtvla_edge.cli` registers the command at start-up, and importing
-the pipeline there would load onnxruntime for every command.
+Names resolve on first use: importing the pipeline loads torch and onnxruntime, which a caller
+that only plans (`plan_demo`) does not need.
 """
 
 from importlib import import_module

@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rtvla_edge.errors import ResourceError
+from rtvla_edge.core.errors import ResourceError
 
 GB = 1e9
 BYTES_PER_PARAMETER = 4  # fp32 weights, stored once in the checkpoint and once in the bundle

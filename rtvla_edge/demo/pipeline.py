@@ -32,12 +32,13 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
-from rtvla_edge.errors import ExportError, ParityError
-from rtvla_edge.profiling.cache import artefact_dir, cached_artefacts
+from rtvla_edge.core.errors import ExportError, ParityError
+from rtvla_edge.core.paths import cache_root
+from rtvla_edge.exporters.cache import artefact_dir, cached_artefacts
 from rtvla_edge.profiling.harness import ProfileOptions, run_profile
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.profiling.students import student_rows, teacher_timings_of
-from rtvla_edge.profiling.targets import cache_root, load_target
+from rtvla_edge.runtime.targets import load_target
 
 
 @dataclass(frozen=True)
@@ -160,7 +161,7 @@ def build_students(students: tuple[DemoModel, ...], root: Path) -> list[dict]:
     """The student lane (in a child process): make or reuse each student's artefacts, validate the bundle."""
     import torch
 
-    from rtvla_edge.bundle import validate_bundle
+    from rtvla_edge.validate.validation import validate_bundle
 
     # Tracing is single-threaded anyway; the teacher lane has the other core and more arithmetic.
     torch.set_num_threads(1)
@@ -210,8 +211,9 @@ def derive_reduced(artefacts, precision: str, out: Path, derived: dict[str, Path
 
 def derived_from(bundle: Path, fp32: Path) -> bool:
     """Whether `bundle` is a verified derivation of the fp32 bundle `fp32` as it is now."""
-    from rtvla_edge.errors import BundleError
-    from rtvla_edge.runtime.manifest import MANIFEST_NAME, open_bundle, sha256_file
+    from rtvla_edge.core.errors import BundleError
+    from rtvla_edge.core.paths import sha256_file
+    from rtvla_edge.runtime.manifest import MANIFEST_NAME, open_bundle
 
     try:
         made = open_bundle(bundle).manifest.get("derived_from") or {}

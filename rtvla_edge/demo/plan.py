@@ -11,8 +11,8 @@ from rtvla_edge.runtime.cpu import cpu_int8_support
 
 def model_sizes() -> dict[str, int]:
     """Parameters of the demo's student(s) and teacher, from a meta-device build (no storage)."""
-    from rtvla_edge.profiles import load_profile
-    from rtvla_edge.stats import count_parameters, meta_model
+    from rtvla_edge.core.profiles import load_profile
+    from rtvla_edge.models.stats import count_parameters, meta_model
 
     def parameters(profile: str) -> int:
         return count_parameters(meta_model(load_profile(profile).config))

@@ -40,10 +40,10 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from rtvla_edge.config import PreprocessConfig, StudentConfig, TeacherConfig, to_dict
-from rtvla_edge.errors import DistillDataError
+from rtvla_edge.core.config import PreprocessConfig, StudentConfig, TeacherConfig, to_dict
+from rtvla_edge.core.errors import DistillDataError
+from rtvla_edge.core.scenes import ego_state, synthetic_frame
 from rtvla_edge.runtime.preprocess import Preprocessor
-from rtvla_edge.scenes import ego_state, synthetic_frame
 
 FORMAT = "rtvla-edge/distill-data"
 FORMAT_VERSION = 1

@@ -18,9 +18,9 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
+from rtvla_edge.core.errors import ConfigError
 from rtvla_edge.distill.alignment import align_answer_spans
 from rtvla_edge.distill.features import DrivingFeatures, TextStates
-from rtvla_edge.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from rtvla_edge.config import StudentConfig, TeacherConfig
+from rtvla_edge.core.config import StudentConfig, TeacherConfig
 
 
 class FeatureProjections(nn.Module):

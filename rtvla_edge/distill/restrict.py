@@ -17,8 +17,8 @@ import dataclasses
 
 import torch
 
+from rtvla_edge.core.errors import DistillDataError
 from rtvla_edge.distill.features import TextStates
-from rtvla_edge.errors import DistillDataError
 
 
 class VocabRestriction:

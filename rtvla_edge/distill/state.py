@@ -16,8 +16,8 @@ from pathlib import Path
 
 import torch
 
-from rtvla_edge.checkpoint import atomic_torch_save
-from rtvla_edge.errors import CheckpointError, CheckpointNotFoundError, NotACheckpointError
+from rtvla_edge.core.errors import CheckpointError, CheckpointNotFoundError, NotACheckpointError
+from rtvla_edge.models.checkpoint import atomic_torch_save
 
 FORMAT = "rtvla-edge/distill-state"
 FORMAT_VERSION = 1

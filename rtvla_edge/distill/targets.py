@@ -47,10 +47,10 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from rtvla_edge.core.errors import TeacherTargetsError
 from rtvla_edge.distill.data import INDEX_NAME, DataFolder
 from rtvla_edge.distill.features import DrivingFeatures, teacher_driving_features, teacher_text_states
 from rtvla_edge.distill.losses import pool_sequence, sparse_kl_loss
-from rtvla_edge.errors import TeacherTargetsError
 
 FORMAT = "rtvla-edge/teacher-targets"
 FORMAT_VERSION = 1

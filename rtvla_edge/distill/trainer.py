@@ -17,15 +17,15 @@ from typing import Callable, Sequence
 
 import torch
 
-from rtvla_edge.checkpoint import save_checkpoint
-from rtvla_edge.config import StudentConfig, TeacherConfig
+from rtvla_edge.core.config import StudentConfig, TeacherConfig
+from rtvla_edge.core.errors import CheckpointError, ConfigError, TeacherTargetsError
 from rtvla_edge.distill.data import DataFolder, batch_indices, check_data, collate
 from rtvla_edge.distill.projections import FeatureProjections
 from rtvla_edge.distill.restrict import VocabRestriction
 from rtvla_edge.distill.schedule import TrainOptions, set_trainable, stage_plan
 from rtvla_edge.distill.state import check_matches, load_state, save_state, state_path
 from rtvla_edge.distill.steps import STEP_LOSSES
-from rtvla_edge.errors import CheckpointError, ConfigError, TeacherTargetsError
+from rtvla_edge.models.checkpoint import save_checkpoint
 
 # Options a resumed stage must keep for its loss trajectory to continue unchanged.
 TRAJECTORY_OPTIONS = ("lr", "batch", "seed", "rollout_tokens", "weights", "vocab_sha256")
@@ -109,9 +109,9 @@ def distill_files(teacher_path, student_profile: str, data_dir, output, stage: s
     `teacher_targets`: a folder from `distill-data --teacher-targets`, read instead of running the
     teacher in stages 1 and 2; refused unless made by this teacher file, from this data folder,
     for this student's visual token count and at this run's KL temperature."""
-    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.core.profiles import load_profile
     from rtvla_edge.models import init_random
-    from rtvla_edge.profiles import load_profile
+    from rtvla_edge.models.checkpoint import load_checkpoint
 
     output = Path(output)
     if output.exists() and not resume:
@@ -123,7 +123,7 @@ def distill_files(teacher_path, student_profile: str, data_dir, output, stage: s
     check_data(data, profile.config, teacher.config, str(data_dir))
     vocab = None
     if vocab_path is not None:
-        from rtvla_edge.vocab import load_vocabulary
+        from rtvla_edge.runtime.vocabulary import load_vocabulary
 
         vocab = load_vocabulary(vocab_path)
         vocab.check_within(profile.config.decoder.vocab_size, "student's decoder")
@@ -160,8 +160,8 @@ def distill_files(teacher_path, student_profile: str, data_dir, output, stage: s
 def with_teacher_targets(data: DataFolder, targets_dir, teacher_path, data_dir, student: StudentConfig,
                          options: TrainOptions):
     """`data` with each sample's stored teacher targets, once they are shown to belong to this run."""
+    from rtvla_edge.core.paths import sha256_file
     from rtvla_edge.distill.targets import TeacherTargets, WithTargets, data_sha256
-    from rtvla_edge.runtime.manifest import sha256_file
 
     targets = TeacherTargets(targets_dir)
     targets.check(teacher_sha256=sha256_file(Path(teacher_path)), data_sha256=data_sha256(data_dir),

@@ -22,8 +22,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rtvla_edge.config import DecoderConfig
-from rtvla_edge.errors import ExportError
+from rtvla_edge.core.config import DecoderConfig
+from rtvla_edge.core.errors import ExportError
 from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec
 from rtvla_edge.models.decoder import head_logits
 

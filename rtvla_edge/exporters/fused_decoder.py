@@ -27,7 +27,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from rtvla_edge.errors import ExportError
+from rtvla_edge.core.errors import ExportError
 from rtvla_edge.exporters.decoder import decoder_spec
 
 MS_DOMAIN = "com.microsoft"

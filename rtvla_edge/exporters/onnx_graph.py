@@ -17,7 +17,7 @@ import onnx
 import torch
 from torch.export import Dim
 
-from rtvla_edge.errors import ExportError
+from rtvla_edge.core.errors import ExportError
 
 # protobuf cannot serialise a message over 2 GiB; stay clear of it with a margin.
 EXTERNAL_DATA_THRESHOLD = 1_800_000_000

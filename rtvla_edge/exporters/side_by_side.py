@@ -18,7 +18,7 @@ import os
 import signal
 from pathlib import Path
 
-from rtvla_edge.errors import ExportError
+from rtvla_edge.core.errors import ExportError
 from rtvla_edge.exporters.onnx_graph import GraphSpec, export_graph
 
 

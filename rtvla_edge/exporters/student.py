@@ -17,11 +17,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from rtvla_edge.config import StudentConfig
-from rtvla_edge.errors import ExportError
+from rtvla_edge.core.config import StudentConfig
+from rtvla_edge.core.errors import ExportError
 from rtvla_edge.exporters.decoder import DecoderGraph, decoder_example, decoder_spec, lm_head
-from rtvla_edge.exporters.passes import fuse_patch_rope
 from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec, export_graph
+from rtvla_edge.exporters.passes import fuse_patch_rope
 
 EGO = "ego frame: x forward, y right, origin at the ego vehicle (SimLingo convention)"
 

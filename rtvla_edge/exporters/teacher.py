@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from rtvla_edge.config import TeacherConfig
+from rtvla_edge.core.config import TeacherConfig
 from rtvla_edge.exporters.decoder import DecoderGraph, decoder_example, decoder_spec
 from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec
 from rtvla_edge.exporters.side_by_side import ForkedExport, export_jobs

@@ -10,7 +10,7 @@
     results.py         the append-only, resumable results file
     explain_logs.py    the explain job
     teacher_targets.py the teacher-targets job (torch)
-    cli.py             the click commands, registered in rtvla_edge.cli
+    (the commands: rtvla_edge/cli/offline.py `explain`, rtvla_edge/cli/distill.py `distill-data`)
 """
 
 from rtvla_edge.fleet.engine import ENGINES, EngineOptions, run_batches

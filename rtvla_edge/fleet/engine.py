@@ -28,7 +28,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from rtvla_edge.errors import EngineUnavailableError, FleetError, RtvlaError
+from rtvla_edge.core.errors import EngineUnavailableError, FleetError, RtvlaError
 
 ENGINES = ("local", "ray")
 RAY_REQUIREMENT = 'pip install "rtvla-edge[fleet]"  (ray[data] >= 2.60, < 3)'

@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
-from rtvla_edge.errors import FleetError, InputError
+from rtvla_edge.core.errors import FleetError, InputError
 from rtvla_edge.fleet.engine import EngineOptions, run_batches
 from rtvla_edge.fleet.explainer import FrameExplainer
 from rtvla_edge.fleet.logs import bundle_manifest_sha256, frame_item, plan_log, result_key

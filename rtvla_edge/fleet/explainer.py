@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rtvla_edge.errors import LogFormatError, WorkerMismatchError
-from rtvla_edge.explain import explain_frame, replay_error
+from rtvla_edge.core.errors import LogFormatError, WorkerMismatchError
 from rtvla_edge.fleet.logs import bundle_manifest_sha256, result_key
+from rtvla_edge.offline.explain import explain_frame, replay_error
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.log_reader import decode_frame

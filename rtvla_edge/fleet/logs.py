@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rtvla_edge.errors import InputError, LogFormatError
-from rtvla_edge.explain import select_frames
+from rtvla_edge.core.errors import InputError, LogFormatError
+from rtvla_edge.offline.explain import select_frames
 from rtvla_edge.runtime.log_reader import LoggedFrame, LogIndex, read_log_index
 
 

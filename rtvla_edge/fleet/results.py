@@ -28,7 +28,7 @@ import json
 import os
 from pathlib import Path
 
-from rtvla_edge.errors import ResultsFileError
+from rtvla_edge.core.errors import ResultsFileError
 from rtvla_edge.fleet.explainer import ROW_FORMAT
 
 

@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from rtvla_edge.errors import WorkerMismatchError
+from rtvla_edge.core.errors import WorkerMismatchError
 from rtvla_edge.fleet.engine import EngineOptions, run_batches
 
 DEFAULT_TOP_K = 64
@@ -30,9 +30,9 @@ class TeacherTargetWorker:
                  temperature: float, answer_length: int, threads: int = 1):
         import torch
 
-        from rtvla_edge.checkpoint import load_checkpoint
+        from rtvla_edge.core.paths import sha256_file
         from rtvla_edge.distill.data import DataFolder
-        from rtvla_edge.runtime.manifest import sha256_file
+        from rtvla_edge.models.checkpoint import load_checkpoint
 
         torch.set_num_threads(threads)
         found = sha256_file(Path(teacher))
@@ -77,13 +77,13 @@ def teacher_targets(teacher_path, data_dir, out, student_profile: str, *, engine
     """Run the teacher of `teacher_path` once on every sample of `data_dir`; write the targets to `out`."""
     import json
 
-    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.core.errors import ConfigError
+    from rtvla_edge.core.paths import sha256_file
+    from rtvla_edge.core.profiles import load_profile
     from rtvla_edge.distill.data import DataFolder, check_data
     from rtvla_edge.distill.targets import TargetsWriter, data_sha256
     from rtvla_edge.distill.trainer import check_pair, visual_token_count
-    from rtvla_edge.errors import ConfigError
-    from rtvla_edge.profiles import load_profile
-    from rtvla_edge.runtime.manifest import sha256_file
+    from rtvla_edge.models.checkpoint import load_checkpoint
 
     engine.check()
     if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 1:

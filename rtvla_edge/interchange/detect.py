@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rtvla_edge.errors import SourceFormatError
+from rtvla_edge.core.errors import SourceFormatError
 from rtvla_edge.interchange.source import Source
 
 _GGUF_MAGIC = b"GGUF"

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rtvla_edge.config import ModelConfig, StudentConfig, TeacherConfig
-from rtvla_edge.errors import LoraMismatchError, SourceFormatError, WeightsImportError
+from rtvla_edge.core.config import ModelConfig, StudentConfig, TeacherConfig
+from rtvla_edge.core.errors import LoraMismatchError, SourceFormatError, WeightsImportError
 from rtvla_edge.interchange.source import Source, require
 from rtvla_edge.interchange.targets import check_values
 from rtvla_edge.interchange.tensor_files import read_weights_file
@@ -82,7 +82,7 @@ def _simlingo_source(path: Path, weights) -> Source:
         except LoraMismatchError as exc:
             raise LoraMismatchError(f"{path}: {exc}") from None
 
-    from rtvla_edge.interchange.source import sha256_file
+    from rtvla_edge.core.paths import sha256_file
 
     notes = [f"Hydra config {config_path}: backbone {backbone}"]
     notes.append(f"LoRA merged as W + (alpha/r) B A, alpha/r = {llm.get('lora_alpha')}/{llm.get('lora_r')} = {scale:g}"

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rtvla_edge.config import ModelConfig, StudentConfig
+from rtvla_edge.core.config import ModelConfig, StudentConfig
+from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.interchange.gguf_source import read_gguf
-from rtvla_edge.interchange.source import Source, sha256_file
+from rtvla_edge.interchange.source import Source
 from rtvla_edge.interchange.targets import decoder_fields, target_decoder
 from rtvla_edge.models.decoder_keys import gguf_llama_state_dict
 

@@ -12,8 +12,8 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtvla_edge.config import DecoderConfig, TransformerConfig
-from rtvla_edge.errors import SourceFormatError, UnsupportedTensorTypeError
+from rtvla_edge.core.config import DecoderConfig, TransformerConfig
+from rtvla_edge.core.errors import SourceFormatError, UnsupportedTensorTypeError
 from rtvla_edge.interchange.gguf_tokenizer import tokenizer_from_gguf
 from rtvla_edge.interchange.source import require
 

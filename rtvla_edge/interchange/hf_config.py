@@ -10,8 +10,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from rtvla_edge.config import DecoderConfig, InternVitConfig, TransformerConfig
-from rtvla_edge.errors import SourceFormatError
+from rtvla_edge.core.config import DecoderConfig, InternVitConfig, TransformerConfig
+from rtvla_edge.core.errors import SourceFormatError
 from rtvla_edge.interchange.targets import SourceField, decoder_fields
 
 DECODER_ARCHITECTURES = {"Qwen2ForCausalLM": "hf-qwen2", "LlamaForCausalLM": "hf-llama"}

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rtvla_edge.config import ModelConfig, StudentConfig, TeacherConfig
-from rtvla_edge.errors import SourceFormatError, WeightsImportError
+from rtvla_edge.core.config import ModelConfig, StudentConfig, TeacherConfig
+from rtvla_edge.core.errors import SourceFormatError, WeightsImportError
+from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.interchange.hf_config import (
     DECODER_ARCHITECTURES,
     INTERNVL_ARCHITECTURE,
@@ -14,7 +15,7 @@ from rtvla_edge.interchange.hf_config import (
     internvit_from_config,
     read_config_json,
 )
-from rtvla_edge.interchange.source import Source, sha256_file
+from rtvla_edge.interchange.source import Source
 from rtvla_edge.interchange.targets import check_values, target_decoder
 from rtvla_edge.interchange.tensor_files import read_hf_folder
 from rtvla_edge.models.decoder_keys import hf_decoder_state_dict

@@ -12,8 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rtvla_edge.config import ModelConfig
-from rtvla_edge.errors import CheckpointError, SourceConfigMismatchError, SourceTensorError, WeightsImportError
+from rtvla_edge.core.config import ModelConfig
+from rtvla_edge.core.errors import CheckpointError, SourceConfigMismatchError, SourceTensorError, WeightsImportError
 from rtvla_edge.interchange.detect import open_source
 from rtvla_edge.interchange.source import Source
 from rtvla_edge.interchange.targets import (
@@ -76,7 +76,7 @@ def import_weights(source, output, *, profile: str | None = None, into=None, par
     _check_accounting(src, used, dropped)
     metadata = _metadata(src, base, base_label, mappings, seeded, kept, seed, used, dropped, widened)
     tokenizer = src.tokenizer_json if src.tokenizer_json is not None else (base.tokenizer_json if base else None)
-    from rtvla_edge.checkpoint import save_checkpoint
+    from rtvla_edge.models.checkpoint import save_checkpoint
 
     save_checkpoint(output, model, config, metadata=metadata, tokenizer_json=tokenizer)
     return ImportResult(output, src, config, sorted(mappings), seeded, kept, used, dropped, widened, metadata,
@@ -85,8 +85,8 @@ def import_weights(source, output, *, profile: str | None = None, into=None, par
 
 def _target(src: Source, profile: str | None, into):
     """(config, base LoadedCheckpoint or None, label of where the architecture came from)."""
-    from rtvla_edge.checkpoint import load_checkpoint
-    from rtvla_edge.profiles import load_profile
+    from rtvla_edge.core.profiles import load_profile
+    from rtvla_edge.models.checkpoint import load_checkpoint
 
     if profile is not None and into is not None:
         raise WeightsImportError("pass --profile or --into, not both: --into's checkpoint carries its architecture")

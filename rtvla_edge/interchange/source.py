@@ -3,12 +3,11 @@ own statement of its architecture, its files' hashes and its tokenizer."""
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from rtvla_edge.config import DecoderConfig, ModelConfig
+from rtvla_edge.core.config import DecoderConfig, ModelConfig
 from rtvla_edge.interchange.targets import SourceField
 from rtvla_edge.models.keymap import KeyMapping
 
@@ -40,15 +39,9 @@ def require(module: str, package: str):
     try:
         return importlib.import_module(module)
     except ModuleNotFoundError:
-        from rtvla_edge.errors import WeightsImportError
+        from rtvla_edge.core.errors import WeightsImportError
 
         raise WeightsImportError(f"import needs the `{package}` package for this source: "
                                  f"pip install 'rtvla-edge[interchange]'") from None
 
 
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()

@@ -11,8 +11,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from rtvla_edge.config import DecoderConfig, LanguageConfig, ModelConfig, StudentConfig
-from rtvla_edge.errors import SourceConfigMismatchError
+from rtvla_edge.core.config import DecoderConfig, LanguageConfig, ModelConfig, StudentConfig
+from rtvla_edge.core.errors import SourceConfigMismatchError
 
 DEFAULT_STUDENT = "rtvla-small"
 DEFAULT_TEACHER = "simlingo"

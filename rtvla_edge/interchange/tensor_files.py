@@ -8,8 +8,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rtvla_edge.errors import MissingShardError, SourceFormatError
-from rtvla_edge.interchange.source import require, sha256_file
+from rtvla_edge.core.errors import MissingShardError, SourceFormatError
+from rtvla_edge.core.paths import sha256_file
+from rtvla_edge.interchange.source import require
 
 INDEX_NAME = "model.safetensors.index.json"
 TORCH_SUFFIXES = (".pth", ".pt", ".bin")
@@ -32,7 +33,7 @@ def read_weights_file(path: Path) -> TensorSet:
     if path.suffix == ".safetensors":
         _add_safetensors(out, path, path.name)
     elif path.suffix in TORCH_SUFFIXES:
-        from rtvla_edge.checkpoint import read_tensors
+        from rtvla_edge.models.torch_files import read_tensors
 
         for key, tensor in read_tensors(path).items():
             out.tensors[key], out.tensor_files[key] = tensor, path.name

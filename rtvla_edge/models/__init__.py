@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rtvla_edge.config import ModelConfig, StudentConfig, TeacherConfig
+from rtvla_edge.core.config import ModelConfig, StudentConfig, TeacherConfig
 
 
 def build_model(config: ModelConfig):

@@ -12,9 +12,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rtvla_edge.config import DecoderConfig
+from rtvla_edge.core.config import DecoderConfig
+from rtvla_edge.core.tokens import before_stop
 from rtvla_edge.models.layers import TransformerStack
-from rtvla_edge.tokens import before_stop
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]
 

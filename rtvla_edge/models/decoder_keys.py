@@ -29,7 +29,7 @@ import re
 
 import torch
 
-from rtvla_edge.config import DecoderConfig
+from rtvla_edge.core.config import DecoderConfig
 from rtvla_edge.models.keymap import KeyMapping
 
 _HF_LAYER = re.compile(r"model\.layers\.(\d+)\.(.+)")

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rtvla_edge.config import EvaConfig
+from rtvla_edge.core.config import EvaConfig
 from rtvla_edge.models.keymap import KeyMapping
 from rtvla_edge.models.layers import attend
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from rtvla_edge.config import InternVitConfig
+from rtvla_edge.core.config import InternVitConfig
 from rtvla_edge.models.layers import attend
 
 

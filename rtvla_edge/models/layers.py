@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rtvla_edge.config import TransformerConfig
+from rtvla_edge.core.config import TransformerConfig
 
 
 class RMSNorm(nn.Module):

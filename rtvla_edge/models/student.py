@@ -13,8 +13,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from rtvla_edge.config import ResamplerConfig, StudentConfig
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.config import ResamplerConfig, StudentConfig
+from rtvla_edge.core.errors import InputError
 from rtvla_edge.models.decoder import Decoder, Generation, greedy_generate
 from rtvla_edge.models.eva02 import Eva02
 from rtvla_edge.models.layers import TransformerStack, attend, init_small_normal

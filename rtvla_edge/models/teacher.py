@@ -21,8 +21,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from rtvla_edge.config import TeacherConfig
-from rtvla_edge.errors import ConfigError, InputError
+from rtvla_edge.core.config import TeacherConfig
+from rtvla_edge.core.errors import ConfigError, InputError
 from rtvla_edge.models.decoder import Decoder, Generation, greedy_generate
 from rtvla_edge.models.internvit import InternViT
 from rtvla_edge.models.layers import init_small_normal

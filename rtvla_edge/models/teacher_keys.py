@@ -29,8 +29,8 @@ import re
 
 import torch
 
-from rtvla_edge.config import TeacherConfig
-from rtvla_edge.errors import LoraMismatchError
+from rtvla_edge.core.config import TeacherConfig
+from rtvla_edge.core.errors import LoraMismatchError
 from rtvla_edge.models.decoder_keys import hf_decoder_state_dict
 from rtvla_edge.models.keymap import KeyMapping
 

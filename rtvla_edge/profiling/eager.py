@@ -10,8 +10,9 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.profiling.modes import Scene
-from rtvla_edge.runtime.manifest import Bundle, sha256_file
+from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.preprocess import Preprocessor
 
 
@@ -28,7 +29,7 @@ class EagerDriving:
     def __init__(self, checkpoint: str | Path, bundle: Bundle, scene: Scene, threads: int):
         import torch
 
-        from rtvla_edge.checkpoint import load_checkpoint
+        from rtvla_edge.models.checkpoint import load_checkpoint
 
         torch.set_num_threads(threads)
         self.threads = threads

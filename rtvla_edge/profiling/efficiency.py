@@ -3,7 +3,7 @@
     compute-bound (the driving graphs):   GFLOPs per frame / latency  ->  / measured GEMM GFLOP/s
     memory-bound (one decode step):       weight bytes per step / latency  ->  / measured read GB/s
 
-GFLOPs per frame come from `rtvla_edge.stats` (matmul-like ops at 2*M*N*K, counted on the meta
+GFLOPs per frame come from `rtvla_edge.models.stats` (matmul-like ops at 2*M*N*K, counted on the meta
 device; needs torch). Weight bytes per decode step come from the decoder graph itself: every
 initializer is read once per step, except embedding tables consumed only by a Gather, which read
 one row per token (an untied teacher's input embedding). The KV cache read is left out: at the
@@ -22,8 +22,8 @@ def driving_gflops(model_config: dict) -> float | None:
     """GFLOPs of one driving frame at batch 1 for a manifest's model config; None without torch."""
     if importlib.util.find_spec("torch") is None:
         return None
-    from rtvla_edge.config import from_dict
-    from rtvla_edge.stats import model_stats
+    from rtvla_edge.core.config import from_dict
+    from rtvla_edge.models.stats import model_stats
 
     return model_stats(from_dict(model_config))["driving"]
 
@@ -55,7 +55,7 @@ def compute_bound(gflops: float | None, latency_ms: float, cpu_ms: float | None,
     """`cpu_ms`: the process CPU time of the same calls (all threads), for the per-CPU-second
     fraction; None when workers spin, since spinning is CPU time that does no work."""
     if gflops is None:
-        return {"gflops_per_frame": None, "latency_ms": latency_ms, "note": "GFLOPs need torch (rtvla_edge.stats)"}
+        return {"gflops_per_frame": None, "latency_ms": latency_ms, "note": "GFLOPs need torch (rtvla_edge.models.stats)"}
     achieved = gflops / (latency_ms / 1e3)
     per_cpu_s = gflops / (cpu_ms / 1e3) if cpu_ms else None
     return {

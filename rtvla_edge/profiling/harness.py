@@ -24,10 +24,10 @@ from rtvla_edge.profiling.machine import measure_limits
 from rtvla_edge.profiling.modes import StudentModes, TeacherModes
 from rtvla_edge.profiling.report import build_report
 from rtvla_edge.profiling.stamp import CpuContention, bundle_identity, machine
-from rtvla_edge.profiling.targets import load_target
 from rtvla_edge.profiling.timing import Timing, measure
 from rtvla_edge.profiling.trace import summarize_trace
 from rtvla_edge.runtime.session import physical_cores
+from rtvla_edge.runtime.targets import load_target
 
 DESCRIPTIONS = {
     "student_vision": "DrivingRunner.step per frame (preprocessing + driving graph)",

@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from rtvla_edge.profiling.targets import Target
+from rtvla_edge.core.scenes import ego_state, synthetic_frame
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import Bundle, open_bundle
 from rtvla_edge.runtime.preprocess import Preprocessor
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus
-from rtvla_edge.scenes import ego_state, synthetic_frame
+from rtvla_edge.runtime.targets import Target
 
 
 @dataclass(frozen=True)

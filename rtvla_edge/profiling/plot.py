@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtvla_edge.errors import RtvlaError
+from rtvla_edge.core.errors import RtvlaError
 
 LABELS = {
     "student_vision": "student vision-only",

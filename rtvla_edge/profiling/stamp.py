@@ -17,7 +17,8 @@ import time
 from pathlib import Path
 
 from rtvla_edge import __version__
-from rtvla_edge.runtime.manifest import MANIFEST_NAME, Bundle, sha256_file
+from rtvla_edge.core.paths import sha256_file
+from rtvla_edge.runtime.manifest import MANIFEST_NAME, Bundle
 
 PACKAGES = ("onnxruntime", "onnx", "torch", "numpy", "opencv-python-headless")
 

@@ -15,7 +15,7 @@ from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtvla_edge.errors import RtvlaError
+from rtvla_edge.core.errors import RtvlaError
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ import uuid
 from pathlib import Path
 from typing import Callable, Iterable
 
-from rtvla_edge.errors import OutputDirError
+from rtvla_edge.core.errors import OutputDirError
 
 STAGING, ASIDE = "partial", "old"
 

@@ -16,7 +16,6 @@ over 16 tokens, combined as prompt + 64 tokens), medians after warm-up, in one p
 
 from __future__ import annotations
 
-import copy
 import shutil
 import statistics
 import time
@@ -25,38 +24,42 @@ from pathlib import Path
 
 import numpy as np
 
-from rtvla_edge.quantize.bundle import copy_extras, derived_from
+from rtvla_edge.core.profiles import METRICS
+from rtvla_edge.exporters.bundle import export_bundle
+from rtvla_edge.exporters.publishing import check_output_dir
+from rtvla_edge.models.checkpoint import load_checkpoint
+from rtvla_edge.quantize.bundle import quantize_bundle
 from rtvla_edge.quantize.calibration import Calibration
-from rtvla_edge.quantize.convert import DecoderSource, convert_graph, describe_graph, set_precision_metadata
-from rtvla_edge.quantize.gates import METRICS, judge, limits_for, limits_profile
-from rtvla_edge.quantize.precision import GRAPHS
+from rtvla_edge.quantize.convert import DecoderSource, convert_graph
+from rtvla_edge.quantize.derive import write_derived
+from rtvla_edge.quantize.judge import trained_decoder_figures
+from rtvla_edge.quantize.precision import GPU_PROVIDERS, GRAPH_PRECISION, GRAPHS, int8_reduce_range
+from rtvla_edge.runtime.language import LanguageRunner
+from rtvla_edge.runtime.manifest import Bundle, as_bundle, open_bundle
+from rtvla_edge.runtime.session import open_graph
+from rtvla_edge.runtime.targets import load_target
+from rtvla_edge.validate.gate_runs import student_figures
+from rtvla_edge.validate.gates import judge
+from rtvla_edge.validate.parity_runs import driving_feed
+from rtvla_edge.validate.tolerances import limits_for, reference_profile
 
 DECODE_TOKENS = 64  # the decoder's figure of merit: prefill + 64 tokens, as the speed goals count it
 
 
 def candidates(target_providers: tuple[str, ...]) -> list[str]:
-    from rtvla_edge.quantize.precision import GPU_PROVIDERS
-
     gpu = any(p in GPU_PROVIDERS for p in target_providers)
     return ["fp32", "fp16", "int8", "int4"] if gpu else ["fp32", "int8", "int4"]
 
 
 def graph_precision_for(bundle_precision: str, graph: str) -> str | None:
-    from rtvla_edge.quantize.precision import GRAPH_PRECISION
-
     p = GRAPH_PRECISION[bundle_precision][graph]
     return p if p == bundle_precision else None  # int4 leaves driving/resampler at int8: not a new candidate
 
 
 def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_agreement: float | None,
                 force: bool = False, progress=lambda m: None, **options):
-    """Returns (QuantizeResult of the chosen bundle, the decision table)."""
-    from rtvla_edge.bundle import check_output_dir, export_bundle
-    from rtvla_edge.checkpoint import load_checkpoint
-    from rtvla_edge.profiling.targets import load_target
-    from rtvla_edge.quantize.bundle import quantize_bundle
-    from rtvla_edge.quantize.precision import int8_reduce_range
-
+    """Returns (QuantizeResult of the chosen bundle, the decision table). `source`: the fp32 bundle
+    (a directory or an opened Bundle), or None to export one from `checkpoint` first."""
     out = Path(output)
     check_output_dir(out, force)
     reduce_range = int8_reduce_range(options.get("int8_weights", "auto"))  # refused before minutes of export
@@ -65,26 +68,28 @@ def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_
     try:
         export_options = {k: options.pop(k) for k in ("opset", "tokenizer", "fuse_rope", "vocab") if k in options}
         if source is None:
-            source = scratch / "fp32"
-            export_bundle(checkpoint, source, profile=options.get("profile"), images=options.get("images"),
-                          samples=options.get("samples", 4), progress=progress, **export_options)
+            source = export_bundle(checkpoint, scratch / "fp32", profile=options.get("profile"),
+                                   images=options.get("images"), samples=options.get("samples", 4),
+                                   progress=progress, **export_options).bundle
+        fp32 = as_bundle(source)  # opened and verified once; every step below is handed this Bundle
         target = load_target(options.get("target", "cpu"))
         loaded = load_checkpoint(checkpoint, options.get("profile"))
-        profile = limits_profile(loaded, options.get("profile"))
-        calibration = Calibration(_manifest(source), options.get("calibrate_images"),
-                                   options.get("calibration_samples", 32))
+        profile = reference_profile(loaded, options.get("profile"))
+        calibration = Calibration(fp32.manifest, options.get("calibrate_images"), options.get("calibration_samples", 32))
         table, converted, measured = [], {}, []
         for precision in candidates(target.providers):
             progress(f"auto: measure {precision}")
-            table += measure_candidate(source, scratch / precision, precision, loaded.model, profile, calibration,
-                                       target, converted, samples=options.get("samples", 4),
-                                       images=options.get("images"), trained_judge=options.get("trained_judge", True),
-                                       reduce_range=reduce_range, progress=progress)
-            measured.append(scratch / precision)
+            rows, candidate = measure_candidate(fp32, scratch / precision, precision, loaded.model, profile,
+                                                calibration, target, converted, samples=options.get("samples", 4),
+                                                images=options.get("images"),
+                                                trained_judge=options.get("trained_judge", True),
+                                                reduce_range=reduce_range, progress=progress)
+            table += rows
+            measured.append(candidate)
         overrides = user_bounds(max_path_error, min_token_agreement)
         choice = decide(table, overrides)
         progress("auto: chose " + ", ".join(f"{g} {p}" for g, p in choice.items()))
-        result = quantize_bundle(source, out, precision="auto", checkpoint=checkpoint, graph_precisions=choice,
+        result = quantize_bundle(fp32, out, precision="auto", checkpoint=checkpoint, graph_precisions=choice,
                                  limit_overrides=overrides, calibration_feeds=calibration, force=force,
                                  reuse_graphs=measured, progress=progress, **options)
         return result, {"rows": table, "choice": choice, "bounds": overrides}
@@ -99,48 +104,33 @@ def user_bounds(max_path_error: float, min_token_agreement: float | None) -> dic
     return bounds
 
 
-def measure_candidate(source: Path, directory: Path, precision: str, model, profile, calibration, target,
+def measure_candidate(fp32: Bundle, directory: Path, precision: str, model, profile, calibration, target,
                       converted: dict, *, samples: int, images, trained_judge: bool, reduce_range: bool,
-                      progress) -> list[dict]:
-    """One row per graph that `precision` changes: its figures, whether they pass, its speed.
+                      progress) -> tuple[list[dict], Bundle]:
+    """One row per graph that `precision` changes (its figures, whether they pass, its speed), and the
+    candidate bundle they were measured on.
 
     `converted` maps (graph, graph precision) to (file, recipe) already made for an earlier candidate
     (int4 reuses int8's driving graph and resampler instead of converting them again)."""
-    from rtvla_edge.bundle import write_manifest
-    from rtvla_edge.quantize.gate_runs import student_figures
-    from rtvla_edge.runtime.binding import bind_graphs
-    from rtvla_edge.quantize.precision import GRAPH_PRECISION
-    from rtvla_edge.runtime.manifest import open_bundle
-
-    fp32 = open_bundle(source)
     directory.mkdir()
-    copy_extras(fp32, directory)
     limits = limits_for(profile, precision)
-    manifest = dict(copy.deepcopy(fp32.manifest), files={})
-    graphs = {}
-    for graph in GRAPHS:
-        entry = manifest["graphs"][graph]
-        own = GRAPH_PRECISION[precision][graph]  # int4 bundles carry an int8 driving graph and resampler
-        if (graph, own) not in converted:
-            recipe = convert_graph(graph, own, fp32.root / entry["file"], directory / entry["file"], calibration,
-                                   limits, decoder=DecoderSource.of(model.decoder, fp32), reduce_range=reduce_range)
-            converted[graph, own] = (directory / entry["file"], recipe)
+    decoder = DecoderSource.of(model.decoder, fp32)
+    per_graph = dict(GRAPH_PRECISION[precision])  # int4 bundles carry an int8 driving graph and resampler
+
+    def make_graph(graph: str, own: str, destination: Path) -> dict:
+        if (graph, own) in converted:
+            shutil.copyfile(converted[graph, own][0], destination)
         else:
-            shutil.copyfile(converted[graph, own][0], directory / entry["file"])
-        describe_graph(entry, own, converted[graph, own][1])
-        if graph == "driving" and own == "int8":
-            entry["calibration"] = calibration.source()
-        set_precision_metadata(directory / entry["file"], own)  # drops the digest of the manifest it came with
-        graphs[graph] = own
+            recipe = convert_graph(graph, own, fp32.path(graph), destination, calibration, limits, decoder=decoder,
+                                   reduce_range=reduce_range)
+            converted[graph, own] = (destination, recipe)
+        return converted[graph, own][1]
+
     # A derived bundle as quantize_bundle writes one (but ungated), so the final build reuses its graphs.
-    manifest.update(precision=precision, graph_precisions=graphs, derived_from=derived_from(fp32))
-    bind_graphs(directory, manifest)
-    write_manifest(directory, manifest)
+    write_derived(fp32, directory, per_graph, make_graph, calibration, precision=precision)
     bundle = open_bundle(directory)
     figures = student_figures(model, bundle, samples, images, clear_margin=limits.get("clear_margin", 0.0))
     if trained_judge and precision != "fp32":
-        from rtvla_edge.quantize.judge import trained_decoder_figures
-
         found, _ = trained_decoder_figures(precision, tokens=32, clear_margin=limits.get("trained_clear_margin", 1.0),
                                            progress=progress)
         figures["decoder"].update(found)
@@ -156,7 +146,7 @@ def measure_candidate(source: Path, directory: Path, precision: str, model, prof
         rows.append({"graph": graph, "precision": precision, "ms": speed[graph], "figures": figures[graph],
                      "profile_gates_pass": precision == "fp32" or verdict.passed,
                      "failures": [] if precision == "fp32" else verdict.failures()})
-    return rows
+    return rows, bundle
 
 
 def decide(table: list[dict], bounds: dict) -> dict[str, str]:
@@ -186,10 +176,6 @@ def _within(row: dict, bounds: dict) -> bool:
 
 def graph_speeds(bundle, target, warmup: int = 3, iters: int = 10) -> dict[str, float]:
     """ms per call of each graph alone; the decoder as prefill + DECODE_TOKENS x ms/token."""
-    from rtvla_edge.parity_runs import driving_feed
-    from rtvla_edge.runtime.language import LanguageRunner
-    from rtvla_edge.runtime.session import open_graph
-
     config = target.session_config()
     feed = driving_feed(bundle, 1, None)
     driving, _ = open_graph(bundle, "driving", config)
@@ -213,12 +199,6 @@ def _median_ms(fn, warmup: int, iters: int) -> float:
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
     return float(np.median(times))
-
-
-def _manifest(source) -> dict:
-    from rtvla_edge.runtime.manifest import open_bundle
-
-    return open_bundle(source).manifest
 
 
 def format_table(table: dict) -> str:

@@ -1,4 +1,4 @@
-"""Reduced-precision bundles: derive one from a verified fp32 bundle, gate it, write it atomically.
+"""Reduced-precision bundles: derive one from a verified fp32 bundle, gate it, publish it.
 
     fp32 bundle --per graph: copy | convert_fp16 | quantize_driving_int8 | MatMulNBits 8/4-bit-->
         staging --gates vs the fp32 checkpoint (+ the trained-decoder judge)--> renamed into place
@@ -6,12 +6,12 @@
 The manifest keeps the fp32 bundle's contract (same graph I/O, same runner) and adds, per graph,
 `precision`, `recipe` (and the driving graph's `calibration`) and the `gate` it passed; the top
 level gets the bundle's `precision` and `derived_from`. Each graph's ONNX metadata_props carries
-`rtvla_edge.precision` too. A failed gate leaves nothing at the output path.
+`rtvla_edge.precision` too. A failed gate leaves nothing at the output path. Published as export
+publishes (exporters.publishing): guarded --force, staged, signed, swapped in.
 """
 
 from __future__ import annotations
 
-import copy
 import json
 import shutil
 import time
@@ -19,11 +19,23 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtvla_edge.errors import BundleError, ExportError, ParityError, PrecisionError
+from rtvla_edge.core.config import StudentConfig
+from rtvla_edge.core.errors import BundleError, ParityError, PrecisionError
+from rtvla_edge.core.paths import sha256_file
+from rtvla_edge.exporters.bundle import export_bundle
+from rtvla_edge.exporters.manifest import write_manifest
+from rtvla_edge.exporters.publishing import Publication, check_output_dir
+from rtvla_edge.models.checkpoint import load_checkpoint
 from rtvla_edge.quantize.calibration import Calibration
-from rtvla_edge.quantize.convert import DecoderSource, convert_graph, describe_graph, set_precision_metadata
-from rtvla_edge.quantize.gates import GateReport, limits_for, limits_profile
+from rtvla_edge.quantize.convert import DecoderSource, convert_graph
+from rtvla_edge.quantize.derive import derived_from, write_derived
+from rtvla_edge.quantize.judge import trained_decoder_figures
 from rtvla_edge.quantize.precision import GRAPH_PRECISION, GRAPHS, check_precision, check_target, int8_reduce_range
+from rtvla_edge.runtime.manifest import Bundle, as_bundle, open_bundle
+from rtvla_edge.runtime.targets import load_target
+from rtvla_edge.validate.gate_runs import run_gates
+from rtvla_edge.validate.gates import GateReport
+from rtvla_edge.validate.tolerances import limits_for, reference_profile
 
 GATES_NAME = "gates.json"
 DEFAULT_CALIBRATION_SAMPLES = 32
@@ -37,35 +49,29 @@ class QuantizeResult:
     seconds: float
 
 
-def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, checkpoint: str | Path,
+def quantize_bundle(source: str | Path | Bundle, out: str | Path, *, precision: str, checkpoint: str | Path,
                     profile: str | None = None, graph_precisions: dict[str, str] | None = None,
                     calibrate_images: str | Path | None = None,
                     calibration_samples: int = DEFAULT_CALIBRATION_SAMPLES, samples: int = 4,
                     images: str | Path | None = None, tokens: int = 32, target: str = "cpu",
                     trained_judge: bool = True, force: bool = False, limit_overrides: dict | None = None,
-                    int8_weights: str = "auto", reuse_graphs: str | Path | list | tuple | None = None,
-                    calibration_feeds: Calibration | None = None, sign: str | Path | None = None,
-                    progress=lambda message: None) -> QuantizeResult:
-    """Derive a `precision` bundle from the fp32 bundle `source`; gates judged against `checkpoint`.
+                    int8_weights: str = "auto", reuse_graphs=None, calibration_feeds: Calibration | None = None,
+                    sign: str | Path | None = None, progress=lambda message: None) -> QuantizeResult:
+    """Derive a `precision` bundle from the fp32 bundle `source` (a directory, or a Bundle already
+    opened and verified); gates judged against `checkpoint`.
 
     graph_precisions: per-graph precisions (what `--precision auto` chose); default: the ladder's.
     limit_overrides: graph -> bounds the user set (auto's --max-path-error, --min-token-agreement),
     applied on top of the profile's gates, the stricter of the two winning.
     sign: an Ed25519 private key file; the bundle then carries manifest.sig (as `export --sign`).
     int8_weights: the int8 driving graph's weight range, auto | 7bit | 8bit (precision.INT8_WEIGHTS).
-    reuse_graphs: a reduced bundle derived from the same fp32 bundle, or several (the first that
-    has a graph wins); each of its graphs at the precision this derivation needs, made from the
-    same calibration and weight range, is copied instead of converted again (int4 after int8: the
-    driving graph's search and the resampler; auto's choice from its candidates). A graph that does
-    not match is converted as usual; the gates judge the new bundle either way.
-    Published as export publishes (rtvla_edge.publish): guarded --force, staged, swapped in.
+    reuse_graphs: a reduced bundle derived from the same fp32 bundle, or several (directories or
+    opened Bundles; the first that has a graph wins); each of its graphs at the precision this
+    derivation needs, made from the same calibration and weight range, is copied instead of
+    converted again (int4 after int8: the driving graph's search and the resampler; auto's choice
+    from its candidates). A graph that does not match is converted as usual; the gates judge the
+    new bundle either way.
     """
-    from rtvla_edge.bundle import check_output_dir
-    from rtvla_edge.publish import remove_stale, staging, swap_in, terminate_as_exit
-    from rtvla_edge.checkpoint import load_checkpoint
-    from rtvla_edge.config import StudentConfig
-    from rtvla_edge.runtime.manifest import open_bundle, sha256_file
-
     start = time.perf_counter()
     check_precision(precision)
     per_graph = dict(graph_precisions or GRAPH_PRECISION.get(precision, {}))
@@ -73,14 +79,12 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
         raise PrecisionError(f"precision {precision!r} needs per-graph precisions (what --precision auto measures)")
     _check_target_precisions(per_graph, target)
     reduce_range = int8_reduce_range(int8_weights)
-    out = Path(out)
-    for line in remove_stale(out):
-        progress(line)
-    check_output_dir(out, force, [("the fp32 bundle", Path(source)), ("the checkpoint", Path(checkpoint))])
-    signing_key = _signing_key(sign)
-    fp32 = open_bundle(source)
+    source_dir = source.root if isinstance(source, Bundle) else Path(source)
+    publication = Publication(Path(out), force=force, sign=sign, progress=progress,
+                              inputs=[("the fp32 bundle", source_dir), ("the checkpoint", Path(checkpoint))]).prepare()
+    fp32 = as_bundle(source)
     if fp32.manifest["precision"] != "fp32":
-        raise BundleError(f"bundle {source}: expected an fp32 bundle to derive from, found precision "
+        raise BundleError(f"bundle {source_dir}: expected an fp32 bundle to derive from, found precision "
                           f"{fp32.manifest['precision']!r}")
     calibration = calibration_feeds or Calibration(fp32.manifest, calibrate_images, calibration_samples)
     reusable = _reusable_graphs(reuse_graphs, fp32, per_graph)
@@ -89,45 +93,30 @@ def quantize_bundle(source: str | Path, out: str | Path, *, precision: str, chec
     if not isinstance(loaded.config, StudentConfig):
         raise PrecisionError("reduced precision applies to student bundles; the teacher ships at fp32, as SimLingo does")
     if sha256_file(Path(checkpoint)) != fp32.manifest["model"]["checkpoint"]["sha256"]:
-        raise BundleError(f"checkpoint {checkpoint} is not the one bundle {source} was exported from "
+        raise BundleError(f"checkpoint {checkpoint} is not the one bundle {source_dir} was exported from "
                           f"(sha256 differs): the gates compare against the fp32 checkpoint of that bundle")
-    gate_profile = limits_profile(loaded, profile)
-    with terminate_as_exit():  # SIGTERM unwinds like SIGINT: the finally below removes the staging dir
-        built = staging(out)
-        try:
-            derivation = _Derivation(fp32, loaded, per_graph, gate_profile, calibration, precision, target,
-                                     Path(checkpoint), samples, images, tokens, trained_judge, limit_overrides,
-                                     reduce_range, reusable)
-            manifest, report = derivation.into(built, progress)
-            if signing_key is not None:
-                from rtvla_edge.runtime.signature import sign_manifest
-
-                progress(f"sign manifest.json with key {sign_manifest(built, signing_key)}")
-            progress(f"save {out}")
-            check_output_dir(out, force, [("the fp32 bundle", Path(source))])  # again: it may have changed meanwhile
-            swap_in(built, out)
-        finally:
-            if built.exists():
-                shutil.rmtree(built, ignore_errors=True)
-    return QuantizeResult(out, manifest, report, time.perf_counter() - start)
+    derivation = _Derivation(fp32, loaded, per_graph, reference_profile(loaded, profile), calibration, precision,
+                             target, Path(checkpoint), samples, images, tokens, trained_judge, limit_overrides,
+                             reduce_range, reusable)
+    with publication.staged() as built:
+        manifest, report = derivation.into(built, progress)
+    return QuantizeResult(publication.out, manifest, report, time.perf_counter() - start)
 
 
-def _reusable_graphs(others, fp32, per_graph: dict[str, str]) -> dict:
-    """graph -> (file, manifest entry) of the first reduced bundle of `others` (a path, several, or
-    None) whose graph has the precision `per_graph` asks for; refused (BundleError) unless each was
-    derived from `fp32` as it is now (another source's graphs would be judged against the wrong
-    checkpoint)."""
-    from rtvla_edge.runtime.manifest import open_bundle
-
+def _reusable_graphs(others, fp32: Bundle, per_graph: dict[str, str]) -> dict:
+    """graph -> (file, manifest entry) of the first reduced bundle of `others` (a directory or Bundle,
+    several, or None) whose graph has the precision `per_graph` asks for; refused (BundleError)
+    unless each was derived from `fp32` as it is now (another source's graphs would be judged
+    against the wrong checkpoint)."""
     if others is None:
         return {}
     found, expected = {}, derived_from(fp32)["manifest_sha256"]
-    for other in [others] if isinstance(others, (str, Path)) else others:
-        bundle = open_bundle(other)
+    for other in [others] if isinstance(others, (str, Path, Bundle)) else others:
+        bundle = as_bundle(other)
         made_from = (bundle.manifest.get("derived_from") or {}).get("manifest_sha256")
         if made_from != expected:
-            raise BundleError(f"--reuse-graphs {other}: expected a bundle derived from {fp32.root} as it is now, "
-                              f"found one derived from {'another fp32 bundle' if made_from else 'none'}")
+            raise BundleError(f"--reuse-graphs {bundle.root}: expected a bundle derived from {fp32.root} as it is "
+                              f"now, found one derived from {'another fp32 bundle' if made_from else 'none'}")
         for graph, precision in per_graph.items():
             if graph not in found and precision != "fp32" \
                     and bundle.manifest["graphs"][graph].get("precision") == precision:
@@ -135,31 +124,15 @@ def _reusable_graphs(others, fp32, per_graph: dict[str, str]) -> dict:
     return found
 
 
-def derived_from(fp32) -> dict:
-    """What a reduced bundle's manifest records of the fp32 bundle it was derived from."""
-    from rtvla_edge.runtime.manifest import MANIFEST_NAME, sha256_file
-
-    return {"precision": "fp32", "manifest_sha256": sha256_file(fp32.root / MANIFEST_NAME),
-            "created": fp32.manifest.get("created")}
-
-
-def _signing_key(sign):
-    if sign is None:
-        return None
-    from rtvla_edge.runtime.signature import load_private_key
-
-    return load_private_key(sign)  # a bad key fails now, not after minutes of quantization
-
-
 @dataclass(frozen=True)
 class _Derivation:
     """Everything one reduced-precision derivation reads: the fp32 bundle and checkpoint, the
     per-graph precisions, the gate limits and how the gates sample."""
 
-    fp32: object  # the opened fp32 Bundle
+    fp32: Bundle
     loaded: object  # the loaded checkpoint (its model is the gates' reference)
     per_graph: dict
-    gate_profile: object  # whose gate limits the graphs meet (gates.limits_profile)
+    gate_profile: object  # whose gate limits the graphs meet (validate.tolerances.reference_profile)
     calibration: Calibration
     precision: str
     target: str
@@ -194,43 +167,25 @@ class _Derivation:
 
         The gates' results go under `parity` (as fp32 parity's summary does): they are measured on the
         bound, hashed graphs, so they cannot be part of the digest those graphs carry."""
-        from rtvla_edge.bundle import write_manifest
-        from rtvla_edge.quantize.gate_runs import run_gates  # torch: imported only once a bundle is made
-        from rtvla_edge.runtime.binding import bind_graphs
-
-        fp32 = self.fp32
-        manifest = copy.deepcopy(fp32.manifest)
-        copy_extras(fp32, staging)
         limits = {graph: limits_for(self.gate_profile, p) for graph, p in self.per_graph.items()}
-        decoder = DecoderSource.of(self.loaded.model.decoder, fp32)
-        for graph in GRAPHS:
-            entry = manifest["graphs"][graph]
-            if entry.get("external_data"):
-                raise ExportError(f"graph {graph}: external data is not supported by the precision passes")
-            graph_precision = self.per_graph[graph]
-            progress(f"{graph}: {graph_precision}")
+        decoder = DecoderSource.of(self.loaded.model.decoder, self.fp32)
+
+        def make_graph(graph: str, precision: str, destination: Path) -> dict:
+            progress(f"{graph}: {precision}")
             reused = self._reuse(graph, progress)
             if reused is not None:
-                shutil.copyfile(reused[0], staging / entry["file"])
-                recipe = reused[1]["recipe"]
-            else:
-                recipe = convert_graph(graph, graph_precision, fp32.root / entry["file"], staging / entry["file"],
-                                       self.calibration, limits[graph], decoder=decoder, reduce_range=self.reduce_range)
-            set_precision_metadata(staging / entry["file"], graph_precision)
-            describe_graph(entry, graph_precision, recipe)
-            if graph == "driving" and graph_precision == "int8":
-                entry["calibration"] = self.calibration.source()
-        manifest["precision"] = self.precision
-        manifest["graph_precisions"] = self.per_graph
-        manifest["target"] = self.target
-        manifest["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        manifest["derived_from"] = derived_from(fp32)
-        manifest["files"], manifest["parity"] = {}, None
-        bind_graphs(staging, manifest)  # the fp32 graphs' digest was dropped with set_precision_metadata
-        write_manifest(staging, manifest)
+                shutil.copyfile(reused[0], destination)
+                return reused[1]["recipe"]
+            return convert_graph(graph, precision, self.fp32.path(graph), destination, self.calibration,
+                                 limits[graph], decoder=decoder, reduce_range=self.reduce_range)
+
+        manifest = write_derived(self.fp32, staging, self.per_graph, make_graph, self.calibration,
+                                 precision=self.precision, target=self.target,
+                                 created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
         progress(f"gates: against {self.checkpoint.name} on {self.samples} samples, {self.tokens} tokens")
-        report = run_gates(self.loaded.model, staging, self.per_graph, limits, samples=self.samples,
-                           images=self.images, tokens=self.tokens, trained_judge=self.trained_judge,
+        report = run_gates(self.loaded.model, open_bundle(staging), self.per_graph, limits, samples=self.samples,
+                           images=self.images, tokens=self.tokens,
+                           decoder_judge=trained_decoder_figures if self.trained_judge else None,
                            source=self.gate_profile.name, overrides=self.limit_overrides, progress=progress)
         (staging / GATES_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
         if not report.passed:
@@ -247,8 +202,6 @@ def export_quantized(checkpoint: str | Path, out: str | Path, *, precision: str,
                      progress=lambda message: None, **options) -> QuantizeResult:
     """`export --precision`: the fp32 bundle (exported and proven as always) into a hidden sibling,
     then derived into `out`; the fp32 staging copy never outlives the call."""
-    from rtvla_edge.bundle import check_output_dir, export_bundle
-
     check_precision(precision)
     _check_target_precisions(GRAPH_PRECISION.get(precision, {}), options.get("target", "cpu"))
     int8_reduce_range(options.get("int8_weights", "auto"))  # refused before the fp32 export's minutes
@@ -265,50 +218,7 @@ def export_quantized(checkpoint: str | Path, out: str | Path, *, precision: str,
         shutil.rmtree(fp32_dir, ignore_errors=True)
 
 
-def copy_extras(fp32, directory: Path) -> None:
-    """The fp32 bundle's files other than its graphs and fp32 reports (the tokenizer) into `directory`."""
-    graphs = {g["file"] for g in fp32.manifest["graphs"].values()}
-    for name in fp32.manifest["files"]:
-        if name not in graphs and name != "parity.json" and not name.startswith("reports/"):
-            (directory / name).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(fp32.root / name, directory / name)
-
-
 def _check_target_precisions(per_graph: dict[str, str], target: str) -> None:
-    from rtvla_edge.profiling.targets import load_target
-
     resolved = load_target(target)
     for graph_precision in set(per_graph.values()):
         check_target(graph_precision, resolved.name, resolved.providers)
-
-
-def validate_quantized(bundle_dir: str | Path, checkpoint: str | Path, *, profile: str | None = None,
-                       samples: int = 4, images=None, tokens: int = 32, trained_judge: bool = True,
-                       report_path: str | Path | None = None, trusted_keys=None, progress=lambda message: None):
-    """`validate` for a reduced-precision bundle: the gates of its own per-graph precisions, against
-    the fp32 checkpoint. As for fp32 bundles, it reads the bundle only; the JSON report goes to
-    `report_path` when given."""
-    from rtvla_edge.bundle import ValidateResult, check_report_path, write_report
-    from rtvla_edge.checkpoint import load_checkpoint
-    from rtvla_edge.quantize.gate_runs import run_gates
-    from rtvla_edge.runtime.manifest import open_bundle, sha256_file
-    from rtvla_edge.scenes import read_image_folder
-
-    bundle_dir = Path(bundle_dir)
-    report_path = check_report_path(report_path)
-    progress(f"verify {bundle_dir}")
-    bundle = open_bundle(bundle_dir, trusted_keys)
-    if images is not None:
-        read_image_folder(images)
-    loaded = load_checkpoint(checkpoint, profile)
-    matches = sha256_file(Path(checkpoint)) == bundle.manifest["model"]["checkpoint"]["sha256"]
-    if not matches:
-        progress(f"warning: {checkpoint} is not the checkpoint this bundle was exported from")
-    per_graph = {g: bundle.manifest["graphs"][g].get("precision", "fp32") for g in GRAPHS}
-    gate_profile = limits_profile(loaded, profile)
-    limits = {graph: limits_for(gate_profile, p) for graph, p in per_graph.items()}
-    progress(f"gates ({bundle.manifest['precision']}) on {samples} samples")
-    report = run_gates(loaded.model, bundle_dir, per_graph, limits, samples=samples, images=images, tokens=tokens,
-                       trained_judge=trained_judge, source=gate_profile.name, progress=progress)
-    write_report(report_path, {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches})
-    return ValidateResult(report, report_path, matches)

@@ -21,10 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rtvla_edge.config import to_dict
-from rtvla_edge.errors import CalibrationError, InputError
+from rtvla_edge.core.config import to_dict
+from rtvla_edge.core.errors import CalibrationError, InputError
+from rtvla_edge.core.scenes import IMAGE_SUFFIXES, ego_state, synthetic_frame
 from rtvla_edge.runtime.preprocess import Preprocessor
-from rtvla_edge.scenes import IMAGE_SUFFIXES, ego_state, synthetic_frame
 
 CALIBRATION_SEED = 10_000
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import onnx
 
-from rtvla_edge.errors import PrecisionError
+from rtvla_edge.core.errors import PrecisionError
 from rtvla_edge.quantize.calibration import Calibration
 from rtvla_edge.quantize.language import DECODER_LAYOUT, quantize_decoder, quantize_weights
 
@@ -34,7 +34,7 @@ class DecoderSource:
 
     @classmethod
     def of(cls, decoder, fp32) -> "DecoderSource":
-        from rtvla_edge.vocab import bundle_vocabulary
+        from rtvla_edge.runtime.vocabulary import bundle_vocabulary
 
         vocab = bundle_vocabulary(fp32.root, fp32.language)
         return cls(decoder, int(fp32.language["max_positions"]), None if vocab is None else tuple(vocab.ids),

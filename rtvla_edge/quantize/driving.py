@@ -39,13 +39,14 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 import onnx
 
-from rtvla_edge.errors import ExportError, InputError
+from rtvla_edge.core.errors import ExportError, InputError
 from rtvla_edge.quantize.qdq_units import QUANTIZED_OP_TYPES, fuse_bias_into_integer_matmul, quantized_nodes, quantized_only
 from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div, unpack_split_matmuls
 from rtvla_edge.quantize.sensitivity import GROUP_SIZE, search_fp32_keep
@@ -76,7 +77,6 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     group_size: the sensitivity search's first groups (quantize/sensitivity.py; 1 = every node alone).
     """
     import onnxruntime as ort
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     fp32_model, out_model = Path(fp32_model), Path(out_model)
     budget = driving_budget(limits, max_path_error_m)
@@ -92,55 +92,19 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     with tempfile.TemporaryDirectory(dir=out_model.parent, prefix=f".{out_model.name}.") as tmp:
         tmp = Path(tmp)
         started = time.perf_counter()
-        prepared_path = tmp / "prepared.onnx"
-        prepared_with = prepare_fp32(fp32_model, prepared_path)
-        all_int8_path = tmp / "all_int8.onnx"
-        quantize_static(
-            str(prepared_path), str(all_int8_path), _Feeds(calibration), quant_format=QuantFormat.QDQ,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-            reduce_range=reduce_range,
-            op_types_to_quantize=list(QUANTIZED_OP_TYPES), calibrate_method=CalibrationMethod.MinMax,
-            calibration_providers=["CPUExecutionProvider"],
-            nodes_to_exclude=activation_products(onnx.load(prepared_path)),
-            extra_options={"OpTypesToExcludeOutputQuantization": list(QUANTIZED_OP_TYPES)},
-        )
-        prepared = _weights_apart(prepared_path, "prepared.weights")
-        all_int8 = _weights_apart(all_int8_path, "all_int8.weights")
-        candidates = quantized_nodes(all_int8)
+        prepared_with = prepare_fp32(fp32_model, tmp / "prepared.onnx")
+        quantize_every_node(tmp / "prepared.onnx", tmp / "all_int8.onnx", calibration, reduce_range)
+        prepared = _weights_apart(tmp / "prepared.onnx", "prepared.weights")
+        all_int8 = _weights_apart(tmp / "all_int8.onnx", "all_int8.weights")
         evaluate = _Evaluator(fp32_model, reference_feeds, threads, tmp / "candidate.onnx")  # against the graph as exported
-
-        def int8_nodes(names) -> onnx.ModelProto:
-            return quantized_only(prepared, all_int8, set(names))
-
-        sweep_feeds = min(sweep_samples, len(reference_feeds))
-        all_int8_errors = evaluate(int8_nodes(candidates))
-        errors_alone: dict[str, dict] = {}  # a ranked node's errors with only it int8
-
-        def share_alone(names: list[str]) -> float:
-            errors = evaluate(int8_nodes(names), sweep_feeds)
-            if len(names) == 1:
-                errors_alone[names[0]] = errors
-            return over_budget(errors, budget)
-
-        def meets_budget(kept_fp32: list[str]) -> bool:
-            return within_budget(evaluate(int8_nodes(set(candidates) - set(kept_fp32))), budget)
-
-        # Nothing needs keeping when every node int8 is within budget: the search would only rank
-        # nodes none of which stays fp32, so it is skipped and the recipe says so.
-        search = None if within_budget(all_int8_errors, budget) else \
-            search_fp32_keep(candidates, share_alone, meets_budget, group_size)
-        kept_nodes = search.ranking[:search.kept] if search else []
-        int8_names = [name for name in candidates if name not in kept_nodes]
-        final = int8_nodes(int8_names)
+        choice = _choose_int8_nodes(prepared, all_int8, evaluate, budget, min(sweep_samples, len(reference_feeds)),
+                                    group_size)
+        final = quantized_only(prepared, all_int8, set(choice.int8_names))
         biases_fused = fuse_bias_into_integer_matmul(final)
         errors = evaluate(final)  # what the written file computes
         onnx.load_external_data_for_model(final, str(tmp))  # the written graph holds its weights
         _save_atomically(final, out_model)
         seconds = time.perf_counter() - started
-
-    op_types = {node.name: node.op_type for node in prepared.graph.node}
-    shapes = {t.name: list(t.dims) for t in prepared.graph.initializer}
-    weight_shape = {node.name: shapes.get(node.input[1]) for node in prepared.graph.node if len(node.input) > 1}
     return {
         "precision": "int8",
         "format": "QDQ (onnxruntime fuses it into MatMulIntegerToFloat / QGemm); MatMul + bias as MatMulIntegerToFloat",
@@ -148,46 +112,111 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "weights": f"int8 (symmetric, per output channel{', 7-bit range' if reduce_range else ''})",
         "reduce_range": reduce_range,
         "per_channel": True,
-        "op_types": sorted({op_types[name] for name in int8_names}),
+        "op_types": sorted({node.op_type for node in prepared.graph.node if node.name in set(choice.int8_names)}),
         "outputs_quantized": False,
         "bias_fused_matmuls": biases_fused,
         "not_quantized": "activation x activation MatMuls (attention): no U8S8 kernel, see module docstring",
         "calibration_method": "MinMax",
         "calibration_samples": len(calibration),
         "prepared_with": prepared_with,
-        "nodes_int8": len(int8_names),
-        "kept_fp32": [{
-            "node": name, "op_type": op_types[name], "weight_shape": weight_shape[name],
-            "why": (f"alone at int8 it uses {search.node_shares[name]:.0%} of the budget "
-                    f"({worst_metric(errors_alone[name], budget)}; max over {sweep_feeds} reference frames); "
-                    f"keeping the {search.kept} nodes ranked most sensitive fp32 is the shortest prefix of the "
-                    f"ranking that keeps the graph within {BUDGET_SHARE:.0%} of it"),
-            "budget_share": search.node_shares[name],
-            "path_error_m": errors_alone[name]["path_max_m"],
-        } for name in kept_nodes],
-        "sensitivity": {
-            "measure": "the largest share of its bound any budget metric reaches with only these nodes int8, "
-                       "others fp32 (1 = at the bound)",
-            "search": f"groups of {group_size} consecutive nodes, the most sensitive split in halves until a "
-                      f"single node is ranked (quantize/sensitivity.py)",
-            "reference_samples": sweep_feeds,
-            "nodes": {name: round(share, 6) for name, share in search.node_shares.items()},  # in ranked order
-            "groups": [{"nodes": names, "share": round(share, 6)} for names, share in search.group_shares],
-            "evaluations": search.evaluations}
-        if search is not None else {
-            "skipped": f"every node int8 uses {over_budget(all_int8_errors, budget):.0%} of the budget "
-                       f"({worst_metric(all_int8_errors, budget)}; max over {len(reference_feeds)} reference "
-                       f"frames; the pass allows {BUDGET_SHARE:.0%}): no node needs keeping fp32, so no node "
-                       f"was swept"},
+        "nodes_int8": len(choice.int8_names),
+        **choice.recipe(prepared, budget, group_size, len(reference_feeds)),
         "budget": budget,
         "max_path_error_m": budget.get("path_max_m"),
         "errors": errors,
-        "all_int8_errors": all_int8_errors,  # every node int8, before any is kept: what the search started from
+        "all_int8_errors": choice.all_int8_errors,  # every node int8, before any is kept: what the search started from
         "reference_samples": len(reference_feeds),
         "cpu": cpu,
         "onnxruntime": ort.__version__,
         "seconds": round(seconds, 1),
     }
+
+
+def quantize_every_node(prepared: Path, out: Path, calibration: list[dict], reduce_range: bool) -> None:
+    """Every eligible node of the prepared graph as QDQ int8 (U8 activations, S8 per-channel weights,
+    MinMax on the calibration feeds), attention's activation products and MatMul outputs left fp32."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    quantize_static(
+        str(prepared), str(out), _Feeds(calibration), quant_format=QuantFormat.QDQ,
+        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+        reduce_range=reduce_range,
+        op_types_to_quantize=list(QUANTIZED_OP_TYPES), calibrate_method=CalibrationMethod.MinMax,
+        calibration_providers=["CPUExecutionProvider"],
+        nodes_to_exclude=activation_products(onnx.load(prepared)),
+        extra_options={"OpTypesToExcludeOutputQuantization": list(QUANTIZED_OP_TYPES)},
+    )
+
+
+@dataclass
+class _Int8Choice:
+    """Which nodes run int8: all of them, or all but the search's shortest sensitive prefix."""
+
+    int8_names: list[str]
+    kept_nodes: list[str]
+    all_int8_errors: dict
+    search: object | None  # sensitivity.KeepSearch, or None when every node int8 met the budget
+    errors_alone: dict  # a ranked node's errors with only it int8
+    sweep_feeds: int
+
+    def recipe(self, prepared: onnx.ModelProto, budget: dict, group_size: int, reference_samples: int) -> dict:
+        """The recipe's `kept_fp32` (each node and why) and `sensitivity` (the search, or why none ran)."""
+        search, alone = self.search, self.errors_alone
+        if search is None:
+            return {"kept_fp32": [], "sensitivity": {
+                "skipped": f"every node int8 uses {over_budget(self.all_int8_errors, budget):.0%} of the budget "
+                           f"({worst_metric(self.all_int8_errors, budget)}; max over {reference_samples} reference "
+                           f"frames; the pass allows {BUDGET_SHARE:.0%}): no node needs keeping fp32, so no node "
+                           f"was swept"}}
+        op_types = {node.name: node.op_type for node in prepared.graph.node}
+        shapes = {t.name: list(t.dims) for t in prepared.graph.initializer}
+        weight_shape = {node.name: shapes.get(node.input[1]) for node in prepared.graph.node if len(node.input) > 1}
+        kept = [{
+            "node": name, "op_type": op_types[name], "weight_shape": weight_shape[name],
+            "why": (f"alone at int8 it uses {search.node_shares[name]:.0%} of the budget "
+                    f"({worst_metric(alone[name], budget)}; max over {self.sweep_feeds} reference frames); "
+                    f"keeping the {search.kept} nodes ranked most sensitive fp32 is the shortest prefix of the "
+                    f"ranking that keeps the graph within {BUDGET_SHARE:.0%} of it"),
+            "budget_share": search.node_shares[name],
+            "path_error_m": alone[name]["path_max_m"],
+        } for name in self.kept_nodes]
+        return {"kept_fp32": kept, "sensitivity": {
+            "measure": "the largest share of its bound any budget metric reaches with only these nodes int8, "
+                       "others fp32 (1 = at the bound)",
+            "search": f"groups of {group_size} consecutive nodes, the most sensitive split in halves until a "
+                      f"single node is ranked (quantize/sensitivity.py)",
+            "reference_samples": self.sweep_feeds,
+            "nodes": {name: round(share, 6) for name, share in search.node_shares.items()},  # in ranked order
+            "groups": [{"nodes": names, "share": round(share, 6)} for names, share in search.group_shares],
+            "evaluations": search.evaluations}}
+
+
+def _choose_int8_nodes(prepared, all_int8, evaluate, budget: dict, sweep_feeds: int, group_size: int) -> _Int8Choice:
+    """Every node int8 when that meets the budget; else the search's shortest prefix of its ranking kept fp32."""
+    candidates = quantized_nodes(all_int8)
+
+    def int8_nodes(names) -> onnx.ModelProto:
+        return quantized_only(prepared, all_int8, set(names))
+
+    all_int8_errors = evaluate(int8_nodes(candidates))
+    errors_alone: dict[str, dict] = {}
+
+    def share_alone(names: list[str]) -> float:
+        errors = evaluate(int8_nodes(names), sweep_feeds)
+        if len(names) == 1:
+            errors_alone[names[0]] = errors
+        return over_budget(errors, budget)
+
+    def meets_budget(kept_fp32: list[str]) -> bool:
+        return within_budget(evaluate(int8_nodes(set(candidates) - set(kept_fp32))), budget)
+
+    # Nothing needs keeping when every node int8 is within budget: the search would only rank
+    # nodes none of which stays fp32, so it is skipped and the recipe says so.
+    search = None if within_budget(all_int8_errors, budget) else \
+        search_fp32_keep(candidates, share_alone, meets_budget, group_size)
+    kept_nodes = search.ranking[:search.kept] if search else []
+    return _Int8Choice([name for name in candidates if name not in kept_nodes], kept_nodes, all_int8_errors, search,
+                       errors_alone, sweep_feeds)
 
 
 def prepare_fp32(src: Path, dst: Path) -> dict:
@@ -233,7 +262,7 @@ def activation_products(model: onnx.ModelProto) -> list[str]:
     return [n.name for n in model.graph.node if n.op_type == "MatMul" and n.input[1] not in constants]
 
 
-# The driving gate's metrics (quantize/gates.METRICS, as profiles name them) -> driving_errors' keys.
+# The driving gate's metrics (core.profiles.METRICS, as profiles name them) -> driving_errors' keys.
 BUDGET_METRICS = {"path_max_m": "path_max_m", "path_p99_m": "path_p99_m", "speed_max_m": "speed_waypoints_max_m",
                   "speed_p99_m": "speed_waypoints_p99_m", "visual_cosine_min": "visual_tokens_cosine_min"}
 

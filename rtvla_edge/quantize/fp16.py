@@ -27,7 +27,7 @@ from pathlib import Path
 
 import onnx
 
-from rtvla_edge.errors import ExportError
+from rtvla_edge.core.errors import ExportError
 
 NORM_OP_TYPES = ("LayerNormalization", "SimplifiedLayerNormalization", "SkipLayerNormalization",
                  "SkipSimplifiedLayerNormalization", "GroupNormalization", "RMSNormalization")

@@ -62,8 +62,8 @@ def trained_decoder_figures(precision: str, *, tokens: int = 32, clear_margin: f
         return {}, "trained-decoder judge not run: this build has no GGUF import (rtvla_edge.interchange)"
     import onnxruntime
 
-    from rtvla_edge.profiling.targets import cache_root
-    from rtvla_edge.runtime.manifest import sha256_file
+    from rtvla_edge.core.paths import cache_root
+    from rtvla_edge.core.paths import sha256_file
 
     digest = sha256_file(path)
     cache = cache_root() / "judge" / digest[:16]
@@ -108,12 +108,13 @@ def _measure(path: Path, cache: Path, precision: str, tokens: int, clear_margin:
     import torch
 
     from rtvla_edge.exporters.decoder import decoder_spec
+    from rtvla_edge.exporters.manifest import MAX_POSITIONS
     from rtvla_edge.models.decoder import greedy_generate
-    from rtvla_edge.bundle import MAX_POSITIONS
     from rtvla_edge.quantize.convert import DecoderSource, convert_graph
-    from rtvla_edge.quantize.gate_runs import language_figures
-    from rtvla_edge.runtime.language import KVDecoder, greedy
+    from rtvla_edge.runtime.kv_decoder import KVDecoder
+    from rtvla_edge.runtime.language import greedy
     from rtvla_edge.runtime.session import SessionConfig, session_options
+    from rtvla_edge.validate.gate_runs import language_figures
 
     decoder, tokenizer_json = load_trained_decoder(path)
     fp32 = _fp32_graph(decoder, cache)

@@ -28,7 +28,7 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
-from rtvla_edge.errors import ExportError
+from rtvla_edge.core.errors import ExportError
 from rtvla_edge.quantize.rewrites import drop_unused_initializers, reciprocal_sqrt_as_div
 
 BLOCK_SIZE = 32

@@ -14,7 +14,7 @@ sums of onnxruntime's AVX2 int8 kernels (runtime/cpu.py), 7-bit ones run exactly
 
 from __future__ import annotations
 
-from rtvla_edge.errors import PrecisionError
+from rtvla_edge.core.errors import PrecisionError
 from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 
 PRECISIONS = ("fp32", "fp16", "int8", "int4")

@@ -1,7 +1,16 @@
 """The embedded runtime: what a vehicle image carries.
 
-Imports numpy, opencv, onnxruntime and the standard library only, never torch, and nothing from
-rtvla_edge but `rtvla_edge.errors`, `rtvla_edge.config`, `rtvla_edge.tokens` and this package.
+Imports numpy, opencv, onnxruntime and the standard library only (`tokenizers` and `cryptography`
+on use, for text and signatures), never torch or onnx, and nothing from rtvla_edge but `core` and
+this package (pyproject.toml's import contracts; tests/runtime/test_torch_free.py).
+
+    manifest, schema, binding, onnx_wire, signature   open and verify a bundle
+    session, cpu, denormals, targets                   onnxruntime sessions, providers, CPU facts
+    preprocess, checks, driving                        the driving runner
+    kv_decoder, language, teacher                      KV-cached greedy decoding (student, teacher)
+    vocabulary, tokenizer                              a bundle's pruned vocabulary, tokenizer identity
+    controller, carla_agent, carla_sensors             waypoints -> controls, the CARLA agent
+    recorder, log_reader, overlay                      the bounded recorder, its dumps, drawing plans
 """
 
 from rtvla_edge.runtime.controller import Control, WaypointController

@@ -29,7 +29,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from rtvla_edge.errors import BundleError, BundleIntegrityError
+from rtvla_edge.core.errors import BundleError, BundleIntegrityError
 from rtvla_edge.runtime.onnx_wire import append_metadata_prop, metadata_props
 
 BINDING_KEY = "rtvla_edge.manifest_sha256"

@@ -70,12 +70,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rtvla_edge.config import CameraConfig
-from rtvla_edge.errors import InputError
-from rtvla_edge.runtime.controller import Control, WaypointController
+from rtvla_edge.core.config import CameraConfig
+from rtvla_edge.core.errors import InputError
 from rtvla_edge.runtime.carla_sensors import (
     CAMERA_ID, GNSS_ID, IMU_ID, SPEED_ID, check_camera_frame, compass_reading, gnss_reading, reading, speed_reading,
 )
+from rtvla_edge.runtime.controller import Control, WaypointController
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.recorder import Recorder
 

@@ -9,7 +9,7 @@ import numbers
 
 import numpy as np
 
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.errors import InputError
 from rtvla_edge.runtime.driving import MAX_SPEED_MPS
 
 CAMERA_ID, SPEED_ID, GNSS_ID, IMU_ID = "rgb_front", "speed", "gps", "imu"

@@ -8,7 +8,7 @@ import numbers
 
 import numpy as np
 
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.errors import InputError
 
 
 def finite_number(name: str, value: object) -> float:

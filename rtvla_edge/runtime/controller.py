@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.errors import InputError
 from rtvla_edge.runtime.checks import finite_number, finite_points
 
 # A waypoint farther than this from the car is not a plan but a fault (the driving runner's own

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 
-from rtvla_edge.errors import PrecisionError
+from rtvla_edge.core.errors import PrecisionError
 
 FEATURES = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8", "amx_bf16")
 

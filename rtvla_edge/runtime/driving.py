@@ -30,12 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
-from rtvla_edge.errors import BundleError, InputError
+from rtvla_edge.core.errors import BundleError, InputError
+from rtvla_edge.runtime.checks import count, positive_number
 from rtvla_edge.runtime.denormals import flush_denormals_on_this_thread
 from rtvla_edge.runtime.manifest import Bundle, GraphInfo, as_bundle
 from rtvla_edge.runtime.preprocess import Preprocessor
 from rtvla_edge.runtime.session import SessionConfig, open_graph
-from rtvla_edge.runtime.checks import count, positive_number
 
 # A speed above this is a sensor fault or a unit error (mm/s, cm/s), not driving: 100 m/s is
 # 360 km/h, far above road traffic. It cannot catch km/h passed as m/s below 100, which is why

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rtvla_edge.errors import LogFormatError
+from rtvla_edge.core.errors import LogFormatError
 from rtvla_edge.runtime.recorder import LOG_FILE, LOG_FORMAT, LOG_VERSION, LogEntry, PlanValue
 
 

@@ -20,12 +20,12 @@ which a vehicle image does not carry.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtvla_edge.errors import BundleError, BundleIntegrityError
+from rtvla_edge.core.errors import BundleError, BundleIntegrityError
+from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.runtime.binding import verify_binding
 from rtvla_edge.runtime.onnx_wire import external_data_locations
 from rtvla_edge.runtime.schema import check_manifest
@@ -36,14 +36,6 @@ SCHEMA_VERSION = 2
 MANIFEST_NAME = "manifest.json"
 # A manifest is a few hundred kB even for the true-size teacher; a larger one is not ours.
 MAX_MANIFEST_BYTES = 16 << 20
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 @dataclass(frozen=True)

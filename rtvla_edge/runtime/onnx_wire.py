@@ -13,7 +13,7 @@ from __future__ import annotations
 import mmap
 from pathlib import Path
 
-from rtvla_edge.errors import BundleError
+from rtvla_edge.core.errors import BundleError
 
 # --- ONNX protobuf, just enough to find external-data locations -------------------------------
 # Each message type -> {field number: message type of that field}, for the fields that can hold a

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from rtvla_edge.config import CameraConfig
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.config import CameraConfig
+from rtvla_edge.core.errors import InputError
 
 PATH_BGR = (0, 0, 255)  # red, as SimLingo's debug view draws the route
 SPEED_BGR = (0, 255, 0)  # green

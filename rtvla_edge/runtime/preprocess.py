@@ -17,7 +17,7 @@ import math
 import cv2
 import numpy as np
 
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.errors import InputError
 
 INTERPOLATIONS = {"bicubic": cv2.INTER_CUBIC, "bilinear": cv2.INTER_LINEAR, "area": cv2.INTER_AREA}
 

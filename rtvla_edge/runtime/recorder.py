@@ -58,7 +58,7 @@ from typing import Iterator, Union
 import cv2
 import numpy as np
 
-from rtvla_edge.errors import InputError, LogWriteError
+from rtvla_edge.core.errors import InputError, LogWriteError
 from rtvla_edge.runtime.checks import count, finite_number, finite_points, positive_number
 
 LOG_FORMAT = "rtvla-edge/log"

@@ -17,7 +17,7 @@ import math
 import numbers
 import re
 
-from rtvla_edge.errors import ManifestSchemaError
+from rtvla_edge.core.errors import ManifestSchemaError
 
 DTYPES = ("float32", "float16", "int64", "int32", "uint8", "bool")
 INTERPOLATION_NAMES = ("bicubic", "bilinear", "area")  # runtime.preprocess.INTERPOLATIONS' keys

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import onnxruntime as ort
 
-from rtvla_edge.errors import ProviderError
+from rtvla_edge.core.errors import ProviderError
 from rtvla_edge.runtime import denormals
 from rtvla_edge.runtime.cpu import check_int8_weights_fit
 

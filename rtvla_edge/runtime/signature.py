@@ -24,7 +24,7 @@ import json
 import os
 from pathlib import Path
 
-from rtvla_edge.errors import SignatureError
+from rtvla_edge.core.errors import SignatureError
 
 SIGNATURE_NAME = "manifest.sig"
 SIGNATURE_FORMAT = "rtvla-edge/signature"

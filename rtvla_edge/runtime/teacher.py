@@ -17,12 +17,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtvla_edge.errors import InputError
-from rtvla_edge.runtime.language import KVCache, KVDecoder, check_new_tokens, greedy
+from rtvla_edge.core.errors import InputError
+from rtvla_edge.core.tokens import before_stop
 from rtvla_edge.runtime.denormals import flush_denormals_on_this_thread
+from rtvla_edge.runtime.kv_decoder import KVCache, KVDecoder
+from rtvla_edge.runtime.language import check_new_tokens, greedy
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.session import SessionConfig, SessionStatus, one_shot, open_graph
-from rtvla_edge.tokens import before_stop
 
 
 @dataclass

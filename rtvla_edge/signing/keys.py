@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from rtvla_edge.errors import SignatureError
+from rtvla_edge.core.errors import SignatureError
 from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.signature import crypto_modules, key_id, load_private_key, sign_manifest
 

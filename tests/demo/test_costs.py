@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import pytest
 
+from rtvla_edge.core.errors import ResourceError, RtvlaError
 from rtvla_edge.demo.costs import (
     GB,
     Phase,
@@ -19,7 +20,6 @@ from rtvla_edge.demo.costs import (
     probe_machine,
     render_costs,
 )
-from rtvla_edge.errors import ResourceError, RtvlaError
 
 REFERENCE = Reference(
     machine="Test CPU, 2 cores", stamp="2026-01-01T00:00:00Z", probe=Probe(python_mops=40.0, gemm_gflops=200.0),

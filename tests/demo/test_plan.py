@@ -9,7 +9,7 @@ from rtvla_edge.demo import costs
 from rtvla_edge.demo.pipeline import STUDENTS, TEACHER, missing_artefacts
 from rtvla_edge.demo.plan import plan_demo
 from rtvla_edge.demo.reference import EPYC_AVX2, XEON_AMX
-from rtvla_edge.profiling.cache import artefact_dir
+from rtvla_edge.exporters.cache import artefact_dir
 from rtvla_edge.runtime import cpu
 
 REDUCED = {"student int8 bundle", "student int4 bundle"}

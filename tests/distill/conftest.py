@@ -9,9 +9,9 @@ from __future__ import annotations
 import pytest
 import torch
 
+from rtvla_edge.core.profiles import load_profile
 from rtvla_edge.distill.data import SyntheticData
 from rtvla_edge.models import init_random
-from rtvla_edge.profiles import load_profile
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -8,8 +8,8 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from rtvla_edge.checkpoint import init_checkpoint, load_checkpoint
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, main
+from rtvla_edge.models.checkpoint import init_checkpoint, load_checkpoint
 
 
 def run(*args):

@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from rtvla_edge.core.errors import DistillDataError
+from rtvla_edge.core.profiles import load_profile
 from rtvla_edge.distill.data import (
     IM_END_ID,
     PAD_ID,
@@ -18,8 +20,6 @@ from rtvla_edge.distill.data import (
     synthetic_targets,
     write_folder,
 )
-from rtvla_edge.errors import DistillDataError
-from rtvla_edge.profiles import load_profile
 
 CONTRACT = {"image": (np.uint8, (56, 112, 3)), "teacher_image": (np.uint8, (56, 112, 3)),
             "speed": (np.float32, (1,)), "target_points": (np.float32, (2, 2)), "path": (np.float32, (20, 2)),

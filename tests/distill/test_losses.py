@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from rtvla_edge.core.errors import ConfigError
 from rtvla_edge.distill.alignment import align_answer_spans
 from rtvla_edge.distill.features import DrivingFeatures, TextStates
 from rtvla_edge.distill.losses import (
@@ -22,7 +23,6 @@ from rtvla_edge.distill.losses import (
     vision_loss,
     waypoint_loss,
 )
-from rtvla_edge.errors import ConfigError
 
 
 def t(rows) -> torch.Tensor:

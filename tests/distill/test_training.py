@@ -13,7 +13,6 @@ from __future__ import annotations
 import pytest
 import torch
 
-from rtvla_edge.checkpoint import load_checkpoint
 from rtvla_edge.distill.data import collate
 from rtvla_edge.distill.features import teacher_driving_features
 from rtvla_edge.distill.losses import LossWeights
@@ -21,6 +20,7 @@ from rtvla_edge.distill.schedule import TrainOptions
 from rtvla_edge.distill.state import load_state, state_path
 from rtvla_edge.distill.steps import STEP_LOSSES
 from rtvla_edge.distill.trainer import distill
+from rtvla_edge.models.checkpoint import load_checkpoint
 from tests.distill.conftest import make_student, make_teacher
 
 NO_CHECKPOINTS = 10 ** 6  # still one at the end of each stage
@@ -110,7 +110,7 @@ def test_a_resumed_run_continues_the_same_loss_trajectory(configs, samples, tmp_
 
 
 def test_a_distilled_checkpoint_exports_and_passes_parity(configs, samples, tmp_path):
-    from rtvla_edge.bundle import export_bundle
+    from rtvla_edge.exporters.bundle import export_bundle
 
     ckpt = tmp_path / "student.pt"
     options = TrainOptions(steps=2, lr=1e-3, batch=2, checkpoint_every=NO_CHECKPOINTS, rollout_tokens=4)

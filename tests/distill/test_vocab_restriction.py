@@ -6,14 +6,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from rtvla_edge.core.errors import ConfigError, DistillDataError
 from rtvla_edge.distill.data import IM_END_ID, collate
 from rtvla_edge.distill.features import TextStates
 from rtvla_edge.distill.restrict import VocabRestriction
 from rtvla_edge.distill.schedule import TrainOptions
 from rtvla_edge.distill.steps import STEP_LOSSES, frozen_visual_tokens, student_rollout
 from rtvla_edge.distill.trainer import distill
-from rtvla_edge.errors import ConfigError, DistillDataError
-from rtvla_edge.vocab import Vocabulary
+from rtvla_edge.runtime.vocabulary import Vocabulary
 from tests.distill.conftest import make_student, make_teacher
 
 VOCAB_SIZE = 151655
@@ -75,8 +75,8 @@ def test_restricted_rollouts_say_only_kept_ids(configs, samples):
 
 
 def test_distill_records_the_vocabulary_and_a_resume_without_it_is_refused(configs, samples, tmp_path):
-    from rtvla_edge.checkpoint import load_checkpoint
     from rtvla_edge.distill.state import load_state, state_path
+    from rtvla_edge.models.checkpoint import load_checkpoint
 
     student, teacher = make_student(configs[0]), make_teacher(configs[1])
     vocab = Vocabulary(kept_ids(configs[0], samples), "t" * 64, 151669)
@@ -94,9 +94,9 @@ def test_distill_records_the_vocabulary_and_a_resume_without_it_is_refused(confi
 
 
 def test_distill_files_refuses_data_outside_the_vocabulary(configs, tmp_path):
-    from rtvla_edge.checkpoint import init_checkpoint
     from rtvla_edge.distill.data import SyntheticData, write_folder
     from rtvla_edge.distill.trainer import distill_files
+    from rtvla_edge.models.checkpoint import init_checkpoint
 
     data = write_folder(tmp_path / "data", SyntheticData(2, *configs, seed=0), source="test")
     teacher = init_checkpoint("simlingo-tiny", tmp_path / "teacher.pt", seed=0).path

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rtvla_edge.core.scenes import ego_state, synthetic_frame
 from rtvla_edge.runtime.carla_agent import as_recorded
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.recorder import Recorder
-from rtvla_edge.scenes import ego_state, synthetic_frame
 
 MAX_TOKENS = 4
 # Fields that say how long a frame took or where it ran: they differ between runs, nothing else may.

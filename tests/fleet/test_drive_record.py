@@ -6,9 +6,9 @@ import cv2
 from click.testing import CliRunner
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, main
-from rtvla_edge.explain import explain_log
+from rtvla_edge.core.scenes import synthetic_frame
+from rtvla_edge.offline.explain import explain_log
 from rtvla_edge.runtime.log_reader import load_log
-from rtvla_edge.scenes import synthetic_frame
 
 
 def test_drive_record_writes_a_log_that_explain_replays_exactly(tiny_bundle, tmp_path):

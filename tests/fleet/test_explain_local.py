@@ -9,9 +9,9 @@ import pytest
 from click.testing import CliRunner
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, EXIT_USAGE, main
-from rtvla_edge.errors import EngineUnavailableError, FleetError, ResultsFileError
-from rtvla_edge.explain import explain_log
+from rtvla_edge.core.errors import EngineUnavailableError, FleetError, ResultsFileError
 from rtvla_edge.fleet import EngineOptions, ResultsFile, explain_logs
+from rtvla_edge.offline.explain import explain_log
 from tests.fleet.conftest import MAX_TOKENS, assert_same_rows, read_rows
 
 LOCAL = EngineOptions(engine="local", threads=1, batch_size=2)
@@ -152,7 +152,7 @@ def test_the_explain_job_runs_without_torch(fleet_logs, tiny_bundle, tmp_path):
 
 
 def test_frames_that_a_log_lacks_name_the_log(fleet_logs, tiny_bundle, tmp_path):
-    from rtvla_edge.errors import InputError
+    from rtvla_edge.core.errors import InputError
 
     with pytest.raises(InputError, match=r"log1: --frames: no logged frame has id 20 \(the log holds frames 0-10\)"):
         explain_logs(fleet_logs, tiny_bundle, tmp_path / "r.jsonl", engine=LOCAL, frames=[(20, 20)])

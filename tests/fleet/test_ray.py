@@ -48,7 +48,7 @@ def test_ray_rows_equal_the_local_engines_row_for_row(local_ray, local_rows, fle
 
 
 def test_a_pool_larger_than_the_cluster_is_refused_before_it_waits(local_ray, fleet_logs, tiny_bundle, tmp_path):
-    from rtvla_edge.errors import FleetError
+    from rtvla_edge.core.errors import FleetError
 
     with pytest.raises(FleetError, match=r"--workers 3 x --threads-per-worker 1 = 3 CPUs, but the Ray cluster has 2"):
         explain_logs(fleet_logs, tiny_bundle, tmp_path / "r.jsonl", engine=EngineOptions(engine="ray", workers=3))
@@ -92,11 +92,11 @@ def test_a_rerun_after_an_interrupted_ray_run_does_only_the_rest(local_ray, loca
 
 
 def test_teacher_targets_on_ray_equal_the_local_engines(local_ray, tmp_path):
-    from rtvla_edge.checkpoint import init_checkpoint
+    from rtvla_edge.core.profiles import load_profile
     from rtvla_edge.distill.data import SyntheticData, write_folder
     from rtvla_edge.distill.targets import KEYS, TeacherTargets
     from rtvla_edge.fleet.teacher_targets import teacher_targets
-    from rtvla_edge.profiles import load_profile
+    from rtvla_edge.models.checkpoint import init_checkpoint
 
     data = write_folder(tmp_path / "data", SyntheticData(6, load_profile("rtvla-tiny").config,
                                                         load_profile("simlingo-tiny").config), source="test")

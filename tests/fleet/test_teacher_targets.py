@@ -9,15 +9,15 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from rtvla_edge.checkpoint import init_checkpoint
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, main
+from rtvla_edge.core.errors import TeacherTargetsError
 from rtvla_edge.distill.losses import kl_loss, sparse_kl_loss
 from rtvla_edge.distill.schedule import TrainOptions
 from rtvla_edge.distill.targets import TeacherTargets
 from rtvla_edge.distill.trainer import distill_files
-from rtvla_edge.errors import TeacherTargetsError
 from rtvla_edge.fleet import EngineOptions
 from rtvla_edge.fleet.teacher_targets import teacher_targets
+from rtvla_edge.models.checkpoint import init_checkpoint
 
 VOCAB = 151_655  # the tiny profiles keep SimLingo's vocabulary
 LOCAL = EngineOptions(threads=1, batch_size=2)

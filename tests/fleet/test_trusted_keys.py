@@ -9,12 +9,12 @@ import pytest
 from click.testing import CliRunner
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, main
-from rtvla_edge.errors import SignatureError
+from rtvla_edge.core.errors import SignatureError
+from rtvla_edge.core.scenes import synthetic_frame
 from rtvla_edge.fleet.engine import EngineOptions
 from rtvla_edge.fleet.explain_logs import explain_logs
 from rtvla_edge.fleet.explainer import FrameExplainer
 from rtvla_edge.fleet.logs import bundle_manifest_sha256
-from rtvla_edge.scenes import synthetic_frame
 from tests.fleet.conftest import MAX_TOKENS, read_rows
 
 pytest.importorskip("cryptography", reason="signed bundles need the `sign` extra (in the test extra)")

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_the_command_module_imports_on_its_own():
     # rtvla_edge.cli imports it to register `import`; importing it first must not be a circular import.
-    done = subprocess.run([sys.executable, "-c", "import rtvla_edge.interchange.cli"], cwd=ROOT,
+    done = subprocess.run([sys.executable, "-c", "import rtvla_edge.cli.interchange"], cwd=ROOT,
                           capture_output=True, text=True, env={"PYTHONPATH": str(ROOT)})
     assert done.returncode == 0, done.stderr
 

@@ -11,10 +11,10 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from rtvla_edge.checkpoint import load_checkpoint
 from rtvla_edge.cli import main
-from rtvla_edge.errors import SourceConfigMismatchError, SourceFormatError, UnsupportedTensorTypeError
+from rtvla_edge.core.errors import SourceConfigMismatchError, SourceFormatError, UnsupportedTensorTypeError
 from rtvla_edge.interchange import import_weights
+from rtvla_edge.models.checkpoint import load_checkpoint
 from rtvla_edge.models.decoder import greedy_generate
 from rtvla_edge.models.decoder_keys import unpermute_rope_rows
 from tests.interchange.gguf_files import llama_cpp_permute, smollm2_gguf, write_llama_gguf
@@ -74,7 +74,7 @@ def test_gguf_llama_matches_transformers_logits_and_32_greedy_tokens(tiny_files,
 def test_gguf_tokenizer_goes_into_checkpoint_and_bundle(tiny_files, tiny_llama, tmp_path):
     from tokenizers import Tokenizer
 
-    from rtvla_edge.bundle import export_bundle
+    from rtvla_edge.exporters.bundle import export_bundle
 
     # No ChatML tokens: the profile's own prompt ids stand (a ChatML vocabulary must match them).
     tokens = ["<|endoftext|>", "<|user|>", "<|end|>"] + [chr(ord("a") + i % 26) * (1 + i // 26) for i in range(93)]
@@ -206,8 +206,8 @@ def test_smollm2_exports_validates_and_generates_english_from_the_bundle(tmp_pat
     import, export (parity passes), and the bundle's own decoder graph continues English text."""
     from tokenizers import Tokenizer
 
-    from rtvla_edge.bundle import export_bundle
-    from rtvla_edge.runtime.language import KVDecoder
+    from rtvla_edge.exporters.bundle import export_bundle
+    from rtvla_edge.runtime.kv_decoder import KVDecoder
     from rtvla_edge.runtime.manifest import open_bundle
     from rtvla_edge.runtime.session import SessionConfig, open_session
 

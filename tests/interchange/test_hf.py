@@ -10,12 +10,12 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from rtvla_edge.checkpoint import load_checkpoint
 from rtvla_edge.cli import main
-from rtvla_edge.errors import MissingShardError, SourceConfigMismatchError, SourceFormatError, SourceTensorError
+from rtvla_edge.core.errors import MissingShardError, SourceConfigMismatchError, SourceFormatError, SourceTensorError
+from rtvla_edge.core.profiles import load_profile
 from rtvla_edge.interchange import import_weights
+from rtvla_edge.models.checkpoint import load_checkpoint
 from rtvla_edge.models.decoder import greedy_generate
-from rtvla_edge.profiles import load_profile
 from tests.conftest import SHARED_TOKENIZER
 from tests.interchange.tiny import hf_greedy, student_profile, widen
 
@@ -154,7 +154,7 @@ def test_qwen2_folder_fills_the_teachers_llm(tmp_path):
 @pytest.mark.skipif(not SHARED_TOKENIZER.is_file(), reason="needs the shared Qwen2 tokenizer (shared/data)")
 def test_language_ids_derived_from_a_tokenizer_are_the_hard_coded_qwen2_ones():
     """The derivation that gives SmolLM2 its prompt ids, checked where the answer is known."""
-    from rtvla_edge.config import LanguageConfig
+    from rtvla_edge.core.config import LanguageConfig
     from rtvla_edge.interchange.targets import language_from_tokenizer
 
     assert language_from_tokenizer(SHARED_TOKENIZER.read_text(encoding="utf-8"), 100) == LanguageConfig()

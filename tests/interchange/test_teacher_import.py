@@ -9,11 +9,11 @@ import pytest
 import torch
 from torch import nn
 
-from rtvla_edge.checkpoint import load_checkpoint
-from rtvla_edge.errors import LoraMismatchError, SourceConfigMismatchError, SourceFormatError
+from rtvla_edge.core.errors import LoraMismatchError, SourceConfigMismatchError, SourceFormatError
+from rtvla_edge.core.profiles import load_profile
 from rtvla_edge.interchange import import_weights
 from rtvla_edge.models import build_model
-from rtvla_edge.profiles import load_profile
+from rtvla_edge.models.checkpoint import load_checkpoint
 
 transformers = pytest.importorskip("transformers", reason="the Qwen2 reference needs transformers (test extra)")
 pytest.importorskip("yaml", reason="SimLingo's Hydra config is YAML (pyyaml, test extra)")

@@ -9,10 +9,10 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from rtvla_edge.checkpoint import init_checkpoint, load_checkpoint
 from rtvla_edge.cli import main
-from rtvla_edge.errors import SourceConfigMismatchError, SourceFormatError
+from rtvla_edge.core.errors import SourceConfigMismatchError, SourceFormatError
 from rtvla_edge.interchange import import_weights
+from rtvla_edge.models.checkpoint import init_checkpoint, load_checkpoint
 from tests.interchange.tiny import STUDENT_BASE
 from tests.models.timm_without_torchvision import import_timm_eva
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from rtvla_edge.config import EvaConfig
+from rtvla_edge.core.config import EvaConfig
 from rtvla_edge.models.eva02 import Eva02, apply_patch_rope, eva_rope_table, timm_eva02_state_dict
 
 from tests.models.timm_without_torchvision import import_timm_eva

@@ -9,12 +9,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from rtvla_edge.config import DecoderConfig, TransformerConfig
-from rtvla_edge.errors import ExportError, InputError
+from rtvla_edge.core.config import DecoderConfig, TransformerConfig
+from rtvla_edge.core.errors import ExportError, InputError
 from rtvla_edge.exporters.decoder import decoder_spec
 from rtvla_edge.exporters.fused_decoder import fused_decoder_graph
 from rtvla_edge.models.decoder import Decoder
-from rtvla_edge.runtime.language import KVDecoder
+from rtvla_edge.runtime.kv_decoder import KVDecoder
 
 VOCAB = 500
 ATOL = 2e-5  # fp32 against fp32: the same sums in another order

@@ -2,9 +2,9 @@ import copy
 
 import torch
 
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.config import ResamplerConfig
+from rtvla_edge.core.errors import InputError
 from rtvla_edge.models.student import PerceiverResampler
-from rtvla_edge.config import ResamplerConfig
 import pytest
 
 

@@ -17,13 +17,13 @@ import onnx
 import onnxruntime as ort
 import pytest
 
-from rtvla_edge.errors import CalibrationError, InputError
+from rtvla_edge.core.errors import CalibrationError, InputError
+from rtvla_edge.core.scenes import ego_state, synthetic_frame
 from rtvla_edge.quantize.calibration import CALIBRATION_SEED, calibration_feeds, calibration_source
 from rtvla_edge.quantize.driving import BUDGET_SHARE, driving_errors, quantize_driving_int8
 from rtvla_edge.quantize.fp16 import convert_fp16
 from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 from rtvla_edge.runtime.preprocess import Preprocessor
-from rtvla_edge.scenes import ego_state, synthetic_frame
 
 OUTPUTS = ("path", "speed_waypoints", "visual_tokens")
 TINY_INT8_PATH_TOLERANCE_M = 0.02  # measured 0.004 m on the tiny random init (8 calibration frames)

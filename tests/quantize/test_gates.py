@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtvla_edge.errors import ProfileError
-from rtvla_edge.profiles import load_profile, profile_from_dict
-from rtvla_edge.quantize.gates import (GateCheck, divergence_margins, forced_agreement, format_gates,
+from rtvla_edge.core.errors import ProfileError
+from rtvla_edge.core.profiles import load_profile, profile_from_dict
+from rtvla_edge.validate.gates import (GateCheck, divergence_margins, forced_agreement, format_gates,
                                        greedy_agreement, judge, token_cosine, waypoint_errors)
 
 

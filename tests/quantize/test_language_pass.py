@@ -9,7 +9,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from rtvla_edge.errors import ExportError
+from rtvla_edge.core.errors import ExportError
 from rtvla_edge.quantize.language import lm_head_as_matmul, quantize_weights
 
 VOCAB, HIDDEN = 300, 64

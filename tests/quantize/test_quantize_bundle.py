@@ -112,7 +112,7 @@ def test_a_failed_gate_exits_3_names_graph_metric_margin_and_leaves_no_bundle(ti
 def test_profile_rows_time_several_bundles_side_by_side(int4_bundle, tiny_bundle):
     from rtvla_edge.profiling.report import sections
     from rtvla_edge.profiling.students import student_rows
-    from rtvla_edge.profiling.targets import load_target
+    from rtvla_edge.runtime.targets import load_target
 
     rows = student_rows([tiny_bundle, int4_bundle[0]], load_target("cpu"), 1, warmup=1, iters=2, tokens=3,
                         teacher_timings={})

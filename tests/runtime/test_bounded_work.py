@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.errors import InputError
 from rtvla_edge.runtime.controller import WaypointController, resample_path
 from rtvla_edge.runtime.driving import DrivingRunner, check_waypoints
 from rtvla_edge.runtime.language import LanguageRunner

@@ -13,11 +13,12 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from rtvla_edge.errors import BundleError, BundleIntegrityError
+from rtvla_edge.core.errors import BundleError, BundleIntegrityError
+from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.runtime import onnx_wire as manifest_module
 from rtvla_edge.runtime.binding import BINDING_KEY, manifest_digest
 from rtvla_edge.runtime.driving import DrivingRunner
-from rtvla_edge.runtime.manifest import open_bundle, sha256_file
+from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.onnx_wire import external_data_locations
 
 

@@ -20,14 +20,14 @@ import time
 import numpy as np
 import pytest
 
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.errors import InputError
+from rtvla_edge.core.scenes import synthetic_frame
 from rtvla_edge.runtime import carla_agent
 from rtvla_edge.runtime.carla_agent import (
     BRAKE_FRAMES, EARTH_RADIUS_EQUA, RoutePlanner, RTVLAAgent, VehicleControl, as_recorded, gnss_to_world,
     load_agent_options, world_to_ego,
 )
 from rtvla_edge.runtime.log_reader import load_log
-from rtvla_edge.scenes import synthetic_frame
 
 
 def location_to_gps(x: float, y: float, lat_ref: float = 0.0, lon_ref: float = 0.0) -> tuple[float, float]:

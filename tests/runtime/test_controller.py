@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.errors import InputError
 from rtvla_edge.runtime.controller import ControllerConfig, PIDController, WaypointController, resample_path
 
 

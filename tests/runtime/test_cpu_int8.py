@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from onnx import TensorProto, helper, numpy_helper
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_USAGE, main
-from rtvla_edge.errors import PrecisionError
+from rtvla_edge.core.errors import PrecisionError
 from rtvla_edge.quantize.language import quantize_weights
 from rtvla_edge.quantize.precision import int8_reduce_range
 from rtvla_edge.runtime import cpu

@@ -11,11 +11,11 @@ import onnxruntime as ort
 import psutil
 import pytest
 
-from rtvla_edge.errors import InputError, ProviderError
+from rtvla_edge.core.errors import InputError, ProviderError
+from rtvla_edge.core.scenes import ego_state, synthetic_frame
 from rtvla_edge.runtime.driving import DrivingRunner, Plan
 from rtvla_edge.runtime.preprocess import Preprocessor
 from rtvla_edge.runtime.session import SessionConfig
-from rtvla_edge.scenes import ego_state, synthetic_frame
 
 TARGETS = [[10.0, 0.5], [22.0, -1.0]]
 
@@ -27,7 +27,7 @@ def runner(tiny_bundle):
 
 @pytest.fixture(scope="module")
 def reference_model(tiny_ckpt):
-    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.models.checkpoint import load_checkpoint
 
     return load_checkpoint(tiny_ckpt).model
 

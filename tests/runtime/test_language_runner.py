@@ -7,7 +7,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.errors import InputError
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.session import SessionConfig

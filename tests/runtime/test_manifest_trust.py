@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtvla_edge.errors import BundleError, BundleIntegrityError, ManifestSchemaError, SignatureError
+from rtvla_edge.core.errors import BundleError, BundleIntegrityError, ManifestSchemaError, SignatureError
+from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.runtime.binding import BINDING_KEY, manifest_digest
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.manifest import open_bundle, sha256_file
+from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.onnx_wire import append_metadata_prop, metadata_props
 from rtvla_edge.runtime.signature import SIGNATURE_NAME
 
@@ -78,7 +79,7 @@ def test_the_unbound_parity_summary_and_a_graph_with_a_second_digest(bundle_copy
 def test_validate_preprocesses_from_the_manifest_and_flags_a_forged_one(bundle_copy, tiny_ckpt):
     """A consistently forged manifest (digest rewritten in every graph, hashes fixed) passes the
     hashes, but validate compares what the runtime acts on with the checkpoint's config."""
-    from rtvla_edge.bundle import validate_bundle
+    from rtvla_edge.validate.validation import validate_bundle
 
     manifest = read(bundle_copy)
     manifest["model"]["config"]["preprocess"]["crop_bottom_fraction"] = 0.25
@@ -212,7 +213,7 @@ def test_the_runtime_needs_cryptography_only_for_keys(signed_bundle, keys):
     """With `cryptography` unimportable: opening without keys works, with keys it is a clear error."""
     code = (f"import sys; sys.modules['cryptography'] = None\n"
             f"from rtvla_edge.runtime import DrivingRunner\n"
-            f"from rtvla_edge.errors import SignatureError\n"
+            f"from rtvla_edge.core.errors import SignatureError\n"
             f"DrivingRunner({str(signed_bundle)!r}, warmup=0)\n"
             f"try:\n    DrivingRunner({str(signed_bundle)!r}, warmup=0, trusted_keys={str(keys[1])!r})\n"
             f"except SignatureError as e:\n    print(e)\n")

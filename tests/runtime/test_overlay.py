@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from rtvla_edge.config import CameraConfig
-from rtvla_edge.errors import InputError
+from rtvla_edge.core.config import CameraConfig
+from rtvla_edge.core.errors import InputError
 from rtvla_edge.runtime.overlay import PATH_BGR, SPEED_BGR, Pinhole, annotate
 
 CAMERA = CameraConfig()  # SimLingo's: 1024x512, FOV 110, at x=-1.5, z=2.0

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtvla_edge.errors import InputError, LogFormatError, LogWriteError
+from rtvla_edge.core.errors import InputError, LogFormatError, LogWriteError
 from rtvla_edge.runtime import recorder as recorder_module
 from rtvla_edge.runtime.log_reader import load_log
 from rtvla_edge.runtime.recorder import Recorder

@@ -1,4 +1,5 @@
-"""The embedded runtime runs with torch and onnx unimportable, as on a vehicle image without them."""
+"""The embedded runtime runs with torch and onnx unimportable, as on a vehicle image without them,
+and loads nothing of rtvla_edge beyond `core` and `runtime` (what a vehicle image carries)."""
 
 from __future__ import annotations
 
@@ -40,6 +41,8 @@ SCRIPT = textwrap.dedent("""
     print(json.dumps({
         "path": plan.path.tolist(), "tokens": commentary.tokens.tolist(),
         "loaded": sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED),
+        "outside_runtime": sorted(m for m in sys.modules if m.startswith("rtvla_edge.")
+                                  and m.split(".")[1] not in ("core", "runtime")),
     }))
 """)
 
@@ -50,6 +53,7 @@ def test_runtime_runs_without_torch_or_onnx(tiny_bundle):
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result["loaded"] == []
+    assert result["outside_runtime"] == []
 
     # The same frame in this process (where torch is importable) gives the same plan and tokens.
     frame = np.random.default_rng(0).integers(0, 256, (512, 1024, 4), dtype=np.uint8)

@@ -24,7 +24,7 @@ def tokenizer_path():
 
 @pytest.fixture(scope="session")
 def tokenizer(tokenizer_path):
-    from rtvla_edge.vocab.build import load_tokenizer
+    from rtvla_edge.runtime.tokenizer import load_tokenizer
 
     return load_tokenizer(tokenizer_path)
 
@@ -60,7 +60,7 @@ def required_ids(cfg, tokenizer) -> set[int]:
 
 @pytest.fixture(scope="session")
 def student(tiny_ckpt):
-    from rtvla_edge.checkpoint import load_checkpoint
+    from rtvla_edge.models.checkpoint import load_checkpoint
 
     return load_checkpoint(tiny_ckpt).model
 
@@ -69,8 +69,8 @@ def student(tiny_ckpt):
 def visual_tokens(student, tiny_bundle):
     import torch
 
-    from rtvla_edge.parity_runs import driving_feed
     from rtvla_edge.runtime.manifest import open_bundle
+    from rtvla_edge.validate.parity_runs import driving_feed
 
     with torch.no_grad():  # preprocessed as the bundle's manifest says, as parity does
         feed = driving_feed(open_bundle(tiny_bundle), SAMPLES, None)
@@ -79,7 +79,7 @@ def visual_tokens(student, tiny_bundle):
 
 @pytest.fixture(scope="session")
 def unrestricted(student, visual_tokens):
-    from rtvla_edge.parity_runs import PARITY_TOKENS
+    from rtvla_edge.validate.parity_runs import PARITY_TOKENS
 
     return student.explain(visual_tokens, PARITY_TOKENS, stop_ids=()).tokens
 
@@ -87,7 +87,7 @@ def unrestricted(student, visual_tokens):
 @pytest.fixture(scope="session")
 def constructed(student, unrestricted, tokenizer, tmp_path_factory):
     """(vocabulary file, its Vocabulary, the id left out)."""
-    from rtvla_edge.vocab import Vocabulary
+    from rtvla_edge.runtime.vocabulary import Vocabulary
 
     left_out = int(unrestricted[0, 0])
     required = required_ids(student.cfg, tokenizer)
@@ -101,7 +101,7 @@ def constructed(student, unrestricted, tokenizer, tmp_path_factory):
 @pytest.fixture(scope="session")
 def pruned(tiny_ckpt, constructed, tokenizer_path, tmp_path_factory):
     """ExportResult of the tiny student pruned to the constructed vocabulary (fp32)."""
-    from rtvla_edge.bundle import export_bundle
+    from rtvla_edge.exporters.bundle import export_bundle
 
     return export_bundle(tiny_ckpt, tmp_path_factory.mktemp("pruned") / "bundle", tokenizer=tokenizer_path,
                          vocab=constructed[0], samples=SAMPLES)

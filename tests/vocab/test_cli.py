@@ -7,8 +7,8 @@ import json
 from click.testing import CliRunner
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, EXIT_USAGE, main
-from rtvla_edge.config import LanguageConfig
-from rtvla_edge.vocab import load_vocabulary
+from rtvla_edge.core.config import LanguageConfig
+from rtvla_edge.runtime.vocabulary import load_vocabulary
 
 
 def run(*args):

@@ -14,13 +14,15 @@ import onnx
 import pytest
 import torch
 
-from rtvla_edge.errors import ExportError, InputError, VocabError, VocabTokenizerError
+from rtvla_edge.core.errors import ExportError, InputError, VocabError, VocabTokenizerError
 from rtvla_edge.exporters.decoder import lm_head
-from rtvla_edge.parity import format_report
-from rtvla_edge.parity_runs import PARITY_TOKENS
-from rtvla_edge.runtime.language import KVDecoder, LanguageRunner, greedy
+from rtvla_edge.runtime.kv_decoder import KVDecoder
+from rtvla_edge.runtime.language import LanguageRunner, greedy
 from rtvla_edge.runtime.manifest import open_bundle
-from rtvla_edge.vocab import Vocabulary, outside_steps
+from rtvla_edge.runtime.vocabulary import Vocabulary
+from rtvla_edge.validate.compare import format_report
+from rtvla_edge.validate.parity_runs import PARITY_TOKENS
+from rtvla_edge.validate.vocab_contract import outside_steps
 from tests.vocab.conftest import SAMPLES, required_ids
 
 def test_the_decoder_keeps_only_the_kept_rows_stored_once(pruned, constructed, tiny_bundle):
@@ -127,7 +129,7 @@ def test_runner_refuses_stop_ids_outside_the_vocabulary(pruned, visual_tokens):
 
 # --- bad input at export: refused before any graph is written ------------------------------------------
 def _export(ckpt, out, vocab, tokenizer):
-    from rtvla_edge.bundle import export_bundle
+    from rtvla_edge.exporters.bundle import export_bundle
 
     return export_bundle(ckpt, out, tokenizer=tokenizer, vocab=vocab, samples=1)
 
@@ -162,7 +164,7 @@ def test_export_refuses_a_vocabulary_of_another_tokenizer(tiny_ckpt, constructed
 
 
 def test_export_needs_the_tokenizer_and_a_student(tiny_ckpt, constructed, tokenizer_path, tmp_path):
-    from rtvla_edge.checkpoint import init_checkpoint
+    from rtvla_edge.models.checkpoint import init_checkpoint
 
     path, vocab, _ = constructed
     with pytest.raises(VocabError) as info:

@@ -13,9 +13,9 @@ import pytest
 import torch
 
 from rtvla_edge.exporters.decoder import lm_head
-from rtvla_edge.parity_runs import PARITY_TOKENS
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import open_bundle
+from rtvla_edge.validate.parity_runs import PARITY_TOKENS
 from tests.vocab.conftest import SAMPLES
 
 
@@ -43,7 +43,7 @@ def test_the_int4_decoder_quantizes_the_pruned_head_and_serves_the_lookup_from_i
 
 def test_int4_pruned_commentary_is_real_kept_ids_and_gated_against_the_restricted_head(int4, constructed, student,
                                                                                       visual_tokens):
-    from rtvla_edge.quantize.gates import greedy_agreement
+    from rtvla_edge.validate.gates import greedy_agreement
 
     _, vocab, _ = constructed
     runner = LanguageRunner(open_bundle(int4.bundle))

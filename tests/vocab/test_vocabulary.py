@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from rtvla_edge.config import LanguageConfig
-from rtvla_edge.errors import VocabError, VocabTokenizerError
-from rtvla_edge.vocab import Vocabulary, load_vocabulary, outside_steps
+from rtvla_edge.core.config import LanguageConfig
+from rtvla_edge.core.errors import VocabError, VocabTokenizerError
+from rtvla_edge.runtime.vocabulary import Vocabulary, load_vocabulary
+from rtvla_edge.validate.vocab_contract import outside_steps
 from rtvla_edge.vocab.build import build_vocabulary, coverage, read_lines
 from tests.vocab.conftest import TRAIN_TEXT
 
@@ -134,7 +135,7 @@ def test_build_refuses_ids_outside_the_model_and_tokenizer(tokenizer):
 
 
 def test_the_tokenizer_hash_is_the_id_table_not_the_file_bytes(tokenizer, tokenizer_path, tmp_path, other_tokenizer):
-    from rtvla_edge.vocab.build import load_tokenizer
+    from rtvla_edge.runtime.tokenizer import load_tokenizer
 
     reformatted = tmp_path / "same.json"
     reformatted.write_text(json.dumps(json.loads(tokenizer_path.read_text()), indent=1))
@@ -162,8 +163,8 @@ def test_outside_steps_counts_the_unrestricted_argmax_outside_the_set():
 
 
 def test_export_checks_against_the_checkpoints_own_tokenizer(tokenizer, tokenizer_path, other_tokenizer, tmp_path):
-    from rtvla_edge.profiles import load_profile
-    from rtvla_edge.vocab import vocabulary_for_export
+    from rtvla_edge.core.profiles import load_profile
+    from rtvla_edge.exporters.vocabulary import vocabulary_for_export
 
     config = load_profile("rtvla-tiny").config
     path = build(tokenizer).save(tmp_path / "v.json")

@@ -1,0 +1,125 @@
+"""Model profiles: a named architecture plus its parity tolerances, read from TOML with `tomllib`.
+
+`--profile` everywhere accepts a built-in name (`rtvla_edge/profiles/*.toml`) or the path of a TOML
+file of the same layout, so users can describe their own student sizes.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from rtvla_edge.core.config import ModelConfig, from_dict
+from rtvla_edge.core.errors import ProfileError, UnknownProfileError
+
+PRECISIONS = ("fp32", "fp16")  # element tolerances ([tolerances.*]): fp32 parity, and fp16's tensor check
+GATE_PRECISIONS = ("fp16", "int8", "int4")  # task-level gates ([gates.*], rtvla_edge.validate.gates)
+# The gate schema: metric -> (graph, "max" | "min"), which graph a metric judges and which side of its
+# limit passes. Profiles name limits by these metrics; the gates (rtvla_edge.validate.gates) measure them.
+METRICS = {
+    "path_max_m": ("driving", "max"), "path_p99_m": ("driving", "max"),
+    "speed_max_m": ("driving", "max"), "speed_p99_m": ("driving", "max"),
+    "visual_cosine_min": ("driving", "min"),
+    "latents_cosine_min": ("resampler", "min"),
+    "greedy_agreement": ("decoder", "min"), "forced_agreement": ("decoder", "min"),
+    "trained_greedy_agreement": ("decoder", "min"), "trained_forced_agreement": ("decoder", "min"),
+}
+SETTINGS = ("clear_margin", "trained_clear_margin")  # not limits: how a metric is counted
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    atol: float
+    rtol: float
+
+
+@dataclass(frozen=True)
+class ModelProfile:
+    name: str
+    description: str
+    config: ModelConfig
+    tolerances: dict[str, Tolerance]
+    source: str  # "builtin" or the file path
+    gates: dict[str, dict[str, float]] = field(default_factory=dict)  # precision -> metric -> limit
+
+    def tolerance(self, precision: str) -> Tolerance:
+        if precision not in self.tolerances:
+            raise ProfileError(
+                f"profile {self.name!r}: no tolerances for precision {precision!r}; "
+                f"it has {sorted(self.tolerances)}"
+            )
+        return self.tolerances[precision]
+
+    def gate_limits(self, precision: str) -> dict[str, float]:
+        if precision not in self.gates:
+            raise ProfileError(
+                f"profile {self.name!r}: no [gates.{precision}] limits; it has gates for {sorted(self.gates)}")
+        return self.gates[precision]
+
+
+def _builtin_dir():
+    return resources.files("rtvla_edge") / "profiles"
+
+
+def builtin_profile_names() -> list[str]:
+    return sorted(p.name[: -len(".toml")] for p in _builtin_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def load_profile(name_or_path: str | Path) -> ModelProfile:
+    """A built-in profile by name, or a profile TOML file by path."""
+    text, source = _read_profile_text(str(name_or_path))
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProfileError(f"profile {name_or_path}: not valid TOML ({exc})") from None
+    return profile_from_dict(data, source=source, default_name=Path(str(name_or_path)).stem)
+
+
+def profile_from_dict(data: dict, source: str, default_name: str) -> ModelProfile:
+    name = data.get("name", default_name)
+    if "model" not in data:
+        raise ProfileError(f"profile {name!r} ({source}): expected a [model] table, found keys {sorted(data)}")
+    tolerances = {}
+    for precision, tol in data.get("tolerances", {}).items():
+        if precision not in PRECISIONS or not isinstance(tol, dict) or set(tol) != {"atol", "rtol"}:
+            raise ProfileError(
+                f"profile {name!r}: [tolerances.{precision}] must be one of {PRECISIONS} with atol and rtol, "
+                f"found {tol!r}"
+            )
+        tolerances[precision] = Tolerance(float(tol["atol"]), float(tol["rtol"]))
+    return ModelProfile(
+        name=name,
+        description=data.get("description", ""),
+        config=from_dict(data["model"]),
+        tolerances=tolerances,
+        source=source,
+        gates=_gate_limits(name, data.get("gates", {})),
+    )
+
+
+def _gate_limits(name: str, data: dict) -> dict[str, dict[str, float]]:
+    gates = {}
+    for precision, limits in data.items():
+        if precision not in GATE_PRECISIONS or not isinstance(limits, dict):
+            raise ProfileError(f"profile {name!r}: [gates.{precision}] must be one of {GATE_PRECISIONS}, found {limits!r}")
+        unknown = set(limits) - set(METRICS) - set(SETTINGS)
+        if unknown:
+            raise ProfileError(f"profile {name!r}: [gates.{precision}] has unknown metrics {sorted(unknown)}; "
+                               f"known: {sorted(METRICS) + list(SETTINGS)}")
+        gates[precision] = {k: float(v) for k, v in limits.items()}
+    return gates
+
+
+def _read_profile_text(name_or_path: str) -> tuple[str, str]:
+    builtin = _builtin_dir() / f"{name_or_path}.toml"
+    if "/" not in name_or_path and not name_or_path.endswith(".toml") and builtin.is_file():
+        return builtin.read_text(), "builtin"
+    path = Path(name_or_path)
+    if path.suffix == ".toml" and path.is_file():
+        return path.read_text(), str(path)
+    raise UnknownProfileError(
+        f"unknown profile {name_or_path!r}: expected a built-in name ({', '.join(builtin_profile_names())}) "
+        f"or the path of a profile .toml file"
+    )

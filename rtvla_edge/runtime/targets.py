@@ -1,0 +1,96 @@
+"""Target profiles (`rtvla_edge/profiles/targets/*.toml`): how to run the bundles on a kind of machine.
+
+A target names the onnxruntime providers in priority order, the execution precision it implies,
+session settings (threads, spinning) and per-provider options. `--provider cpu|cuda|tensorrt`
+selects the built-in target of that name; a path to a TOML file of the same layout also works.
+
+    name, description, providers = [...], precision, note (optional)
+    [session]                   threads = 0 (physical cores) | N, spin = true | false
+    [provider_options.<alias>]  string values, passed to onnxruntime as they are;
+                                `~` and $RTVLA_EDGE_CACHE (default ~/.cache/rtvla-edge) are expanded
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from rtvla_edge.core.errors import ProfileError, UnknownProfileError
+from rtvla_edge.core.paths import CACHE_ENV, cache_root
+from rtvla_edge.runtime.session import PROVIDERS, SessionConfig
+
+@dataclass(frozen=True)
+class Target:
+    name: str
+    description: str
+    providers: tuple[str, ...]
+    precision: str
+    threads: int | None  # None: the machine's physical cores
+    spin: bool
+    provider_options: dict[str, dict[str, str]] = field(default_factory=dict)
+    note: str = ""
+    source: str = "builtin"
+
+    def session_config(self, threads: int | None = None, **overrides) -> SessionConfig:
+        """A SessionConfig for this target; `threads` (from --threads) wins over the target's."""
+        return SessionConfig(providers=self.providers, threads=threads or self.threads, spin=self.spin,
+                             provider_options=self.provider_options, **overrides)
+
+    def to_json(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def _builtin_dir():
+    return resources.files("rtvla_edge") / "profiles" / "targets"
+
+
+def builtin_target_names() -> list[str]:
+    return sorted(p.name[: -len(".toml")] for p in _builtin_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def load_target(name_or_path: str) -> Target:
+    builtin = _builtin_dir() / f"{name_or_path}.toml"
+    if builtin.is_file():
+        text, source = builtin.read_text(), "builtin"
+    elif name_or_path.endswith(".toml") and Path(name_or_path).is_file():
+        text, source = Path(name_or_path).read_text(), name_or_path
+    else:
+        raise UnknownProfileError(f"unknown target {name_or_path!r}: expected one of {builtin_target_names()} "
+                                  f"or the path of a target .toml file")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProfileError(f"target {name_or_path}: not valid TOML ({exc})") from None
+    return target_from_dict(data, source)
+
+
+def target_from_dict(data: dict, source: str) -> Target:
+    name = data.get("name", "?")
+    unknown = set(data) - {"name", "description", "providers", "precision", "note", "session", "provider_options"}
+    if unknown:
+        raise ProfileError(f"target {name!r} ({source}): unknown keys {sorted(unknown)}")
+    providers = data.get("providers")
+    if not providers or not all(p in PROVIDERS for p in providers):
+        raise ProfileError(f"target {name!r} ({source}): providers must be a list of {sorted(PROVIDERS)}, found {providers!r}")
+    session = data.get("session", {})
+    threads = session.get("threads", 0)
+    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 0:
+        raise ProfileError(f"target {name!r} ({source}): session.threads must be an int >= 0, found {threads!r}")
+    options = {}
+    for alias, values in data.get("provider_options", {}).items():
+        if alias not in PROVIDERS or not isinstance(values, dict):
+            raise ProfileError(f"target {name!r} ({source}): [provider_options.{alias}] is not a provider table")
+        options[alias] = {key: _expand(str(value)) for key, value in values.items()}
+    return Target(name=name, description=data.get("description", ""), providers=tuple(providers),
+                  precision=data.get("precision", "fp32"), threads=threads or None,
+                  spin=bool(session.get("spin", True)), provider_options=options, note=data.get("note", ""),
+                  source=source)
+
+
+def _expand(value: str) -> str:
+    if f"${CACHE_ENV}" in value:
+        value = value.replace(f"${CACHE_ENV}", str(cache_root()))
+    return os.path.expanduser(value)

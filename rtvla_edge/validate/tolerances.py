@@ -1,0 +1,31 @@
+"""The bars a bundle is held to: which profile sets them for a checkpoint, its fp32 element
+tolerances, and the gate limits of each graph precision (limits live in the model profiles)."""
+
+from __future__ import annotations
+
+from rtvla_edge.core.config import StudentConfig
+from rtvla_edge.core.profiles import ModelProfile, Tolerance, load_profile
+
+
+def reference_profile(loaded, profile: str | None) -> ModelProfile:
+    """The profile whose tolerances and gates a checkpoint's bundles meet: `profile` if named, else
+    the built-in profile the checkpoint was made from. A checkpoint that names no built-in profile
+    (training code, a custom TOML that may not exist on this machine) is held to the built-in
+    profile of its kind; reports name the profile that set the bar either way."""
+    name = profile
+    if name is None and loaded.metadata.get("profile_source") == "builtin":
+        name = loaded.metadata.get("profile")
+    if name is None:
+        name = "rtvla-small" if isinstance(loaded.config, StudentConfig) else "simlingo"
+    return load_profile(name)
+
+
+def tolerance_for(loaded, profile: str | None, precision: str) -> tuple[Tolerance, str]:
+    """Parity tolerances of `precision` and the name of the profile that set them."""
+    source = reference_profile(loaded, profile)
+    return source.tolerance(precision), source.name
+
+
+def limits_for(profile: ModelProfile, precision: str) -> dict[str, float]:
+    """Gate limits of one graph precision; an fp32 graph inside a mixed bundle meets fp16's (tightest)."""
+    return profile.gate_limits("fp16" if precision == "fp32" else precision)

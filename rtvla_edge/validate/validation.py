@@ -1,0 +1,101 @@
+"""`rtvla-edge validate`: prove an existing bundle against a checkpoint, at the bundle's own precision.
+
+    open and verify the bundle (hashes, binding, signature)      one open, before any inference
+    check --images and --report, load the checkpoint, compare its sha256 with the manifest's
+    fp32:              element parity (validate.parity_runs), and the manifest's preprocessing
+                       and camera against the checkpoint's config
+    fp16, int8, int4:  the task-level gates of each graph's precision (validate.gate_runs)
+
+It reads the bundle only: a deployed, read-only bundle validates; the JSON report goes to
+`report_path` when given (atomically), never into the bundle.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from rtvla_edge.core.errors import OutputDirError
+from rtvla_edge.core.paths import sha256_file
+from rtvla_edge.core.scenes import read_image_folder
+from rtvla_edge.models.checkpoint import load_checkpoint
+from rtvla_edge.runtime.manifest import open_bundle
+from rtvla_edge.validate.compare import ParityReport, format_report
+from rtvla_edge.validate.gate_runs import run_gates
+from rtvla_edge.validate.gates import GateReport, format_gates
+from rtvla_edge.validate.parity_runs import PARITY_TOKENS, bundle_parity, manifest_mismatches
+from rtvla_edge.validate.tolerances import limits_for, reference_profile, tolerance_for
+
+
+@dataclass
+class ValidateResult:
+    report: ParityReport | GateReport  # fp32 parity, or the gates of a reduced precision
+    saved: Path | None  # where the JSON report was written, when asked for
+    checkpoint_matches: bool  # the checkpoint is the one the bundle was exported from
+
+    @property
+    def verdict(self) -> str:
+        """What was proven: "parity" (fp32) or "gate" (a reduced precision)."""
+        return "gate" if isinstance(self.report, GateReport) else "parity"
+
+    def text(self) -> str:
+        return format_gates(self.report) if isinstance(self.report, GateReport) else format_report(self.report)
+
+
+def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: str | None = None, samples: int = 4,
+                    images: str | Path | None = None, report_path: str | Path | None = None, trusted_keys=None,
+                    tokens: int = PARITY_TOKENS, decoder_judge=None, progress=lambda message: None) -> ValidateResult:
+    """Re-run the proof of an existing bundle against a checkpoint, preprocessing as its manifest says
+    (what the runtime does). decoder_judge: a reduced decoder's trained judge (validate.gate_runs.run_gates)."""
+    bundle_dir = Path(bundle_dir)
+    report_path = check_report_path(report_path)
+    progress(f"verify {bundle_dir}")
+    bundle = open_bundle(bundle_dir, trusted_keys)  # hashes first: a tampered file is named before any inference
+    if images is not None:
+        read_image_folder(images)
+    progress(f"load {checkpoint}")
+    loaded = load_checkpoint(checkpoint, profile)
+    matches = sha256_file(Path(checkpoint)) == bundle.manifest["model"]["checkpoint"]["sha256"]
+    if not matches:
+        progress(f"warning: {checkpoint} is not the checkpoint this bundle was exported from")
+    precision = bundle.manifest["precision"]
+    if precision == "fp32":
+        tolerance, source = tolerance_for(loaded, profile, precision)
+        progress(f"parity on {samples} samples")
+        report = bundle_parity(loaded, bundle, tolerance, samples, images)
+        report.tolerance_source = source
+        report.manifest_mismatches = manifest_mismatches(loaded.config, bundle)
+    else:
+        per_graph = {graph: entry.get("precision", "fp32") for graph, entry in bundle.manifest["graphs"].items()}
+        gate_profile = reference_profile(loaded, profile)
+        limits = {graph: limits_for(gate_profile, p) for graph, p in per_graph.items()}
+        progress(f"gates ({precision}) on {samples} samples")
+        report = run_gates(loaded.model, bundle, per_graph, limits, samples=samples, images=images, tokens=tokens,
+                           decoder_judge=decoder_judge, source=gate_profile.name, progress=progress)
+    write_report(report_path, {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches})
+    return ValidateResult(report, report_path, matches)
+
+
+def check_report_path(report_path: str | Path | None) -> Path | None:
+    """Where `validate --report` will write, checked before any inference."""
+    if report_path is None:
+        return None
+    report_path = Path(report_path)
+    if report_path.is_dir() or not report_path.parent.is_dir():
+        raise OutputDirError(f"--report {report_path}: expected a file path in an existing directory")
+    return report_path
+
+
+def write_report(report_path: Path | None, data: dict) -> None:
+    """The JSON report, atomically, where the user asked (never into the bundle: it may be read-only)."""
+    if report_path is None:
+        return
+    tmp = report_path.with_name(f".{report_path.name}.tmp")
+    try:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+        os.replace(tmp, report_path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise OutputDirError(f"--report {report_path}: could not be written ({exc.strerror})") from None
