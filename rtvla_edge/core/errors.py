@@ -12,6 +12,19 @@ class RtvlaError(Exception):
     """Base of every error rtvla-edge raises on purpose."""
 
 
+class FileFormatError(RtvlaError):
+    """A file a user or a vehicle handed in breaks what its reader accepts: not a regular file, over
+    its size cap, not UTF-8 or JSON, nested too deeply, a field of the wrong type or range, a path
+    that leaves its folder (`core.untrusted`, `core.schema`). The domain errors below that loaders
+    raise (LogFormatError, VocabError, SourceFormatError, ...) are kinds of it, so one `except`
+    catches every refused file. `field` is the path of the field at fault (`frames[3].speed`), ""
+    when the file as a whole is refused."""
+
+    def __init__(self, message: str, field: str = ""):
+        super().__init__(message)
+        self.field = field
+
+
 # --- configuration and profiles -----------------------------------------------------------------
 class ProfileError(RtvlaError):
     """A model or target profile is unknown or malformed."""
@@ -59,20 +72,17 @@ class BundleError(RtvlaError):
     """A deployment bundle is missing, tampered with, or of a schema this version does not know."""
 
 
-class BundleIntegrityError(BundleError):
+class BundleIntegrityError(BundleError, FileFormatError):
     """A file's sha256 does not match the manifest, a path escapes the bundle directory, or the
     manifest is not the one its graphs were exported with (the digest they carry differs)."""
 
 
-class ManifestSchemaError(BundleError):
-    """A manifest field the runtime reads is missing or of the wrong type or range; `field` names it."""
-
-    def __init__(self, message: str, field: str):
-        super().__init__(message)
-        self.field = field
+class ManifestSchemaError(BundleError, FileFormatError):
+    """manifest.json is over its size cap, not JSON, nested too deeply, or a field the runtime reads
+    is missing or of the wrong type or range; `field` names it ("" for the file as a whole)."""
 
 
-class SignatureError(BundleError):
+class SignatureError(BundleError, FileFormatError):
     """Trusted keys were given and the bundle is unsigned, signed by another key, or its signature
     does not verify; or a signing key cannot be read."""
 
@@ -114,12 +124,12 @@ class ResourceError(RtvlaError):
 
 
 # --- distillation ------------------------------------------------------------------------------
-class DistillDataError(RtvlaError):
+class DistillDataError(FileFormatError):
     """A distillation data folder is missing, malformed, or made for other model resolutions."""
 
 
 # --- commentary vocabularies -------------------------------------------------------------------
-class VocabError(RtvlaError):
+class VocabError(FileFormatError):
     """A vocabulary file is unreadable, malformed, or breaks the decoder's contract (a stop or
     prompt id missing, an id beyond the tokenizer or the model)."""
 
@@ -133,12 +143,17 @@ class InputError(RtvlaError, ValueError):
     """A runtime input has the wrong rank, shape, dtype, or a non-finite or absurd value."""
 
 
+class AgentConfigError(InputError, FileFormatError):
+    """The CARLA agent's config file (.json / .toml) is unreadable or holds an option of the wrong type."""
+
+
 class ProviderError(RtvlaError):
     """A requested onnxruntime execution provider is unavailable or did not load."""
 
 
-class LogFormatError(RtvlaError):
-    """A recorder dump is missing files or of a log version this version does not know."""
+class LogFormatError(FileFormatError):
+    """A recorder dump is missing files, of a log version this version does not know, or holds a
+    field, a frame image or a path its reader refuses."""
 
 
 class LogWriteError(RtvlaError):
@@ -166,7 +181,7 @@ class WeightsImportError(RtvlaError):
     the tensor, where one is at fault)."""
 
 
-class SourceFormatError(WeightsImportError):
+class SourceFormatError(WeightsImportError, FileFormatError):
     """The source is no format `import` reads, or a format it reads holding another architecture."""
 
 
@@ -199,7 +214,7 @@ class EngineUnavailableError(FleetError):
     """`--engine ray` without Ray installed (the `fleet` extra), or a Ray cluster that cannot be reached."""
 
 
-class ResultsFileError(FleetError):
+class ResultsFileError(FleetError, FileFormatError):
     """A results file is not one a fleet job wrote, is held by another run, or cannot be written."""
 
 

@@ -18,8 +18,14 @@ from typing import Callable, Sequence
 from rtvla_edge.core.errors import FleetError, InputError
 from rtvla_edge.fleet.engine import EngineOptions, run_batches
 from rtvla_edge.fleet.explainer import FrameExplainer
-from rtvla_edge.fleet.logs import bundle_manifest_sha256, frame_item, plan_log, result_key
+from rtvla_edge.fleet.logs import (
+    bundle_manifest_sha256,
+    frame_item,
+    plan_log,
+    result_key,
+)
 from rtvla_edge.fleet.results import ResultsFile
+from rtvla_edge.runtime.log_reader import FrameBound
 from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.signature import raw_public_keys
 
@@ -69,9 +75,10 @@ def explain_logs(log_dirs: Sequence[str | os.PathLike], bundle: str | os.PathLik
     engine.check()
     # The keys read once: the driver checks the signature with exactly the bytes the workers get.
     worker_keys = None if trusted_keys is None else raw_public_keys(trusted_keys)
-    open_bundle(bundle, worker_keys)  # every hash (and the signature) checked before any work
+    opened = open_bundle(bundle, worker_keys)  # every hash (and the signature) checked before any work
     bundle_sha256 = bundle_manifest_sha256(bundle)
-    logs = [plan_log(directory, frames) for directory in log_dirs]
+    bound = FrameBound.of(opened.manifest["camera"])
+    logs = [plan_log(directory, frames, bound) for directory in log_dirs]
     start = time.perf_counter()
     with ResultsFile(out, retry_failed=retry_failed) as results:
         items, planned, skipped = [], set(), 0

@@ -23,11 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from rtvla_edge.core.errors import LogFormatError, WorkerMismatchError
+from rtvla_edge.core.untrusted import read_bounded
 from rtvla_edge.fleet.logs import bundle_manifest_sha256, result_key
 from rtvla_edge.offline.explain import explain_frame, replay_error
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.log_reader import decode_frame
+from rtvla_edge.runtime.log_reader import FrameBound, decode_frame
 from rtvla_edge.runtime.session import SessionConfig
 
 ROW_FORMAT = "rtvla-edge/explain-row"
@@ -49,6 +50,7 @@ class FrameExplainer:
         self.language = LanguageRunner(self.runner.bundle, SessionConfig(
             providers=tuple(providers), allow_downgrade=allow_downgrade, threads=threads, spin=False))
         self.worker = f"{socket.gethostname()}:{os.getpid()}"
+        self.frame_bound = FrameBound.of(self.runner.bundle.manifest["camera"])
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         rows = [json.dumps(self.explain(json.loads(str(item)))) for item in batch["item"]]
@@ -83,12 +85,12 @@ class FrameExplainer:
             "decode_ms_per_token": round(float(np.mean(explanation.token_ms)), 3) if explanation.token_ms else None,
         }
 
-    @staticmethod
-    def _read_frame(item: dict) -> np.ndarray:
+    def _read_frame(self, item: dict) -> np.ndarray:
         path = Path(item["image_file"])
-        data = path.read_bytes()
+        data = read_bounded(path, self.frame_bound.max_bytes, label=f"{item['where']}.image: {path}",
+                            error=LogFormatError)
         found = hashlib.sha256(data).hexdigest()
         if found != item["image_sha256"]:
             raise LogFormatError(f"{item['where']}.image: {path} has sha256 {found[:16]}... on this worker, the "
                                  f"driver hashed {item['image_sha256'][:16]}...; the log changed or differs per node")
-        return decode_frame(data, path, item["where"])
+        return decode_frame(data, path, item["where"], self.frame_bound)

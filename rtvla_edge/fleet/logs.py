@@ -23,8 +23,16 @@ from pathlib import Path
 import numpy as np
 
 from rtvla_edge.core.errors import InputError, LogFormatError
-from rtvla_edge.offline.explain import select_frames
-from rtvla_edge.runtime.log_reader import LoggedFrame, LogIndex, read_log_index
+from rtvla_edge.core.untrusted import read_bounded
+from rtvla_edge.runtime.log_reader import (
+    MAX_LOG_BYTES,
+    FrameBound,
+    LoggedFrame,
+    LogIndex,
+    positions_in_spans,
+    read_log_index,
+)
+from rtvla_edge.runtime.manifest import read_manifest_bytes
 
 
 @dataclass(frozen=True)
@@ -35,24 +43,27 @@ class PlannedLog:
     selected: list[int]  # positions in index.frames to explain
 
 
-def plan_log(directory: str | os.PathLike, spans: list[tuple[int, int]] | None = None) -> PlannedLog:
-    """Check a log's index, hash its content and pick the frames in `spans` (all when None)."""
+def plan_log(directory: str | os.PathLike, spans: list[tuple[int, int]] | None = None,
+             bound: FrameBound = FrameBound()) -> PlannedLog:
+    """Check a log's index, hash its content and pick the frames in `spans` (all when None).
+
+    Every entry is checked in full, spans or not: the log's identity hashes every frame file, each
+    read only if it is a regular file within `bound.max_bytes`.
+    """
     index = read_log_index(directory)
+    digest = hashlib.sha256(read_bounded(index.index_file, MAX_LOG_BYTES, label=str(index.index_file),
+                                         error=LogFormatError))
+    frame_hashes = []
+    for frame in index.frames:
+        frame_hash = hashlib.sha256(read_bounded(frame.image_file, bound.max_bytes, error=LogFormatError,
+                                                 label=f"{frame.where}.image: {frame.image_file}"))
+        frame_hashes.append(frame_hash.hexdigest())
+        digest.update(frame_hash.digest())
     try:
-        digest = hashlib.sha256(index.index_file.read_bytes())
-        frame_hashes = []
-        for frame in index.frames:
-            frame_hash = hashlib.sha256(frame.image_file.read_bytes())
-            frame_hashes.append(frame_hash.hexdigest())
-            digest.update(frame_hash.digest())
-    except OSError as exc:
-        raise LogFormatError(f"{directory}: could not read the log to hash it ({exc})") from None
-    try:
-        chosen = {id(f) for f in select_frames(index.frames, spans)}
+        selected = positions_in_spans([f.frame_id for f in index.frames], spans)
     except InputError as exc:
         raise InputError(f"{directory}: {exc}") from None
-    return PlannedLog(index, digest.hexdigest(), frame_hashes,
-                      [i for i, f in enumerate(index.frames) if id(f) in chosen])
+    return PlannedLog(index, digest.hexdigest(), frame_hashes, selected)
 
 
 def frame_item(log: PlannedLog, position: int) -> dict:
@@ -81,7 +92,4 @@ def result_key(log_sha256: str, frame_index: int, bundle_sha256: str, max_new_to
 
 def bundle_manifest_sha256(bundle_dir: str | os.PathLike) -> str:
     """sha256 of the bundle's manifest.json: it names (by sha256) every file the runtime opens."""
-    from rtvla_edge.runtime.manifest import MANIFEST_NAME
-
-    path = Path(bundle_dir) / MANIFEST_NAME
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    return hashlib.sha256(read_manifest_bytes(Path(bundle_dir))).hexdigest()

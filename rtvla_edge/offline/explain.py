@@ -30,8 +30,8 @@ import numpy as np
 from rtvla_edge.core.errors import InputError
 from rtvla_edge.runtime.driving import DrivingRunner, Plan
 from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.log_reader import load_log
-from rtvla_edge.runtime.recorder import LogEntry
+from rtvla_edge.runtime.log_reader import FrameBound, read_frame_image, read_log_index
+from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.session import SessionConfig
 
 
@@ -79,22 +79,25 @@ def explain_log(log_dir: str | os.PathLike, bundle_dir: str | os.PathLike, *,
                 frames: list[tuple[int, int]] | None = None, max_new_tokens: int | None = None,
                 providers: tuple[str, ...] = ("cpu",), allow_downgrade: bool = False,
                 progress: Callable[[str], None] | None = None, trusted_keys=None) -> list[LoggedExplanation]:
-    """Explain the frames of a recorder dump; `frames` are (first, last) frame-id spans (`parse_frames`);
-    with `trusted_keys`, a bundle none of them signed is refused (as DrivingRunner does)."""
+    """Explain the frames of a recorder dump; `frames` are (first, last) frame-id spans (`parse_frames`),
+    selected before any other entry is checked in full; with `trusted_keys`, a bundle none of them
+    signed is refused (as DrivingRunner does). Each frame's header must fit the bundle's camera
+    (`runtime.log_reader.FrameBound`) before it is decoded."""
     if max_new_tokens is not None and (isinstance(max_new_tokens, bool) or not isinstance(max_new_tokens, int)
                                        or max_new_tokens < 1):
         raise InputError(f"max_new_tokens: expected an int >= 1, found {max_new_tokens!r}")
-    log = load_log(log_dir)  # a bad log fails before any session opens
-    entries = select_frames(log.entries, frames)
+    index = read_log_index(log_dir, frames)  # a bad log fails before the bundle is even opened
+    bundle = open_bundle(bundle_dir, trusted_keys)
+    bound = FrameBound.of(bundle.manifest["camera"])
+    entries = [(frame, read_frame_image(frame, bound)) for frame in index.frames]  # all before any session opens
     # No warm-up: nothing here has a deadline, and warm-up runs would not change any output.
-    runner = DrivingRunner(bundle_dir, providers=providers, allow_downgrade=allow_downgrade, warmup=0,
-                           trusted_keys=trusted_keys)
+    runner = DrivingRunner(bundle, providers=providers, allow_downgrade=allow_downgrade, warmup=0)
     language = LanguageRunner(runner.bundle, SessionConfig(providers=providers, allow_downgrade=allow_downgrade))
     if max_new_tokens is not None:
         language.max_tokens_for(max_new_tokens)  # within what the decoder holds: refused before any frame runs
     results = []
-    for i, entry in enumerate(entries, start=1):
-        explanation = explain_frame(runner, language, entry.image, entry.speed, entry.target_points,
+    for i, (entry, image) in enumerate(entries, start=1):
+        explanation = explain_frame(runner, language, image, entry.speed, entry.target_points,
                                     max_new_tokens=max_new_tokens)
         results.append(LoggedExplanation(entry.frame_id, entry.timestamp, entry.speed, entry.target_points,
                                          explanation, replay_error(entry.plan.get("path"), explanation.plan)))
@@ -116,18 +119,6 @@ def parse_frames(spec: str) -> list[tuple[int, int]]:
             raise InputError(f"--frames {spec!r}: range {part.strip()!r} ends before it starts")
         spans.append((first, last))
     return spans
-
-
-def select_frames(entries: list[LogEntry], spans: list[tuple[int, int]] | None) -> list[LogEntry]:
-    """The entries whose frame id lies in a span, in log order; every span must match one."""
-    if spans is None:
-        return list(entries)
-    held = f"frames {entries[0].frame_id}-{entries[-1].frame_id}" if entries else "no frame"
-    for first, last in spans:
-        if not any(first <= e.frame_id <= last for e in entries):
-            wanted = str(first) if first == last else f"{first}-{last}"
-            raise InputError(f"--frames: no logged frame has id {wanted} (the log holds {held})")
-    return [e for e in entries if any(first <= e.frame_id <= last for first, last in spans)]
 
 
 def replay_error(logged: object, plan: Plan) -> float | None:

@@ -1,13 +1,19 @@
 """Reading a log that `Recorder.dump` wrote (the format is described in `runtime/recorder.py`), checked
-against the format it claims: a malformed log is a LogFormatError naming the field and the file.
+against the format it claims: a malformed log is a LogFormatError naming the file and the field.
 
-    load_log(dir)            every frame decoded (offline explanation)
-    read_log_index(dir)      the index only, frames not decoded (a fleet job planning its work)
+    read_log_index(dir, spans)   the index: every entry's frame id, the selected entries in full
+    load_log(dir, spans, bound)  the same, with the selected frames decoded (offline explanation)
+    read_frame_image(frame, bound) / decode_frame(data, ...)   one frame, its header checked first
+
+Bounded work: `log.json` is at most MAX_LOG_BYTES; selecting frames (`--frames`) reads only each
+entry's frame id before the selection, so only the selected entries are checked in full, have
+their image path checked and, in `load_log`, their image read and decoded. A frame image is read
+only when a regular file of at most `FrameBound.max_bytes`, and decoded only after its JPEG/PNG
+header's size passed `FrameBound` (a few hundred bytes of JPEG can claim 60,000 x 60,000 pixels).
 """
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,23 +21,115 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rtvla_edge.core.errors import LogFormatError
-from rtvla_edge.runtime.recorder import LOG_FILE, LOG_FORMAT, LOG_VERSION, LogEntry, PlanValue
+from rtvla_edge.core.config import CameraConfig
+from rtvla_edge.core.errors import InputError, LogFormatError
+from rtvla_edge.core.image_header import read_image_header
+from rtvla_edge.core.schema import (
+    AnyOf,
+    Bool,
+    Int,
+    List,
+    Map,
+    Node,
+    Null,
+    Number,
+    Object,
+    String,
+    check,
+)
+from rtvla_edge.core.untrusted import contained, read_bounded, read_json
+from rtvla_edge.runtime.recorder import (
+    LOG_FILE,
+    LOG_FORMAT,
+    LOG_VERSION,
+    LogEntry,
+    PlanValue,
+)
+
+# 2.4 kB a frame as the recorder writes it (a path, speed waypoints, timings): 64 MiB is some 27,000
+# frames, 23 minutes at 20 Hz, where the CARLA agent keeps 10 s and `drive --record` 2,000 frames.
+MAX_LOG_BYTES = 64 << 20
+# A frame is the camera's image, or footage of up to 4x its resolution (16x its pixels): the
+# recorder stores what it is given, and `drive --record` keeps a video at its own size.
+CAMERA_TOLERANCE = 16
+MAX_FRAME_SIDE = 16384  # JPEG itself reaches 65,535; no camera of this project comes near this
+
+
+@dataclass(frozen=True)
+class FrameBound:
+    """What a logged frame may claim before it is decoded, from the camera a bundle declares (by
+    default SimLingo's 1024 x 512): at most CAMERA_TOLERANCE x its pixels, no side above
+    MAX_FRAME_SIDE, and a file of at most 3 bytes a pixel plus 1 MiB (the raw pixels; neither JPEG
+    nor PNG of a real image is larger)."""
+
+    camera_width: int = CameraConfig.width
+    camera_height: int = CameraConfig.height
+
+    @classmethod
+    def of(cls, camera: dict) -> "FrameBound":
+        return cls(camera["width"], camera["height"])
+
+    @property
+    def max_pixels(self) -> int:
+        return CAMERA_TOLERANCE * self.camera_width * self.camera_height
+
+    @property
+    def max_bytes(self) -> int:
+        return 3 * self.max_pixels + (1 << 20)
+
+
+class NumericArray(Node):
+    """A non-empty rectangular nested list of numbers (any finite or not) or of booleans, never both:
+    what the recorder writes for an array, and what numpy reads back without changing a value."""
+
+    expected = "a non-empty rectangular list of numbers, or of booleans"
+
+    def check(self, value, path, refusal):
+        kinds: set[str] = set()
+        if _shape(value, kinds) is None or ("b" in kinds and len(kinds) > 1):
+            refusal.wrong(path, self.expected, value)
+
+
+def _shape(value: object, kinds: set[str]) -> tuple[int, ...] | None:
+    """The shape of a rectangular nested list, collecting its leaves' kinds; None when it is not one."""
+    if isinstance(value, list):
+        shapes = {_shape(item, kinds) for item in value}
+        return None if len(shapes) != 1 or None in shapes else (len(value), *shapes.pop())
+    if isinstance(value, bool):
+        kinds.add("b")
+    elif isinstance(value, int) and -2**63 <= value < 2**63:  # int64, as numpy reads it back
+        kinds.add("i")
+    elif isinstance(value, float):
+        kinds.add("f")
+    else:
+        return None
+    return ()
+
+
+HEADER = Object({"format": String(), "version": Int(), "created": String(allow_empty=True),
+                 "fps": Number(0.0, open_low=True), "jpeg_quality": Int(0, 101),
+                 # Only the frame id before selecting: the rest of an entry is checked if it is selected.
+                 "frames": List(Object({"frame_id": Int(0)}, extra=True))}, extra=True)
+FRAME = Object({"frame_id": Int(0), "timestamp": Number(), "speed": Number(),
+                "target_points": List(List(Number(), length=2), length=2),
+                "plan": Map(AnyOf(Null(), Bool(), Number(finite=False), String(allow_empty=True), NumericArray())),
+                "image": String()}, extra=True)
 
 
 @dataclass(frozen=True)
 class RecordedLog:
-    entries: list[LogEntry]  # oldest first
+    entries: list[LogEntry]  # the selected frames, oldest first
     fps: float
     created: str
     jpeg_quality: int
 
 
-def load_log(directory: str | os.PathLike) -> RecordedLog:
-    """Read a log written by `Recorder.dump`, checking it against the format it claims."""
-    index = read_log_index(directory)
+def load_log(directory: str | os.PathLike, spans: list[tuple[int, int]] | None = None,
+             bound: FrameBound = FrameBound()) -> RecordedLog:
+    """Read a log written by `Recorder.dump`, its frames in `spans` (all when None) decoded."""
+    index = read_log_index(directory, spans)
     entries = [LogEntry(frame_id=f.frame_id, timestamp=f.timestamp, speed=f.speed, target_points=f.target_points,
-                        plan=f.plan, image=read_frame_image(f)) for f in index.frames]
+                        plan=f.plan, image=read_frame_image(f, bound)) for f in index.frames]
     return RecordedLog(entries=entries, fps=index.fps, created=index.created, jpeg_quality=index.jpeg_quality)
 
 
@@ -54,24 +152,22 @@ class LogIndex:
 
     root: Path
     index_file: Path
-    frames: list[LoggedFrame]  # oldest first
+    frames: list[LoggedFrame]  # the selected entries (all when no spans were given), oldest first
     fps: float
     created: str
     jpeg_quality: int
 
 
-def read_log_index(directory: str | os.PathLike) -> LogIndex:
-    """Check a log's index and that every frame file it names lies inside the log and exists."""
+def read_log_index(directory: str | os.PathLike, spans: list[tuple[int, int]] | None = None) -> LogIndex:
+    """Check a log's index; the entries whose frame id lies in `spans` (all when None) in full, with
+    their frame file inside the log and present."""
     root = Path(directory)
     log_file = root / LOG_FILE
     if not root.is_dir():
         raise LogFormatError(f"{root}: expected a log directory, found {'a file' if root.exists() else 'nothing'}")
     if not log_file.is_file():
         raise LogFormatError(f"{log_file}: missing; expected the log's index ({LOG_FORMAT})")
-    try:
-        header = json.loads(log_file.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise LogFormatError(f"{log_file}: not readable JSON ({exc})") from exc
+    header = read_json(log_file, MAX_LOG_BYTES, label=str(log_file), kind="recorder log", error=LogFormatError)
     if not isinstance(header, dict):
         raise LogFormatError(f"{log_file}: expected a JSON object, found {type(header).__name__}")
     if header.get("format") != LOG_FORMAT:
@@ -79,87 +175,65 @@ def read_log_index(directory: str | os.PathLike) -> LogIndex:
     version = header.get("version")
     if version != LOG_VERSION or isinstance(version, bool):
         raise LogFormatError(f"{log_file}: version: expected {LOG_VERSION} (the one this reader knows), found {version!r}")
-    fps = _field(header, "fps", (int, float), log_file)
-    created = _field(header, "created", str, log_file)
-    jpeg_quality = _field(header, "jpeg_quality", int, log_file)
-    frames = _field(header, "frames", list, log_file)
-    entries = [_load_entry(root, log_file, i, raw) for i, raw in enumerate(frames)]
-    return LogIndex(root=root, index_file=log_file, frames=entries, fps=float(fps), created=created,
-                    jpeg_quality=jpeg_quality)
+    check(header, HEADER, label=str(log_file), error=LogFormatError)
+    raw = header["frames"]
+    chosen = positions_in_spans([entry["frame_id"] for entry in raw], spans)
+    return LogIndex(root=root, index_file=log_file, frames=[_load_entry(root, log_file, i, raw[i]) for i in chosen],
+                    fps=float(header["fps"]), created=header["created"], jpeg_quality=header["jpeg_quality"])
 
 
-def read_frame_image(frame: LoggedFrame) -> np.ndarray:
-    """The frame's BGR image, decoded from its JPEG file."""
-    return decode_frame(frame.image_file.read_bytes(), frame.image_file, frame.where)
+def positions_in_spans(frame_ids: list[int], spans: list[tuple[int, int]] | None) -> list[int]:
+    """Positions of the frames whose id lies in a span (all when None), in log order; each span must
+    match at least one frame (spans: (first, last) inclusive, `offline.explain.parse_frames`)."""
+    if spans is None:
+        return list(range(len(frame_ids)))
+    held = f"frames {frame_ids[0]}-{frame_ids[-1]}" if frame_ids else "no frame"
+    for first, last in spans:
+        if not any(first <= i <= last for i in frame_ids):
+            wanted = str(first) if first == last else f"{first}-{last}"
+            raise InputError(f"--frames: no logged frame has id {wanted} (the log holds {held})")
+    return [p for p, i in enumerate(frame_ids) if any(first <= i <= last for first, last in spans)]
 
 
-def decode_frame(data: bytes, path: Path, where: str) -> np.ndarray:
-    """JPEG bytes of a logged frame -> (H, W, 3) uint8 BGR; a typed error if they do not decode."""
-    array = np.frombuffer(data, np.uint8)
-    image = cv2.imdecode(array, cv2.IMREAD_COLOR) if array.size else None
+def read_frame_image(frame: LoggedFrame, bound: FrameBound = FrameBound()) -> np.ndarray:
+    """The frame's BGR image, from a file of at most `bound.max_bytes` whose header passed `bound`."""
+    data = read_bounded(frame.image_file, bound.max_bytes, label=f"{frame.where}.image: {frame.image_file}",
+                        error=LogFormatError)
+    return decode_frame(data, frame.image_file, frame.where, bound)
+
+
+def decode_frame(data: bytes, path: Path, where: str, bound: FrameBound = FrameBound()) -> np.ndarray:
+    """JPEG (or PNG) bytes of a logged frame -> (H, W, 3) uint8 BGR, once the size their header claims
+    passed `bound`; a typed error if they do not, or do not decode to that size."""
+    label = f"{where}.image: {path}"
+    width, height = read_image_header(data, label=label, error=LogFormatError)[1:]
+    if max(width, height) > MAX_FRAME_SIDE or width * height > bound.max_pixels:
+        raise LogFormatError(
+            f"{label}: its header claims {width:,} x {height:,} pixels; expected at most {bound.max_pixels:,} "
+            f"pixels ({CAMERA_TOLERANCE}x the camera's {bound.camera_width} x {bound.camera_height}), no side "
+            f"above {MAX_FRAME_SIDE:,}; refused before decoding")
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error as exc:
+        raise LogFormatError(f"{label} is not a readable JPEG or PNG image ({exc.err})") from None
     if image is None:
-        raise LogFormatError(f"{where}.image: {path} is not a readable JPEG image")
+        raise LogFormatError(f"{label} is not a readable JPEG or PNG image")
+    if image.shape[:2] != (height, width):
+        raise LogFormatError(f"{label} decoded to {image.shape[1]} x {image.shape[0]} pixels, its header "
+                             f"claims {width} x {height}")
     return image
 
 
-def _load_entry(root: Path, log_file: Path, index: int, raw: object) -> LoggedFrame:
+def _load_entry(root: Path, log_file: Path, index: int, raw: dict) -> LoggedFrame:
     where = f"{log_file}: frames[{index}]"
-    if not isinstance(raw, dict):
-        raise LogFormatError(f"{where}: expected an object, found {type(raw).__name__}")
-    frame_id = _field(raw, "frame_id", int, where)
-    timestamp = _field(raw, "timestamp", (int, float), where)
-    speed = _field(raw, "speed", (int, float), where)
-    plan_raw = _field(raw, "plan", dict, where)
-    image_name = _field(raw, "image", str, where)
-    try:
-        target_points = np.asarray(_field(raw, "target_points", list, where), dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise LogFormatError(f"{where}.target_points: expected [[x, y], [x, y]] numbers ({exc})") from exc
-    if target_points.shape != (2, 2):
-        raise LogFormatError(f"{where}.target_points: expected shape (2, 2), found {target_points.shape}")
-
-    plan = {}
-    for key, value in plan_raw.items():
-        if isinstance(value, list):
-            try:
-                value = np.asarray(value) if value else None
-            except ValueError:  # ragged
-                value = None
-            if value is None or value.dtype.kind not in "biuf":
-                raise LogFormatError(f"{where}.plan.{key}: expected a non-empty rectangular list of numbers")
-        elif value is not None and not isinstance(value, (bool, int, float, str)):
-            raise LogFormatError(
-                f"{where}.plan.{key}: expected a number, bool, string, null or list, found {type(value).__name__}"
-            )
-        plan[key] = value
-
-    return LoggedFrame(
-        frame_id=frame_id,
-        timestamp=float(timestamp),
-        speed=float(speed),
-        target_points=target_points,
-        plan=plan,
-        image_file=_image_file(root, image_name, where),
-        where=where,
-    )
-
-
-def _image_file(root: Path, name: str, where: str) -> Path:
-    path = root / name
-    resolved_root = root.resolve()
-    if Path(name).is_absolute() or not path.resolve().is_relative_to(resolved_root):
-        raise LogFormatError(f"{where}.image: {name!r} escapes the log directory {root}; expected a path inside it")
-    if not path.is_file():
-        raise LogFormatError(f"{where}.image: {path} is missing; expected the frame's JPEG file")
-    return path
-
-
-def _field(obj: dict, name: str, types: type | tuple[type, ...], where: object):
-    if name not in obj:
-        raise LogFormatError(f"{where}: missing field {name!r}")
-    value = obj[name]
-    # bool is an int to Python, never to this format.
-    if isinstance(value, bool) or not isinstance(value, types):
-        expected = " or ".join(t.__name__ for t in (types if isinstance(types, tuple) else (types,)))
-        raise LogFormatError(f"{where}: field {name!r}: expected {expected}, found {value!r:.60}")
-    return value
+    check(raw, FRAME, label=str(log_file), error=LogFormatError, path=f"frames[{index}]")
+    plan = {key: np.asarray(value) if isinstance(value, list) else value for key, value in raw["plan"].items()}
+    name = raw["image"]
+    contained(root, name, subject=f"{where}.image: {name!r}", folder=f"the log directory {root}",
+              error=LogFormatError)
+    image_file = root / name  # as the log names it: a fleet worker opens the same path
+    if not image_file.is_file():
+        raise LogFormatError(f"{where}.image: {image_file} is missing; expected the frame's JPEG file")
+    return LoggedFrame(frame_id=raw["frame_id"], timestamp=float(raw["timestamp"]), speed=float(raw["speed"]),
+                       target_points=np.asarray(raw["target_points"], np.float64), plan=plan,
+                       image_file=image_file, where=where)

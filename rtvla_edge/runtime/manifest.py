@@ -20,12 +20,16 @@ which a vehicle image does not carry.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtvla_edge.core.errors import BundleError, BundleIntegrityError
+from rtvla_edge.core.errors import (
+    BundleError,
+    BundleIntegrityError,
+    ManifestSchemaError,
+)
 from rtvla_edge.core.paths import sha256_file
+from rtvla_edge.core.untrusted import contained, parse_json, read_bounded
 from rtvla_edge.runtime.binding import verify_binding
 from rtvla_edge.runtime.onnx_wire import external_data_locations
 from rtvla_edge.runtime.schema import check_manifest
@@ -104,7 +108,9 @@ def open_bundle(root: str | Path, trusted_keys=None) -> Bundle:
     raw = read_manifest_bytes(root)
     signed_by = None
     if trusted_keys is not None:
-        from rtvla_edge.runtime.signature import verify_signature  # needs `cryptography`: only here
+        from rtvla_edge.runtime.signature import (
+            verify_signature,  # needs `cryptography`: only here
+        )
 
         signed_by = verify_signature(root, raw, trusted_keys)
     manifest = parse_manifest(root, raw)
@@ -136,10 +142,8 @@ def read_manifest_bytes(root: Path) -> bytes:
     manifest_path = root / MANIFEST_NAME
     if not manifest_path.is_file():
         raise BundleError(f"bundle {root}: expected a {MANIFEST_NAME}, found none (is this an exported bundle?)")
-    size = manifest_path.stat().st_size
-    if size > MAX_MANIFEST_BYTES:
-        raise BundleError(f"bundle {root}: {MANIFEST_NAME} is {size:,} bytes, expected at most {MAX_MANIFEST_BYTES:,}")
-    return manifest_path.read_bytes()
+    return read_bounded(manifest_path, MAX_MANIFEST_BYTES, label=f"bundle {root}: {MANIFEST_NAME}",
+                        error=ManifestSchemaError)
 
 
 def read_manifest(root: Path) -> dict:
@@ -148,12 +152,7 @@ def read_manifest(root: Path) -> dict:
 
 def parse_manifest(root: Path, raw: bytes) -> dict:
     """The manifest's JSON, of our format and schema version, every field the runtime reads checked."""
-    try:
-        manifest = json.loads(raw.decode("utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BundleError(f"bundle {root}: {MANIFEST_NAME} is not valid JSON ({exc})") from None
-    except RecursionError:  # nesting deeper than the parser's stack: never a manifest of ours
-        raise BundleError(f"bundle {root}: {MANIFEST_NAME} nests too deeply to be a manifest") from None
+    manifest = parse_json(raw, label=f"bundle {root}: {MANIFEST_NAME}", kind="manifest", error=ManifestSchemaError)
     if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
         found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
         raise BundleError(f"bundle {root}: expected format {BUNDLE_FORMAT!r}, found {found!r}")
@@ -170,9 +169,11 @@ def parse_manifest(root: Path, raw: bytes) -> dict:
 def is_bundle_dir(path: Path) -> bool:
     """Whether `path` holds a manifest of ours (format tag), whatever its version or state: the test
     for a directory that `export --force` may replace."""
+    label = f"{path}: {MANIFEST_NAME}"
     try:
-        data = json.loads((path / MANIFEST_NAME).read_bytes()[:MAX_MANIFEST_BYTES].decode("utf-8"))
-    except (OSError, ValueError, RecursionError):
+        data = parse_json(read_bounded(path / MANIFEST_NAME, MAX_MANIFEST_BYTES, label=label, error=ManifestSchemaError),
+                          label=label, kind="manifest", error=ManifestSchemaError)
+    except ManifestSchemaError:
         return False
     return isinstance(data, dict) and data.get("format") == BUNDLE_FORMAT
 
@@ -227,13 +228,8 @@ def verify_files(root: Path, manifest: dict) -> None:
 
 def inside(root: Path, relative: str, what: str) -> Path:
     """`root / relative`, resolved (symlinks followed); a BundleIntegrityError when it leaves `root`."""
-    if Path(relative).is_absolute():
-        raise BundleIntegrityError(
-            f"bundle {root}: {what} {relative!r} is an absolute path; expected one inside the bundle")
-    path = (root / relative).resolve()
-    if not path.is_relative_to(root.resolve()):
-        raise BundleIntegrityError(f"bundle {root}: {what} {relative!r} escapes the bundle directory")
-    return path
+    return contained(root, relative, subject=f"bundle {root}: {what} {relative!r}", folder="the bundle directory",
+                     error=BundleIntegrityError)
 
 
 def verify_external_data_locations(root: Path, onnx_path: Path, allowed: set[str]) -> None:
@@ -244,11 +240,8 @@ def verify_external_data_locations(root: Path, onnx_path: Path, allowed: set[str
     """
     bundle = root.resolve()
     for tensor, location in external_data_locations(onnx_path):
-        where = f"bundle {root}: {onnx_path.name} tensor {tensor!r} names external data {location!r}"
-        if Path(location).is_absolute():
-            raise BundleIntegrityError(f"{where}, an absolute path; expected one inside the bundle")
-        path = (onnx_path.parent / location).resolve()
-        if not path.is_relative_to(bundle):
-            raise BundleIntegrityError(f"{where}, which escapes the bundle directory")
+        where = f"bundle {root}: external data {location!r} of tensor {tensor!r} in {onnx_path.name}"
+        path = contained(root, location, subject=where, folder="the bundle directory", error=BundleIntegrityError,
+                         base=onnx_path.parent)
         if path.relative_to(bundle).as_posix() not in allowed:
-            raise BundleIntegrityError(f"{where}, which the manifest does not list for this graph")
+            raise BundleIntegrityError(f"{where} is not a file the manifest lists for this graph")

@@ -119,7 +119,7 @@ def test_a_graph_pointing_outside_the_bundle_is_refused_despite_consistent_hashe
     # tmp_path/outside.bin lies next to the bundle directory (tmp_path/bundle), not in it.
     name = move_weight_to_external_data(bundle_copy / "driving.onnx", "../outside.bin", tmp_path / "outside.bin")
     write_manifest(bundle_copy, read_manifest(bundle_copy))  # the manifest agrees with every file
-    expected = rf"driving\.onnx tensor '{name}' names external data '\.\./outside\.bin', which escapes the bundle"
+    expected = rf"external data '\.\./outside\.bin' of tensor '{name}' in driving\.onnx escapes the bundle"
     with pytest.raises(BundleIntegrityError, match=expected):
         open_bundle(bundle_copy)
     with pytest.raises(BundleIntegrityError, match=expected):
@@ -130,7 +130,7 @@ def test_an_absolute_external_data_location_is_refused(bundle_copy, tmp_path):
     location = str(tmp_path / "outside.bin")
     move_weight_to_external_data(bundle_copy / "resampler.onnx", location, tmp_path / "outside.bin")
     write_manifest(bundle_copy, read_manifest(bundle_copy))
-    with pytest.raises(BundleIntegrityError, match=rf"names external data '{location}', an absolute path"):
+    with pytest.raises(BundleIntegrityError, match=rf"external data '{location}' of tensor '.+' in resampler\.onnx is an absolute path"):
         open_bundle(bundle_copy)
 
 
@@ -140,8 +140,8 @@ def test_external_data_inside_the_bundle_must_be_listed_for_its_graph(bundle_cop
     manifest = read_manifest(bundle_copy)
     manifest["files"]["driving.onnx.data"] = ""
     write_manifest(bundle_copy, manifest)
-    with pytest.raises(BundleIntegrityError, match=rf"tensor '{name}' names external data 'driving\.onnx\.data', "
-                                                   r"which the manifest does not list for this graph"):
+    with pytest.raises(BundleIntegrityError, match=rf"external data 'driving\.onnx\.data' of tensor '{name}' in "
+                                                   r"driving\.onnx is not a file the manifest lists for this graph"):
         open_bundle(bundle_copy)
     manifest["graphs"]["driving"]["external_data"] = ["driving.onnx.data"]
     rebind(bundle_copy, manifest)
