@@ -21,7 +21,8 @@ pyproject.toml; a test fails on any import cycle, imports inside functions inclu
     offline/      host tools over the runtime, torch-free: drive a video, explain a recorder log -> runtime, core
     runtime/      the embedded runtime, what a vehicle image carries: onnxruntime, numpy, opencv;
                   bundles, runners, controller, CARLA agent, recorder, a bundle's vocabulary, targets -> core
-    core/         errors, config, profiles and their gate schema, tokens, scenes, paths; numpy/opencv/stdlib only
+    core/         errors, config, profiles and their gate schema, tokens, scenes, paths, the one reader for
+                  untrusted files and its schema; numpy/opencv/stdlib only
     profiles/     model and target profiles (TOML), package data, no code
 """
 

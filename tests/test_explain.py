@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -128,3 +129,22 @@ def test_a_bad_log_is_a_log_format_error(tmp_path, tiny_bundle):
 def test_max_new_tokens_is_checked(recorded, tiny_bundle):
     with pytest.raises(InputError, match="max_new_tokens"):
         explain_log(recorded[0], tiny_bundle, max_new_tokens=0)
+
+
+def test_a_decompression_bomb_in_a_log_is_refused_before_decoding(recorded, tiny_bundle, tmp_path):
+    """A few hundred bytes of JPEG claiming 60,000 x 60,000 pixels (10.8 GB as BGR): exit 1, a typed
+    error naming the frame and the bound, no traceback, nothing decoded."""
+    import shutil
+    import struct
+
+    log = shutil.copytree(recorded[0], tmp_path / "log")
+    small = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    at = small.find(b"\xff\xc0")
+    bomb = small[:at + 5] + struct.pack(">HH", 60000, 60000) + small[at + 9:]
+    (log / "frames" / "000002.jpg").write_bytes(bomb)
+    result = run(log, "--bundle", tiny_bundle, "--frames", "102")
+    assert len(bomb) < 1000 and result.exit_code == EXIT_ERROR and "Traceback" not in result.output
+    assert result.stderr.startswith(f"error: {log / 'log.json'}: frames[2].image: {log / 'frames' / '000002.jpg'}: "
+                                    f"its header claims 60,000 x 60,000 pixels; expected at most 8,388,608 pixels "
+                                    f"(16x the camera's 1024 x 512)")
+    assert run(log, "--bundle", tiny_bundle, "--frames", "100", "--max-tokens", 2).exit_code == EXIT_OK  # not selected

@@ -146,29 +146,48 @@ def test_a_crashed_swaps_old_bundle_is_restored_when_the_target_is_missing(tmp_p
     assert (tmp_path / "b" / "marker").read_text() == "old" and not aside.exists()
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
-def test_a_signal_during_export_removes_the_staging_directory(tmp_path, tiny_ckpt, signum):
-    """SIGTERM (systemd, docker, CI) must clean up as SIGINT does: the child exports, and is signalled
-    once its staging directory exists."""
-    out = tmp_path / "bundle"
+def export_in_a_child_until_it_stages(ckpt: Path, out: Path) -> tuple[subprocess.Popen, Path]:
+    """An export running in a child process, once its staging directory beside `out` exists."""
     code = textwrap.dedent(f"""
         from rtvla_edge.exporters.bundle import export_bundle
-        export_bundle({str(tiny_ckpt)!r}, {str(out)!r}, samples=1)
+        export_bundle({str(ckpt)!r}, {str(out)!r}, samples=1)
     """)
     repo = Path(__file__).resolve().parents[1]
     child = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(repo)},
                              stderr=subprocess.PIPE)
     deadline = time.monotonic() + 120
-    while not any(p.name.startswith(".bundle.partial-") for p in tmp_path.iterdir()):
+    while not (staged := [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.partial-")]):
         assert child.poll() is None, child.stderr.read().decode()
         assert time.monotonic() < deadline, "the export never created its staging directory"
         time.sleep(0.05)
     time.sleep(0.5)  # inside the export, past the staging mkdir
+    return child, staged[0]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_during_export_removes_the_staging_directory(tmp_path, tiny_ckpt, signum):
+    """SIGTERM (systemd, docker, CI) must clean up as SIGINT does: the child exports, and is signalled
+    once its staging directory exists."""
+    child, _ = export_in_a_child_until_it_stages(tiny_ckpt, tmp_path / "bundle")
     child.send_signal(signum)
     returncode = child.wait(timeout=120)
     # SIGTERM: SystemExit(128 + 15); SIGINT: Python re-raises the signal after KeyboardInterrupt unwinds.
     assert returncode == (128 + signum if signum == signal.SIGTERM else -signum)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sigkilled_exports_staging_directory_is_removed_by_the_next_export(tmp_path, tiny_ckpt):
+    """SIGKILL cannot be caught: the staging directory stays, named with the dead pid, and the next
+    export into the same place removes it (remove_stale) before it builds its own."""
+    out = tmp_path / "bundle"
+    child, staged = export_in_a_child_until_it_stages(tiny_ckpt, out)
+    child.send_signal(signal.SIGKILL)
+    assert child.wait(timeout=60) == -signal.SIGKILL  # reaped: its pid is dead, not a zombie
+    assert [p.name for p in tmp_path.iterdir()] == [staged.name]  # left behind, nothing published
+    lines = []
+    export_bundle(tiny_ckpt, out, samples=1, progress=lines.append)
+    assert f"removed {staged}, left by a run that ended (pid {child.pid})" in lines
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bundle"] and is_bundle_dir(out)
 
 
 def test_is_bundle_dir_reads_only_our_format_tag(tmp_path):

@@ -6,4 +6,7 @@
     tokens    token-id helpers shared by the torch models and the runtime
     scenes    seeded synthetic driving scenes, or a folder of frames
     paths     the cache root, and files named by their sha256
+    untrusted the one reader for files handed in: bounded bytes, bounded JSON/TOML, contained paths
+    schema    declared schemas for what those files hold: types, ranges, keys, no coercion
+    image_header  a JPEG's or PNG's pixel size, read before anything decodes it
 """

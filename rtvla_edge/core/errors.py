@@ -34,6 +34,10 @@ class UnknownProfileError(ProfileError):
     """A profile name is neither built in nor a readable TOML file."""
 
 
+class ProfileFileError(ProfileError, FileFormatError):
+    """A profile .toml file given by path is unreadable, too large, nested too deeply or not TOML."""
+
+
 class ConfigError(ProfileError):
     """A model configuration has a missing, extra or inconsistent field."""
 

@@ -33,7 +33,7 @@ def read_image_header(data: bytes, *, label: str, error: type[FileFormatError]) 
     """The format and size `data` claims; refused when it is neither a JPEG nor a PNG or its header
     is malformed or claims an empty image."""
     def refuse(reason: str) -> NoReturn:
-        raise error(f"{label} is not a readable JPEG or PNG image: {reason}")
+        raise error(f"{label} is not a readable JPEG image (nor PNG): {reason}")
 
     if data.startswith(JPEG_SOI):
         header = _jpeg(data, refuse)

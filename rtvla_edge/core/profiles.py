@@ -12,8 +12,10 @@ from importlib import resources
 from pathlib import Path
 
 from rtvla_edge.core.config import ModelConfig, from_dict
-from rtvla_edge.core.errors import ProfileError, UnknownProfileError
+from rtvla_edge.core.errors import ProfileError, ProfileFileError, UnknownProfileError
+from rtvla_edge.core.untrusted import read_toml
 
+MAX_PROFILE_BYTES = 1 << 20  # a profile is ~1 kB of TOML
 PRECISIONS = ("fp32", "fp16")  # element tolerances ([tolerances.*]): fp32 parity, and fp16's tensor check
 GATE_PRECISIONS = ("fp16", "int8", "int4")  # task-level gates ([gates.*], rtvla_edge.validate.gates)
 # The gate schema: metric -> (graph, "max" | "min"), which graph a metric judges and which side of its
@@ -59,6 +61,11 @@ class ModelProfile:
         return self.gates[precision]
 
 
+def read_profile_file(path: Path, what: str) -> dict:
+    """A model or target profile given by path, through the reader for files handed in."""
+    return read_toml(path, MAX_PROFILE_BYTES, label=f"{what} {path}", kind=f"a {what}", error=ProfileFileError)
+
+
 def _builtin_dir():
     return resources.files("rtvla_edge") / "profiles"
 
@@ -69,11 +76,7 @@ def builtin_profile_names() -> list[str]:
 
 def load_profile(name_or_path: str | Path) -> ModelProfile:
     """A built-in profile by name, or a profile TOML file by path."""
-    text, source = _read_profile_text(str(name_or_path))
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ProfileError(f"profile {name_or_path}: not valid TOML ({exc})") from None
+    data, source = _read_profile(str(name_or_path))
     return profile_from_dict(data, source=source, default_name=Path(str(name_or_path)).stem)
 
 
@@ -112,13 +115,13 @@ def _gate_limits(name: str, data: dict) -> dict[str, dict[str, float]]:
     return gates
 
 
-def _read_profile_text(name_or_path: str) -> tuple[str, str]:
+def _read_profile(name_or_path: str) -> tuple[dict, str]:
     builtin = _builtin_dir() / f"{name_or_path}.toml"
     if "/" not in name_or_path and not name_or_path.endswith(".toml") and builtin.is_file():
-        return builtin.read_text(), "builtin"
+        return tomllib.loads(builtin.read_text()), "builtin"  # package data, not a file handed in
     path = Path(name_or_path)
     if path.suffix == ".toml" and path.is_file():
-        return path.read_text(), str(path)
+        return read_profile_file(path, "profile"), str(path)
     raise UnknownProfileError(
         f"unknown profile {name_or_path!r}: expected a built-in name ({', '.join(builtin_profile_names())}) "
         f"or the path of a profile .toml file"

@@ -2,6 +2,7 @@
 paths kept inside their folder.
 
     read_bounded(path, limit, ...)      the bytes of a regular file of at most `limit` bytes
+    bounded_lines(path, line_limit)     the lines of a regular file of any size, each bounded
     parse_json(data, ...)               JSON, its nesting depth checked before the parser recurses
     read_json(path, limit, ...)         the two, then `core.schema.check` when a schema is given
     read_toml(path, limit, ...)         the same for TOML (tomllib recurses as json does)
@@ -26,6 +27,7 @@ import re
 import stat
 import tomllib
 from pathlib import Path, PurePath
+from typing import BinaryIO, Iterator
 
 import numpy as np
 
@@ -33,6 +35,7 @@ from rtvla_edge.core.errors import FileFormatError
 from rtvla_edge.core.schema import Node, check
 
 MAX_DEPTH = 32  # nesting levels: the deepest file of ours (a manifest's shapes) has 6
+NAME_MAX, PATH_MAX = 255, 4096  # Linux's (and macOS's) limits on a file name and a path
 _CHUNK = 1 << 22  # bytes of text whose running depth is summed at once (bounds the scan's memory)
 
 # Whatever cannot open a bracket: strings (their brackets are text) and, in TOML, comments. Each
@@ -47,29 +50,47 @@ _STEPS[[ord("["), ord("{")]] = 1
 _STEPS[[ord("]"), ord("}")]] = -1
 
 
-def read_bounded(path: str | os.PathLike, limit: int, *, label: str, error: type[FileFormatError]) -> bytes:
-    """The bytes of the regular file at `path`, refused before it is read when it is anything else
-    (a directory, a device such as /dev/zero, a FIFO, a socket) or larger than `limit` bytes."""
+def open_regular(path: str | os.PathLike, *, label: str, error: type[FileFormatError]) -> BinaryIO:
+    """`path` opened for reading, refused unless it is a regular file (a directory, a device such as
+    /dev/zero, a FIFO or a socket never is)."""
     try:
         # O_NONBLOCK: opening a FIFO for reading would otherwise wait for a writer, forever.
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError as exc:
         raise error(f"{label}: cannot read it ({exc.strerror})") from None
-    try:
-        info = os.fstat(fd)
-        if not stat.S_ISREG(info.st_mode):
-            raise error(f"{label}: expected a regular file, found {_file_kind(info.st_mode)}")
-        if info.st_size > limit:
-            raise error(f"{label} is {info.st_size:,} bytes, expected at most {limit:,}")
-        with os.fdopen(os.dup(fd), "rb") as f:
-            data = f.read(limit + 1)  # a file that grows while it is read, or a /proc file of size 0
-    except OSError as exc:
-        raise error(f"{label}: cannot read it ({exc.strerror})") from None
-    finally:
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
         os.close(fd)
+        raise error(f"{label}: expected a regular file, found {_file_kind(mode)}")
+    return os.fdopen(fd, "rb")
+
+
+def read_bounded(path: str | os.PathLike, limit: int, *, label: str, error: type[FileFormatError],
+                 kind: str = "a file") -> bytes:
+    """The bytes of the regular file at `path`, refused before it is read when it is anything else or
+    larger than `limit` bytes; `kind` names what it should be ("a manifest")."""
+    with open_regular(path, label=label, error=error) as f:
+        size = os.fstat(f.fileno()).st_size
+        if size > limit:
+            raise error(f"{label} is {size:,} bytes: expected {kind} of at most {limit:,} bytes")
+        try:
+            data = f.read(limit + 1)  # a file that grows while it is read, or a /proc file of size 0
+        except OSError as exc:
+            raise error(f"{label}: cannot read it ({exc.strerror})") from None
     if len(data) > limit:
-        raise error(f"{label} is more than {limit:,} bytes, expected at most {limit:,}")
+        raise error(f"{label} is more than {limit:,} bytes: expected {kind} of at most {limit:,} bytes")
     return data
+
+
+def bounded_lines(path: str | os.PathLike, line_limit: int, *, label: str,
+                  error: type[FileFormatError]) -> Iterator[bytes]:
+    """The lines of the regular file at `path`, each with its newline (the last may lack one: a torn
+    write), refused at the first of more than `line_limit` bytes; the file itself may be of any size."""
+    with open_regular(path, label=label, error=error) as f:
+        for number, line in enumerate(iter(lambda: f.readline(line_limit + 1), b""), start=1):
+            if len(line) > line_limit and not line.endswith(b"\n"):
+                raise error(f"{label}: line {number:,} is longer than {line_limit:,} bytes")
+            yield line
 
 
 def _file_kind(mode: int) -> str:
@@ -99,12 +120,12 @@ def check_depth(text: str, *, label: str, kind: str, error: type[FileFormatError
                 max_depth: int) -> None:
     depth = nesting_depth(text, skipped)
     if depth > max_depth:
-        raise error(f"{label} nests too deeply to be a {kind} ({depth:,} levels, expected at most {max_depth})")
+        raise error(f"{label} nests too deeply to be {kind} ({depth:,} levels, expected at most {max_depth})")
 
 
 def parse_json(data: bytes | str, *, label: str, kind: str, error: type[FileFormatError],
                max_depth: int = MAX_DEPTH) -> object:
-    """JSON text or UTF-8 bytes -> Python values; `kind` names what the file should be ("manifest").
+    """JSON text or UTF-8 bytes -> Python values; `kind` names what the file should be ("a manifest").
 
     NaN and Infinity are read as Python reads them (a recorder log keeps a plan that went
     non-finite); a schema's Number refuses them where a value must be finite.
@@ -120,14 +141,15 @@ def parse_json(data: bytes | str, *, label: str, kind: str, error: type[FileForm
 def read_json(path: str | os.PathLike, limit: int, *, label: str, kind: str, error: type[FileFormatError],
               schema: Node | None = None) -> object:
     """`read_bounded`, `parse_json`, then `core.schema.check` against `schema` when one is given."""
-    value = parse_json(read_bounded(path, limit, label=label, error=error), label=label, kind=kind, error=error)
+    value = parse_json(read_bounded(path, limit, label=label, error=error, kind=kind), label=label, kind=kind,
+                       error=error)
     if schema is not None:
         check(value, schema, label=label, error=error)
     return value
 
 
 def read_toml(path: str | os.PathLike, limit: int, *, label: str, kind: str, error: type[FileFormatError]) -> dict:
-    text = decode_text(read_bounded(path, limit, label=label, error=error), label=label, error=error)
+    text = decode_text(read_bounded(path, limit, label=label, error=error, kind=kind), label=label, error=error)
     check_depth(text, label=label, kind=kind, error=error, skipped=_TOML_TEXT, max_depth=MAX_DEPTH)
     try:
         return tomllib.loads(text)
@@ -147,6 +169,9 @@ def contained(root: Path, relative: object, *, subject: str, folder: str, error:
         raise error(f"{subject}: expected a non-empty path inside {folder}, found {relative!r:.80}")
     if PurePath(relative).is_absolute():
         raise error(f"{subject} is an absolute path; expected one inside {folder}")
+    if max(len(os.fsencode(part)) for part in PurePath(relative).parts) > NAME_MAX or len(os.fsencode(relative)) > PATH_MAX:
+        # the filesystem's own limits: past them every stat raises ENAMETOOLONG, which no caller expects
+        raise error(f"{subject} is longer than a path may be ({NAME_MAX} bytes a name, {PATH_MAX} in all)")
     path = ((base or root) / relative).resolve()
     if not path.is_relative_to(root.resolve()):
         raise error(f"{subject} escapes {folder}")

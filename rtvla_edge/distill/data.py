@@ -42,12 +42,20 @@ import torch
 
 from rtvla_edge.core.config import PreprocessConfig, StudentConfig, TeacherConfig, to_dict
 from rtvla_edge.core.errors import DistillDataError
+from rtvla_edge.core.schema import Int, List, Object, String, check
+from rtvla_edge.core.untrusted import contained, parse_json, read_bounded
 from rtvla_edge.core.scenes import ego_state, synthetic_frame
 from rtvla_edge.runtime.preprocess import Preprocessor
 
 FORMAT = "rtvla-edge/distill-data"
 FORMAT_VERSION = 1
 INDEX_NAME = "index.json"
+MAX_INDEX_BYTES = 4 << 20  # ~40 bytes a shard of 256 samples: 4 MiB indexes some 25 million samples
+SIDE = Int(1, 16385)  # px, as the manifest bounds an image side
+INDEX = Object({"samples": Int(0), "student_hw": List(SIDE, length=2), "teacher_hw": List(SIDE, length=2),
+                "path_points": Int(1, 1025), "speed_points": Int(1, 1025), "max_token_id": Int(0, 2**31),
+                "shards": List(Object({"dir": String(), "samples": Int(0)}, extra=True))},
+               {"source": String(allow_empty=True)}, extra=True)
 SHARD_SIZE = 256
 PAD_ID = 0  # padding sits after the answer and is masked out of every loss; id 0 exists in any vocabulary
 IM_END_ID = 151645  # <|im_end|>: the student's commentary stops on it, so every answer ends with it
@@ -247,6 +255,27 @@ def _write_shard(path: Path, samples: list[dict]) -> None:
         np.save(path / f"{key}.npy", np.stack(rows).astype(_DTYPES[key]), allow_pickle=False)
 
 
+def read_index(directory: Path) -> tuple[bytes, dict]:
+    """A data folder's index.json, its bytes (what `targets.data_sha256` hashes) and its checked
+    content: of our format, every field the reader uses typed and in range, shards inside the folder."""
+    path = directory / INDEX_NAME
+    if not path.is_file():
+        found = "none" if directory.is_dir() else "no such folder"
+        raise DistillDataError(f"data {directory}: expected a folder written by `rtvla-edge distill-data` "
+                               f"with an {INDEX_NAME}, found {found}")
+    label = f"data {path}"
+    raw = read_bounded(path, MAX_INDEX_BYTES, label=label, error=DistillDataError, kind="a data index")
+    index = parse_json(raw, label=label, kind="a data index", error=DistillDataError)
+    if not isinstance(index, dict) or index.get("format") != FORMAT or index.get("format_version") != FORMAT_VERSION:
+        found = {k: index.get(k) for k in ("format", "format_version")} if isinstance(index, dict) else index
+        raise DistillDataError(f"data {path}: expected format {FORMAT!r} version {FORMAT_VERSION}, found {found!r}")
+    check(index, INDEX, label=label, error=DistillDataError)
+    for i, shard in enumerate(index["shards"]):
+        contained(directory, shard["dir"], subject=f"data {path}: shards[{i}].dir {shard['dir']!r}",
+                  folder=f"the data folder {directory}", error=DistillDataError)
+    return raw, index
+
+
 class DataFolder(Sequence):
     """Reads a folder `write_folder` wrote; shapes are checked on open, values per sample read.
 
@@ -255,7 +284,7 @@ class DataFolder(Sequence):
 
     def __init__(self, directory):
         self.directory = Path(directory)
-        index = self._read_index()
+        _, index = read_index(self.directory)
         self.student_hw, self.teacher_hw = tuple(index["student_hw"]), tuple(index["teacher_hw"])
         self.max_token_id = int(index["max_token_id"])
         self.shards, self.starts = [], []
@@ -286,27 +315,8 @@ class DataFolder(Sequence):
             for ids, mask in zip(shard["commentary_ids"], shard["commentary_mask"]):
                 yield np.array(ids[mask])
 
-    def _read_index(self) -> dict:
-        path = self.directory / INDEX_NAME
-        if not path.is_file():
-            found = "none" if self.directory.is_dir() else "no such folder"
-            raise DistillDataError(f"data {self.directory}: expected a folder written by `rtvla-edge distill-data` "
-                                   f"with an {INDEX_NAME}, found {found}")
-        try:
-            index = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise DistillDataError(f"data {path}: unreadable JSON ({exc})") from None
-        if not isinstance(index, dict) or index.get("format") != FORMAT or index.get("format_version") != FORMAT_VERSION:
-            found = {k: index.get(k) for k in ("format", "format_version")} if isinstance(index, dict) else index
-            raise DistillDataError(f"data {path}: expected format {FORMAT!r} version {FORMAT_VERSION}, found {found!r}")
-        required = ("samples", "student_hw", "teacher_hw", "path_points", "speed_points", "max_token_id", "shards")
-        missing = [k for k in required if k not in index]
-        if missing:
-            raise DistillDataError(f"data {path}: missing keys {missing}")
-        return index
-
     def _open_shard(self, shard: dict, index: dict) -> dict[str, np.ndarray]:
-        n, folder = shard["samples"], self.directory / shard["dir"]
+        n, folder = shard["samples"], self.directory / shard["dir"]  # inside the folder (read_index)
         expected = {"image": (n, *index["student_hw"], 3), "speed": (n, 1), "target_points": (n, 2, 2),
                     "path": (n, index["path_points"], 2), "speed_waypoints": (n, index["speed_points"], 2),
                     "commentary_ids": (n, None), "commentary_mask": (n, None)}  # None: the shard's answer length

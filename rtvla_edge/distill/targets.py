@@ -48,7 +48,9 @@ import numpy as np
 import torch
 
 from rtvla_edge.core.errors import TeacherTargetsError
-from rtvla_edge.distill.data import INDEX_NAME, DataFolder
+from rtvla_edge.core.schema import Int, List, Number, Object, String, check
+from rtvla_edge.core.untrusted import contained, read_json
+from rtvla_edge.distill.data import INDEX_NAME, MAX_INDEX_BYTES, DataFolder, read_index
 from rtvla_edge.distill.features import DrivingFeatures, teacher_driving_features, teacher_text_states
 from rtvla_edge.distill.losses import pool_sequence, sparse_kl_loss
 
@@ -57,14 +59,20 @@ FORMAT_VERSION = 1
 ANSWER_KEYS = ("teacher_answer_ids", "teacher_answer_logits", "teacher_answer_lse")  # indexed by answer token
 KEYS = ("teacher_path", "teacher_speed_waypoints", "teacher_visual", "teacher_queries", *ANSWER_KEYS)
 DTYPES = {"teacher_answer_ids": np.int32}  # every other key float32
+INDEX = Object({"teacher_sha256": String(), "data_sha256": String(), "samples": Int(0),
+                "student_visual_tokens": Int(1), "top_k": Int(1), "temperature": Number(0.0, open_low=True),
+                "kept_mass": Object({"mean": Number(), "min": Number()}, extra=True),
+                "shards": List(Object({"dir": String(), "samples": Int(0), "answer_length": Int(0)}, extra=True))},
+               extra=True)
 
 
 # --- identities ----------------------------------------------------------------------------------
 def data_sha256(directory: str | os.PathLike) -> str:
     """sha256 over a data folder's index.json and each shard's files (names and bytes, in order)."""
     root = Path(directory)
-    digest = hashlib.sha256((root / INDEX_NAME).read_bytes())
-    for shard in json.loads((root / INDEX_NAME).read_text())["shards"]:
+    raw, index = read_index(root)
+    digest = hashlib.sha256(raw)
+    for shard in index["shards"]:
         for path in sorted((root / shard["dir"]).glob("*.npy")):
             digest.update(f"{shard['dir']}/{path.name}\0".encode())
             with open(path, "rb") as f:
@@ -137,6 +145,7 @@ class TargetsWriter:
         self.staging = Path(tempfile.mkdtemp(prefix=f".{self.directory.name}.", dir=self.directory.parent))
         self.shards, self.arrays = [], []
         self.filled = np.zeros(len(data), bool)
+        self.index: dict | None = None  # what commit wrote
 
     def write(self, indices: Sequence[int], values: dict[str, np.ndarray]) -> None:
         if not self.arrays:
@@ -180,6 +189,7 @@ class TargetsWriter:
         index = {"format": FORMAT, "format_version": FORMAT_VERSION, **self.meta, "samples": len(self.data),
                  "kept_mass": {"mean": float(masses.mean()), "min": float(masses.min())}, "shards": self.shards}
         (self.staging / INDEX_NAME).write_text(json.dumps(index, indent=1))
+        self.index = index
         self.arrays = []
         os.replace(self.staging, self.directory)
         return self.directory
@@ -199,15 +209,20 @@ class TeacherTargets:
         if not path.is_file():
             raise TeacherTargetsError(f"teacher targets {self.directory}: no {INDEX_NAME}; expected a folder written "
                                       f"by `rtvla-edge distill-data --teacher-targets`")
-        try:
-            self.index = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise TeacherTargetsError(f"teacher targets {path}: unreadable JSON ({exc})") from None
+        label = f"teacher targets {path}"
+        self.index = read_json(path, MAX_INDEX_BYTES, label=label, kind="a teacher-targets index",
+                               error=TeacherTargetsError)
         if not isinstance(self.index, dict) or (self.index.get("format"), self.index.get("format_version")) != (
                 FORMAT, FORMAT_VERSION):
             raise TeacherTargetsError(f"teacher targets {path}: expected format {FORMAT!r} version {FORMAT_VERSION}")
-        self.shards = [{key: self._load(self.directory / shard["dir"] / f"{key}.npy") for key in KEYS}
-                       for shard in self.index["shards"]]
+        check(self.index, INDEX, label=label, error=TeacherTargetsError)
+        for i, shard in enumerate(self.index["shards"]):
+            contained(self.directory, shard["dir"], subject=f"{label}: shards[{i}].dir {shard['dir']!r}",
+                      folder=f"the targets folder {self.directory}", error=TeacherTargetsError)
+        self.shards = [self._open_shard(shard) for shard in self.index["shards"]]
+        held = sum(shard["samples"] for shard in self.index["shards"])
+        if held != self.index["samples"]:
+            raise TeacherTargetsError(f"{label}: says {self.index['samples']} samples, its shards hold {held}")
         self.starts = np.cumsum([0] + [s["samples"] for s in self.index["shards"]])[:-1]
 
     def check(self, *, teacher_sha256: str, data_sha256: str, student_tokens: int, temperature: float,
@@ -233,6 +248,17 @@ class TeacherTargets:
         shard = int(np.searchsorted(self.starts, i, side="right")) - 1
         row = i - int(self.starts[shard])
         return {key: np.array(array[row]) for key, array in self.shards[shard].items()}
+
+    def _open_shard(self, shard: dict) -> dict[str, np.ndarray]:
+        """A shard's arrays, each holding the shard's samples (and answer arrays its answer length)."""
+        arrays = {key: self._load(self.directory / shard["dir"] / f"{key}.npy") for key in KEYS}
+        for key, array in arrays.items():
+            rows = (shard["samples"], shard["answer_length"]) if key in ANSWER_KEYS else (shard["samples"],)
+            if array.shape[:len(rows)] != rows or array.dtype != DTYPES.get(key, np.float32):
+                raise TeacherTargetsError(f"teacher targets {self.directory / shard['dir'] / key}.npy: expected "
+                                          f"{np.dtype(DTYPES.get(key, np.float32)).name} {rows} + ..., found "
+                                          f"{array.dtype.name} {array.shape}")
+        return arrays
 
     def _load(self, path: Path) -> np.ndarray:
         try:

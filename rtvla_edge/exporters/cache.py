@@ -31,14 +31,10 @@ class Artefacts:
 def _current_bundle(bundle: Path) -> bool:
     """A cached bundle of this schema version (an older one is re-exported; its hashes are checked
     when it is opened, not here: hashing the true-size teacher takes seconds)."""
-    import json
+    from rtvla_edge.runtime.manifest import SCHEMA_VERSION, peek_manifest
 
-    from rtvla_edge.runtime.manifest import MANIFEST_NAME, SCHEMA_VERSION
-
-    try:
-        return json.loads((bundle / MANIFEST_NAME).read_text()).get("schema_version") == SCHEMA_VERSION
-    except (OSError, ValueError, AttributeError, RecursionError):
-        return False
+    manifest = peek_manifest(bundle)
+    return isinstance(manifest, dict) and manifest.get("schema_version") == SCHEMA_VERSION
 
 
 def artefact_dir(profile: str, seed: int, root: Path | None = None) -> Path:

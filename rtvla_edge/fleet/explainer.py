@@ -23,12 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from rtvla_edge.core.errors import LogFormatError, WorkerMismatchError
-from rtvla_edge.core.untrusted import read_bounded
 from rtvla_edge.fleet.logs import bundle_manifest_sha256, result_key
 from rtvla_edge.offline.explain import explain_frame, replay_error
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.language import LanguageRunner
-from rtvla_edge.runtime.log_reader import FrameBound, decode_frame
+from rtvla_edge.runtime.log_reader import FrameBound, decode_frame, read_frame_bytes
 from rtvla_edge.runtime.session import SessionConfig
 
 ROW_FORMAT = "rtvla-edge/explain-row"
@@ -87,8 +86,7 @@ class FrameExplainer:
 
     def _read_frame(self, item: dict) -> np.ndarray:
         path = Path(item["image_file"])
-        data = read_bounded(path, self.frame_bound.max_bytes, label=f"{item['where']}.image: {path}",
-                            error=LogFormatError)
+        data = read_frame_bytes(path, item["where"], self.frame_bound)
         found = hashlib.sha256(data).hexdigest()
         if found != item["image_sha256"]:
             raise LogFormatError(f"{item['where']}.image: {path} has sha256 {found[:16]}... on this worker, the "

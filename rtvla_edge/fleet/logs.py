@@ -30,6 +30,7 @@ from rtvla_edge.runtime.log_reader import (
     LoggedFrame,
     LogIndex,
     positions_in_spans,
+    read_frame_bytes,
     read_log_index,
 )
 from rtvla_edge.runtime.manifest import read_manifest_bytes
@@ -52,11 +53,10 @@ def plan_log(directory: str | os.PathLike, spans: list[tuple[int, int]] | None =
     """
     index = read_log_index(directory)
     digest = hashlib.sha256(read_bounded(index.index_file, MAX_LOG_BYTES, label=str(index.index_file),
-                                         error=LogFormatError))
+                                         error=LogFormatError, kind="a recorder log"))
     frame_hashes = []
     for frame in index.frames:
-        frame_hash = hashlib.sha256(read_bounded(frame.image_file, bound.max_bytes, error=LogFormatError,
-                                                 label=f"{frame.where}.image: {frame.image_file}"))
+        frame_hash = hashlib.sha256(read_frame_bytes(frame.image_file, frame.where, bound))
         frame_hashes.append(frame_hash.hexdigest())
         digest.update(frame_hash.digest())
     try:

@@ -29,7 +29,15 @@ import os
 from pathlib import Path
 
 from rtvla_edge.core.errors import ResultsFileError
+from rtvla_edge.core.schema import Object, String, check
+from rtvla_edge.core.untrusted import bounded_lines, parse_json
 from rtvla_edge.fleet.explainer import ROW_FORMAT
+
+# A row is ~1 kB (tokens, text, a path); a line of more than 1 MiB is none of ours. The file itself
+# grows with the job (a few MB to a few GB) and is read a line at a time.
+MAX_ROW_BYTES = 1 << 20
+ROW = Object({"format": String(choices=(ROW_FORMAT,)), "key": String(), "status": String(choices=("ok", "failed"))},
+             extra=True)
 
 
 class ResultsFile:
@@ -103,43 +111,45 @@ class ResultsFile:
         """Load the keys already written; cut a torn last line. Returns the bytes cut."""
         if not self.path.exists():
             return 0
-        data = self.path.read_bytes()
-        complete = data[:data.rfind(b"\n") + 1]
-        for number, line in enumerate(complete.decode("utf-8", errors="replace").splitlines(), start=1):
+        complete = 0
+        for number, line in enumerate(self._lines(), start=1):
+            if not line.endswith(b"\n"):  # only the last line can lack it: a write the crash cut short
+                break
             row = self._parse(line, number)
             if row["key"] in self.status:
                 raise ResultsFileError(f"--out {self.path}: line {number} repeats key {row['key']!r}; this file "
                                        f"was not written by one fleet job (or was edited)")
             self.status[row["key"]] = row["status"]
-        if len(complete) < len(data):
+            complete += len(line)
+        torn = self.path.stat().st_size - complete
+        if torn:
             with open(self.path, "r+b") as f:
-                f.truncate(len(complete))
+                f.truncate(complete)
                 f.flush()
                 os.fsync(f.fileno())
-        return len(data) - len(complete)
+        return torn
 
-    def _parse(self, line: str, number: int) -> dict:
+    def _lines(self):
+        return bounded_lines(self.path, MAX_ROW_BYTES, label=f"--out {self.path}", error=ResultsFileError)
+
+    def _parse(self, line: bytes, number: int) -> dict:
         try:
-            row = json.loads(line)
-        except json.JSONDecodeError as exc:
-            row, reason = None, str(exc)
-        else:
-            reason = "not a result row"
-        if not (isinstance(row, dict) and row.get("format") == ROW_FORMAT and isinstance(row.get("key"), str)
-                and row.get("status") in ("ok", "failed")):
-            raise ResultsFileError(f"--out {self.path}: line {number} is not a {ROW_FORMAT} row ({reason}); "
-                                   f"refusing to append to a file this job did not write")
+            row = parse_json(line, label="the line", kind="a result row", error=ResultsFileError)
+            check(row, ROW, label="the line", error=ResultsFileError)
+        except ResultsFileError as exc:
+            raise ResultsFileError(f"--out {self.path}: line {number} is not a {ROW_FORMAT} row ({exc}); "
+                                   f"refusing to append to a file this job did not write", exc.field) from None
         return row
 
     def _drop_failed(self) -> int:
         failed = {k for k, v in self.status.items() if v == "failed"}
         if not failed:
             return 0
-        kept = [line for line in self.path.read_text(encoding="utf-8").splitlines(keepends=True)
-                if json.loads(line)["key"] not in failed]
         partial = self.path.with_name(f".{self.path.name}.partial")
-        with open(partial, "w", encoding="utf-8") as f:
-            f.writelines(kept)
+        with open(partial, "wb") as f:
+            for number, line in enumerate(self._lines(), start=1):
+                if self._parse(line, number)["key"] not in failed:
+                    f.write(line)
             f.flush()
             os.fsync(f.fileno())
         os.replace(partial, self.path)

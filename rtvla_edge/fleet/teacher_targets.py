@@ -75,8 +75,6 @@ def teacher_targets(teacher_path, data_dir, out, student_profile: str, *, engine
                     top_k: int = DEFAULT_TOP_K, temperature: float = 1.0,
                     progress: Callable[[str], None] | None = None) -> TargetsSummary:
     """Run the teacher of `teacher_path` once on every sample of `data_dir`; write the targets to `out`."""
-    import json
-
     from rtvla_edge.core.errors import ConfigError
     from rtvla_edge.core.paths import sha256_file
     from rtvla_edge.core.profiles import load_profile
@@ -121,6 +119,5 @@ def teacher_targets(teacher_path, data_dir, out, student_profile: str, *, engine
     except BaseException:
         writer.discard()
         raise
-    index = json.loads((path / "index.json").read_text())
-    return TargetsSummary(str(path), len(data), time.perf_counter() - start, k, index["kept_mass"], engine.engine,
-                          engine.workers)
+    return TargetsSummary(str(path), len(data), time.perf_counter() - start, k, writer.index["kept_mass"],
+                          engine.engine, engine.workers)

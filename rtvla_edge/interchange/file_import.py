@@ -7,12 +7,19 @@ from pathlib import Path
 
 from rtvla_edge.core.config import ModelConfig, StudentConfig, TeacherConfig
 from rtvla_edge.core.errors import LoraMismatchError, SourceFormatError, WeightsImportError
+from rtvla_edge.core.schema import Bool, Int, Number, Object, String, check, nullable
+from rtvla_edge.core.untrusted import MAX_DEPTH, decode_text, read_bounded
 from rtvla_edge.interchange.source import Source, require
 from rtvla_edge.interchange.targets import check_values
 from rtvla_edge.interchange.tensor_files import read_weights_file
 
 SIMLINGO_PREFIXES = ("vision_model.image_encoder.model.", "language_model.model.base_model.model.")
 SIMLINGO_BACKBONE = "OpenGVLab/InternVL2-1B"
+MAX_HYDRA_BYTES = 1 << 20  # SimLingo's config.yaml is ~10 kB
+# What import reads of it: the backbone, and the LoRA settings when the weights hold LoRA pairs.
+HYDRA = Object({"model": Object({"language_model": Object(
+    {"variant": String()}, {"lora": nullable(Bool()), "lora_r": nullable(Int(1)), "lora_alpha": nullable(Number())},
+    extra=True)}, extra=True)}, extra=True)
 
 
 def weights_file_source(path: Path) -> Source:
@@ -60,8 +67,8 @@ def _simlingo_source(path: Path, weights) -> Source:
     from rtvla_edge.models.teacher_keys import simlingo_teacher_state_dict
 
     config_path, hydra = read_hydra_config(path)
-    llm = ((hydra.get("model") or {}).get("language_model") or {})
-    backbone = llm.get("variant")
+    llm = hydra["model"]["language_model"]
+    backbone = llm["variant"]
     if backbone != SIMLINGO_BACKBONE:
         raise SourceFormatError(f"{config_path}: model.language_model.variant is {backbone!r}; import reads "
                                 f"SimLingo on {SIMLINGO_BACKBONE!r}")
@@ -104,11 +111,34 @@ def read_hydra_config(weights_path: Path) -> tuple[Path, dict]:
     if found is None:
         raise SourceFormatError(f"{weights_path}: SimLingo's Hydra config is not where its release puts it; "
                                 f"looked for {', '.join(map(str, candidates))}")
-    yaml = require("yaml", "pyyaml")
-    try:
-        data = yaml.safe_load(found.read_text())
-    except yaml.YAMLError as exc:
-        raise SourceFormatError(f"{found}: not readable YAML ({exc})") from None
+    data = read_yaml(found, MAX_HYDRA_BYTES)
     if not isinstance(data, dict):
         raise SourceFormatError(f"{found}: expected a mapping at the top, found {type(data).__name__}")
+    check(data, HYDRA, label=str(found), error=SourceFormatError)
     return found, data
+
+
+def read_yaml(path: Path, limit: int) -> object:
+    """`yaml.safe_load` of a file of at most `limit` bytes, once its event stream shows no anchor or
+    alias (a few hundred bytes of aliases expand to gigabytes: "billion laughs") and no nesting
+    deeper than MAX_DEPTH (the composer recurses once per level). PyYAML's parser is a state machine,
+    so walking its events costs no recursion."""
+    yaml = require("yaml", "pyyaml")
+    text = decode_text(read_bounded(path, limit, label=str(path), error=SourceFormatError, kind="a Hydra config"), label=str(path),
+                       error=SourceFormatError)
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    depth = 0
+    try:
+        for event in yaml.parse(text, Loader=loader):
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+                raise SourceFormatError(f"{path}: YAML anchors and aliases are refused (a config needs none, and "
+                                        f"aliases can expand without bound), found one at {event.start_mark}")
+            depth += isinstance(event, yaml.CollectionStartEvent) - isinstance(event, yaml.CollectionEndEvent)
+            if depth > MAX_DEPTH:
+                raise SourceFormatError(f"{path} nests too deeply to be a Hydra config (more than {MAX_DEPTH} "
+                                        f"levels at {event.start_mark})")
+        return yaml.load(text, Loader=loader)
+    except yaml.YAMLError as exc:
+        raise SourceFormatError(f"{path}: not readable YAML ({exc})") from None
+    except ValueError as exc:  # an integer of more than 4,300 digits
+        raise SourceFormatError(f"{path}: not readable YAML ({exc})") from None

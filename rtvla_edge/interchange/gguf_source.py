@@ -14,12 +14,18 @@ from pathlib import Path
 
 from rtvla_edge.core.config import DecoderConfig, TransformerConfig
 from rtvla_edge.core.errors import SourceFormatError, UnsupportedTensorTypeError
+from rtvla_edge.core.schema import Int, Object, String, check
+from rtvla_edge.interchange.bounds import (FFN, HEADS, HIDDEN, LAYERS, MAX_VOCAB, NORM_EPS, ROPE_THETA,
+                                          check_head_split)
+from rtvla_edge.interchange.gguf_header import check_gguf_header
 from rtvla_edge.interchange.gguf_tokenizer import tokenizer_from_gguf
 from rtvla_edge.interchange.source import require
 
 ARCHITECTURES = ("llama",)
 # Per-token arrays (49k+ entries each): read by the tokenizer builder, not decoded here.
 _VOCAB_ARRAYS = {"tokenizer.ggml.tokens", "tokenizer.ggml.merges", "tokenizer.ggml.token_type", "tokenizer.ggml.scores"}
+# llama.cpp's special-token ids (tokenizer.ggml.<name>_token_id).
+SPECIAL_TOKENS = ("bos", "eos", "unknown", "unk", "padding", "separator", "sep", "cls", "mask", "eot", "eom")
 
 
 @dataclass
@@ -36,6 +42,7 @@ class GgufModel:
 
 def read_gguf(path: Path) -> GgufModel:
     gguf = require("gguf", "gguf")
+    check_gguf_header(path)
     try:
         reader = gguf.GGUFReader(path)
     except (ValueError, KeyError, IndexError) as exc:  # bad magic, an unknown type id, a short file
@@ -45,25 +52,41 @@ def read_gguf(path: Path) -> GgufModel:
     if arch not in ARCHITECTURES:
         raise SourceFormatError(f"GGUF {path}: general.architecture is {arch!r}; import reads {ARCHITECTURES}")
     tensors = {t.name: t for t in reader.tensors}
+    check(fields, _metadata_schema(arch), label=f"GGUF {path} metadata", error=SourceFormatError)
     decoder = _decoder_config(path, fields, arch, tensors)
     return GgufModel(
         path=path, architecture=arch, name=str(fields.get("general.name", path.stem)), decoder=decoder,
         tensors={name: _dequantize(path, t) for name, t in tensors.items()},
         tensor_types=dict(Counter(t.tensor_type.name for t in reader.tensors)),
         tokenizer_json=tokenizer_from_gguf(path, reader),
-        special_ids={key.split(".")[-1].removesuffix("_token_id"): int(v) for key, v in fields.items()
-                     if key.startswith("tokenizer.ggml.") and key.endswith("_token_id")},
+        special_ids={name: fields[f"tokenizer.ggml.{name}_token_id"] for name in SPECIAL_TOKENS
+                     if f"tokenizer.ggml.{name}_token_id" in fields},
     )
+
+
+def _metadata_schema(arch: str) -> Object:
+    """The metadata keys the decoder config is read from, in types and ranges (interchange/bounds.py)."""
+    return Object(
+        {f"{arch}.{key}": node for key, node in (("embedding_length", HIDDEN), ("attention.head_count", HEADS),
+                                                  ("block_count", LAYERS), ("feed_forward_length", FFN),
+                                                  ("attention.layer_norm_rms_epsilon", NORM_EPS))},
+        {**{f"{arch}.{key}": node for key, node in (
+            ("attention.head_count_kv", HEADS), ("rope.freq_base", ROPE_THETA), ("rope.scaling.type", String()),
+            ("rope.dimension_count", Int(1)), ("attention.key_length", Int(1)), ("attention.value_length", Int(1)),
+            ("expert_count", Int(0)))},
+         **{f"tokenizer.ggml.{name}_token_id": Int(0, MAX_VOCAB) for name in SPECIAL_TOKENS},
+         "general.name": String(allow_empty=True)},
+        extra=True)
 
 
 def _decoder_config(path: Path, fields: dict, arch: str, tensors: dict) -> DecoderConfig:
     def need(key: str):
-        full = f"{arch}.{key}"
-        if full not in fields:
-            raise SourceFormatError(f"GGUF {path}: metadata lacks {full!r}, which the decoder config needs")
-        return fields[full]
+        return fields[f"{arch}.{key}"]  # present and in range: _metadata_schema
 
-    hidden, heads = int(need("embedding_length")), int(need("attention.head_count"))
+    hidden, heads = need("embedding_length"), need("attention.head_count")
+    kv_heads = fields.get(f"{arch}.attention.head_count_kv", heads)
+    check_head_split(f"GGUF {path}", (f"{arch}.embedding_length", f"{arch}.attention.head_count",
+                                      f"{arch}.attention.head_count_kv"), hidden, heads, kv_heads)
     head_dim = hidden // heads
     scaling = fields.get(f"{arch}.rope.scaling.type", "none")
     if scaling not in ("none", None):
@@ -71,10 +94,10 @@ def _decoder_config(path: Path, fields: dict, arch: str, tensors: dict) -> Decod
                                 f"(unscaled) rotary angles, so rope scaling is refused")
     for key in ("rope.dimension_count", "attention.key_length", "attention.value_length"):
         value = fields.get(f"{arch}.{key}")
-        if value is not None and int(value) != head_dim:
+        if value is not None and value != head_dim:
             raise SourceFormatError(f"GGUF {path}: {arch}.{key} is {value}, expected hidden/heads = {head_dim} "
                                     f"(partial rotary or a custom head size is not supported)")
-    if int(fields.get(f"{arch}.expert_count", 0) or 0):
+    if fields.get(f"{arch}.expert_count", 0):
         raise SourceFormatError(f"GGUF {path}: a mixture-of-experts model ({arch}.expert_count = "
                                 f"{fields[f'{arch}.expert_count']}) is not a decoder import reads")
     embed = tensors.get("token_embd.weight")
@@ -82,10 +105,10 @@ def _decoder_config(path: Path, fields: dict, arch: str, tensors: dict) -> Decod
         raise SourceFormatError(f"GGUF {path}: no tensor 'token_embd.weight' (the token embedding)")
     transformer = TransformerConfig(
         hidden=hidden,
-        layers=int(need("block_count")),
+        layers=need("block_count"),
         heads=heads,
-        kv_heads=int(fields.get(f"{arch}.attention.head_count_kv", heads)),
-        ffn=int(need("feed_forward_length")),
+        kv_heads=kv_heads,
+        ffn=need("feed_forward_length"),
         rope_theta=float(fields.get(f"{arch}.rope.freq_base", 10000.0)),  # llama.cpp's default when absent
         norm_eps=_shortest(need("attention.layer_norm_rms_epsilon")),
         qkv_bias=False,  # llama has none; a stray attn_q.bias would be an unmatched tensor

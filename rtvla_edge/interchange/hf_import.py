@@ -7,9 +7,12 @@ from pathlib import Path
 from rtvla_edge.core.config import ModelConfig, StudentConfig, TeacherConfig
 from rtvla_edge.core.errors import SourceFormatError, WeightsImportError
 from rtvla_edge.core.paths import sha256_file
+from rtvla_edge.core.schema import check
+from rtvla_edge.core.untrusted import decode_text, read_bounded
 from rtvla_edge.interchange.hf_config import (
     DECODER_ARCHITECTURES,
     INTERNVL_ARCHITECTURE,
+    INTERNVL_CONFIG,
     architecture,
     decoder_from_config,
     internvit_from_config,
@@ -21,6 +24,7 @@ from rtvla_edge.interchange.tensor_files import read_hf_folder
 from rtvla_edge.models.decoder_keys import hf_decoder_state_dict
 
 TOKENIZER_NAME = "tokenizer.json"
+MAX_TOKENIZER_BYTES = 64 << 20  # Qwen2's tokenizer.json is 7 MB, Gemma's 34 MB
 
 
 def hf_source(folder: Path) -> Source:
@@ -51,12 +55,13 @@ def hf_source(folder: Path) -> Source:
 def _internvl_source(folder: Path, config: dict, where: str) -> Source:
     from rtvla_edge.models.teacher_keys import internvl_teacher_state_dict
 
-    llm_config = config.get("llm_config") or {}
+    check(config, INTERNVL_CONFIG, label=where, error=SourceFormatError)
+    llm_config = config["llm_config"]
     llm_arch = architecture(llm_config, f"{where} llm_config")
     if llm_arch != "Qwen2ForCausalLM":
         raise SourceFormatError(f"{where}: llm_config is a {llm_arch}; the SimLingo teacher's LLM is Qwen2")
     decoder, fields = decoder_from_config(llm_config, llm_arch, f"{where} llm_config")
-    vision, vision_values = internvit_from_config(config.get("vision_config") or {}, where)
+    vision, vision_values = internvit_from_config(config["vision_config"], where)
     weights = read_hf_folder(folder)
 
     def mapping(target: ModelConfig, part: str):
@@ -84,7 +89,8 @@ def read_tokenizer(folder: Path) -> str | None:
     path = folder / TOKENIZER_NAME
     if not path.is_file():
         return None
-    text = path.read_text(encoding="utf-8")
+    raw = read_bounded(path, MAX_TOKENIZER_BYTES, label=str(path), error=SourceFormatError, kind="a tokenizer.json")
+    text = decode_text(raw, label=str(path), error=SourceFormatError)
     try:
         from tokenizers import Tokenizer
 

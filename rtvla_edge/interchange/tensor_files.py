@@ -3,17 +3,31 @@
 
 from __future__ import annotations
 
-import json
+import math
+import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from rtvla_edge.core.errors import MissingShardError, SourceFormatError
 from rtvla_edge.core.paths import sha256_file
+from rtvla_edge.core.schema import Int, List, Map, Object, String, check
+from rtvla_edge.core.untrusted import contained, open_regular, parse_json, read_json
 from rtvla_edge.interchange.source import require
 
 INDEX_NAME = "model.safetensors.index.json"
 TORCH_SUFFIXES = (".pth", ".pt", ".bin")
+# An index names each tensor's shard: ~100 kB for Llama-3.1-405B's 1,138 tensors.
+MAX_INDEX_BYTES = 16 << 20
+INDEX = Object({"weight_map": Map(String())}, {"metadata": Object({}, extra=True)}, extra=True)
+# The safetensors format: an 8-byte little-endian header length, that many bytes of JSON, the data.
+# 100,000,000 bytes is the format's own header limit (the `safetensors` crate's MAX_HEADER_SIZE).
+MAX_HEADER_BYTES = 100_000_000
+DTYPE_BYTES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2, "F16": 2, "BF16": 2,
+               "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8}
+TENSOR_ENTRY = Object({"dtype": String(choices=tuple(DTYPE_BYTES)), "shape": List(Int(0), max_length=8),
+                       "data_offsets": List(Int(0), length=2)})
+HEADER = Object({}, {"__metadata__": Map(String(allow_empty=True))}, extra=TENSOR_ENTRY)
 
 
 @dataclass
@@ -48,14 +62,14 @@ def read_hf_folder(folder: Path) -> TensorSet:
     out = TensorSet()
     index = folder / INDEX_NAME
     if index.is_file():
-        try:
-            weight_map = json.loads(index.read_text())["weight_map"]
-        except (ValueError, KeyError, TypeError) as exc:
-            raise SourceFormatError(f"{index}: expected a safetensors index with a 'weight_map' ({exc})") from None
+        weight_map = read_json(index, MAX_INDEX_BYTES, label=str(index), kind="a safetensors index",
+                               error=SourceFormatError, schema=INDEX)["weight_map"]
         by_shard: dict[str, list[str]] = {}
         for key, shard in weight_map.items():
             by_shard.setdefault(shard, []).append(key)
         for shard, keys in sorted(by_shard.items()):
+            contained(folder, shard, subject=f"{index}: shard {shard!r}", folder=f"the model folder {folder}",
+                      error=SourceFormatError)
             if not (folder / shard).is_file():
                 raise MissingShardError(f"{index} names shard {shard}, which is not in {folder}; it holds "
                                         f"{len(keys)} tensor(s), e.g. {sorted(keys)[0]}")
@@ -75,6 +89,7 @@ def _add_safetensors(out: TensorSet, path: Path, name: str, expected: set[str] |
     require("safetensors", "safetensors")
     from safetensors import SafetensorError, safe_open
 
+    check_safetensors_header(path)
     try:
         with safe_open(str(path), framework="pt") as f:
             keys = list(f.keys())
@@ -88,3 +103,32 @@ def _add_safetensors(out: TensorSet, path: Path, name: str, expected: set[str] |
     except SafetensorError as exc:
         raise SourceFormatError(f"{path}: not a readable safetensors file ({exc})") from None
     out.files[name] = sha256_file(path)
+
+
+def check_safetensors_header(path: Path) -> None:
+    """The header of a .safetensors file, checked in the project's words before `safetensors` reads it:
+    its length within the file and the format's limit, JSON of known dtypes and shapes, and each
+    tensor's bytes exactly its shape's, inside the data."""
+    label = str(path)
+    with open_regular(path, label=label, error=SourceFormatError) as f:
+        size = os.fstat(f.fileno()).st_size
+        prefix = f.read(8)
+        if len(prefix) < 8:
+            raise SourceFormatError(f"{label}: {size} bytes, shorter than a safetensors header length (8 bytes)")
+        length = int.from_bytes(prefix, "little")
+        if not 2 <= length <= min(MAX_HEADER_BYTES, size - 8):
+            raise SourceFormatError(f"{label}: header length {length:,}: expected 2 to "
+                                    f"{min(MAX_HEADER_BYTES, max(size - 8, 2)):,} bytes (the file holds {size:,})")
+        header = parse_json(f.read(length), label=f"{label} header", kind="a safetensors header",
+                            error=SourceFormatError)
+    check(header, HEADER, label=f"{label} header", error=SourceFormatError)
+    data_bytes = size - 8 - length
+    for name, entry in header.items():
+        if name == "__metadata__":
+            continue
+        begin, end = entry["data_offsets"]
+        expected = math.prod(entry["shape"]) * DTYPE_BYTES[entry["dtype"]]
+        if not begin <= end <= data_bytes or end - begin != expected:
+            raise SourceFormatError(
+                f"{label}: tensor {name!r} ({entry['dtype']} {entry['shape']}) spans bytes [{begin:,}, {end:,}) of "
+                f"the data; expected {expected:,} bytes within its {data_bytes:,}", name)

@@ -56,13 +56,11 @@ The vehicle loop never crashes a route (`run_step`):
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import numbers
 import os
 import time
-import tomllib
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,7 +69,9 @@ import cv2
 import numpy as np
 
 from rtvla_edge.core.config import CameraConfig
-from rtvla_edge.core.errors import InputError
+from rtvla_edge.core.errors import AgentConfigError, InputError
+from rtvla_edge.core.schema import Bool, Int, List, Number, Object, String, check
+from rtvla_edge.core.untrusted import read_json, read_toml
 from rtvla_edge.runtime.carla_sensors import (
     CAMERA_ID, GNSS_ID, IMU_ID, SPEED_ID, check_camera_frame, compass_reading, gnss_reading, reading, speed_reading,
 )
@@ -190,8 +190,11 @@ class AgentOptions:
     lon_ref: float = 0.0
 
 
-_OPTION_TYPES = {"bundle": str, "providers": list, "allow_downgrade": bool, "threads": int,
-                 "deadline_ms": numbers.Real, "record_frames": int, "lat_ref": numbers.Real, "lon_ref": numbers.Real}
+# A config file names a handful of options (~200 bytes); one of more than 64 KiB is no config.
+MAX_CONFIG_BYTES = 64 << 10
+_OPTIONS = {"bundle": String(), "providers": List(String(), min_length=1), "allow_downgrade": Bool(),
+            "threads": Int(1), "deadline_ms": Number(0.0, open_low=True), "record_frames": Int(1),
+            "lat_ref": Number(-90.0, 90.0), "lon_ref": Number(-180.0, 180.0)}
 
 
 def load_agent_options(path_to_conf_file: str | os.PathLike) -> AgentOptions:
@@ -204,27 +207,21 @@ def load_agent_options(path_to_conf_file: str | os.PathLike) -> AgentOptions:
         return AgentOptions(bundle=path)
     if not path.is_file():
         raise InputError(f"agent config {path}: expected a bundle directory or a .json/.toml file, found nothing")
-    try:
-        if path.suffix.lower() == ".json":
-            raw = json.loads(path.read_text(encoding="utf-8"))
-        elif path.suffix.lower() == ".toml":
-            raw = tomllib.loads(path.read_text(encoding="utf-8"))
-        else:
-            raise InputError(f"agent config {path}: expected a bundle directory or a .json/.toml file")
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise InputError(f"agent config {path}: not readable ({exc})") from exc
+    label = f"agent config {path}"
+    if path.suffix.lower() == ".json":
+        raw = read_json(path, MAX_CONFIG_BYTES, label=label, kind="an agent config", error=AgentConfigError)
+    elif path.suffix.lower() == ".toml":
+        raw = read_toml(path, MAX_CONFIG_BYTES, label=label, kind="an agent config", error=AgentConfigError)
+    else:
+        raise InputError(f"agent config {path}: expected a bundle directory or a .json/.toml file")
     if not isinstance(raw, dict):
-        raise InputError(f"agent config {path}: expected an object of options, found {type(raw).__name__}")
-    unknown = sorted(set(raw) - set(_OPTION_TYPES))
+        raise AgentConfigError(f"agent config {path}: expected an object of options, found {type(raw).__name__}")
+    unknown = sorted(set(raw) - set(_OPTIONS))
     if unknown:
-        raise InputError(f"agent config {path}: unknown option(s) {unknown}; expected some of {sorted(_OPTION_TYPES)}")
+        raise AgentConfigError(f"agent config {path}: unknown option(s) {unknown}; expected some of {sorted(_OPTIONS)}")
     if "bundle" not in raw:
-        raise InputError(f"agent config {path}: missing 'bundle' (the bundle directory)")
-    for name, value in raw.items():
-        expected = _OPTION_TYPES[name]
-        if isinstance(value, bool) != (expected is bool) or not isinstance(value, expected):
-            raise InputError(f"agent config {path}: {name}: expected {getattr(expected, '__name__', expected)}, "
-                             f"found {value!r}")
+        raise AgentConfigError(f"agent config {path}: missing 'bundle' (the bundle directory)")
+    check(raw, Object({"bundle": _OPTIONS["bundle"]}, _OPTIONS), label=label, error=AgentConfigError)
     options = {**raw, "bundle": path.parent / raw["bundle"]}
     if "providers" in options:
         options["providers"] = tuple(options["providers"])

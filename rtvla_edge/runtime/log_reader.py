@@ -167,7 +167,7 @@ def read_log_index(directory: str | os.PathLike, spans: list[tuple[int, int]] | 
         raise LogFormatError(f"{root}: expected a log directory, found {'a file' if root.exists() else 'nothing'}")
     if not log_file.is_file():
         raise LogFormatError(f"{log_file}: missing; expected the log's index ({LOG_FORMAT})")
-    header = read_json(log_file, MAX_LOG_BYTES, label=str(log_file), kind="recorder log", error=LogFormatError)
+    header = read_json(log_file, MAX_LOG_BYTES, label=str(log_file), kind="a recorder log", error=LogFormatError)
     if not isinstance(header, dict):
         raise LogFormatError(f"{log_file}: expected a JSON object, found {type(header).__name__}")
     if header.get("format") != LOG_FORMAT:
@@ -197,9 +197,13 @@ def positions_in_spans(frame_ids: list[int], spans: list[tuple[int, int]] | None
 
 def read_frame_image(frame: LoggedFrame, bound: FrameBound = FrameBound()) -> np.ndarray:
     """The frame's BGR image, from a file of at most `bound.max_bytes` whose header passed `bound`."""
-    data = read_bounded(frame.image_file, bound.max_bytes, label=f"{frame.where}.image: {frame.image_file}",
-                        error=LogFormatError)
-    return decode_frame(data, frame.image_file, frame.where, bound)
+    return decode_frame(read_frame_bytes(frame.image_file, frame.where, bound), frame.image_file, frame.where, bound)
+
+
+def read_frame_bytes(path: Path, where: str, bound: FrameBound) -> bytes:
+    """A frame file's bytes, read only when it is a regular file of at most `bound.max_bytes`."""
+    return read_bounded(path, bound.max_bytes, label=f"{where}.image: {path}", error=LogFormatError,
+                        kind="a frame image")
 
 
 def decode_frame(data: bytes, path: Path, where: str, bound: FrameBound = FrameBound()) -> np.ndarray:
@@ -215,9 +219,9 @@ def decode_frame(data: bytes, path: Path, where: str, bound: FrameBound = FrameB
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     except cv2.error as exc:
-        raise LogFormatError(f"{label} is not a readable JPEG or PNG image ({exc.err})") from None
+        raise LogFormatError(f"{label} is not a readable JPEG image (nor PNG): {exc.err}") from None
     if image is None:
-        raise LogFormatError(f"{label} is not a readable JPEG or PNG image")
+        raise LogFormatError(f"{label} is not a readable JPEG image (nor PNG): opencv could not decode it")
     if image.shape[:2] != (height, width):
         raise LogFormatError(f"{label} decoded to {image.shape[1]} x {image.shape[0]} pixels, its header "
                              f"claims {width} x {height}")
@@ -232,7 +236,7 @@ def _load_entry(root: Path, log_file: Path, index: int, raw: dict) -> LoggedFram
     contained(root, name, subject=f"{where}.image: {name!r}", folder=f"the log directory {root}",
               error=LogFormatError)
     image_file = root / name  # as the log names it: a fleet worker opens the same path
-    if not image_file.is_file():
+    if not image_file.exists():  # one that is no regular file is refused where it is read (read_frame_bytes)
         raise LogFormatError(f"{where}.image: {image_file} is missing; expected the frame's JPEG file")
     return LoggedFrame(frame_id=raw["frame_id"], timestamp=float(raw["timestamp"]), speed=float(raw["speed"]),
                        target_points=np.asarray(raw["target_points"], np.float64), plan=plan,

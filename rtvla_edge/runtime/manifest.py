@@ -143,7 +143,7 @@ def read_manifest_bytes(root: Path) -> bytes:
     if not manifest_path.is_file():
         raise BundleError(f"bundle {root}: expected a {MANIFEST_NAME}, found none (is this an exported bundle?)")
     return read_bounded(manifest_path, MAX_MANIFEST_BYTES, label=f"bundle {root}: {MANIFEST_NAME}",
-                        error=ManifestSchemaError)
+                        error=ManifestSchemaError, kind="a manifest")
 
 
 def read_manifest(root: Path) -> dict:
@@ -152,7 +152,7 @@ def read_manifest(root: Path) -> dict:
 
 def parse_manifest(root: Path, raw: bytes) -> dict:
     """The manifest's JSON, of our format and schema version, every field the runtime reads checked."""
-    manifest = parse_json(raw, label=f"bundle {root}: {MANIFEST_NAME}", kind="manifest", error=ManifestSchemaError)
+    manifest = parse_json(raw, label=f"bundle {root}: {MANIFEST_NAME}", kind="a manifest", error=ManifestSchemaError)
     if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
         found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
         raise BundleError(f"bundle {root}: expected format {BUNDLE_FORMAT!r}, found {found!r}")
@@ -169,13 +169,19 @@ def parse_manifest(root: Path, raw: bytes) -> dict:
 def is_bundle_dir(path: Path) -> bool:
     """Whether `path` holds a manifest of ours (format tag), whatever its version or state: the test
     for a directory that `export --force` may replace."""
+    data = peek_manifest(path)
+    return isinstance(data, dict) and data.get("format") == BUNDLE_FORMAT
+
+
+def peek_manifest(path: Path) -> object:
+    """The JSON in `path`'s manifest.json, unchecked, or None when there is none within the manifest's
+    size and nesting bounds: for a glance (is this a bundle, of which version), never for opening one."""
     label = f"{path}: {MANIFEST_NAME}"
     try:
-        data = parse_json(read_bounded(path / MANIFEST_NAME, MAX_MANIFEST_BYTES, label=label, error=ManifestSchemaError),
-                          label=label, kind="manifest", error=ManifestSchemaError)
+        raw = read_bounded(path / MANIFEST_NAME, MAX_MANIFEST_BYTES, label=label, error=ManifestSchemaError)
+        return parse_json(raw, label=label, kind="a manifest", error=ManifestSchemaError)
     except ManifestSchemaError:
-        return False
-    return isinstance(data, dict) and data.get("format") == BUNDLE_FORMAT
+        return None
 
 
 def parse_graphs(root: Path, manifest: dict) -> dict[str, GraphInfo]:

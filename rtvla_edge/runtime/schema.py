@@ -67,6 +67,7 @@ CAMERA = Object({
     "fov_deg": Number(0.0, 180.0, open_low=True),
     **{key: Number(-100.0, 100.0) for key in ("x", "y", "z")},  # metres from the ego origin; 100 m away is no mount
 }, extra=True)
+VOCAB = nullable(Object({"file": String(), "ids_sha256": SHA256}, extra=True))  # a pruned decoder's vocabulary
 MODEL = Object({"kind": String(choices=("student", "teacher")),
                 "checkpoint": Object({"sha256": String()}, extra=True),
                 "config": Object({"preprocess": PREPROCESS}, extra=True)}, extra=True)
@@ -83,7 +84,7 @@ def check_manifest(root, manifest: dict) -> None:
     vocab = graphs["decoder"]["vocab_size"] if "decoder" in graphs else None
     ids = List(Int(0, vocab))
     language = Object({"prompt_ids": ids, "stop_ids": ids, "max_positions": Int(1), "max_new_tokens": Int(0)},
-                      extra=True)
+                      {"vocab": VOCAB}, extra=True)
     check(manifest, Object({"model": MODEL, "camera": CAMERA, "precision": String(), "language": language,
                             "tokenizer": nullable(String())}, extra=True), label=label, error=ManifestSchemaError)
     positions = manifest["language"]["max_positions"]

@@ -15,12 +15,14 @@ from dataclasses import dataclass, field
 
 import onnxruntime as ort
 
-from rtvla_edge.core.errors import ProviderError
+from rtvla_edge.core.errors import BundleError, ProviderError
 from rtvla_edge.runtime import denormals
 from rtvla_edge.runtime.cpu import check_int8_weights_fit
 
 log = logging.getLogger("rtvla_edge.runtime")
 
+ORT_DTYPES = {"tensor(float)": "float32", "tensor(float16)": "float16", "tensor(int64)": "int64",
+              "tensor(int32)": "int32", "tensor(uint8)": "uint8", "tensor(bool)": "bool"}  # -> manifest dtypes
 PROVIDERS = {
     "cpu": "CPUExecutionProvider",
     "cuda": "CUDAExecutionProvider",
@@ -128,7 +130,36 @@ def open_graph(bundle, name: str, config: SessionConfig) -> tuple[ort.InferenceS
     CPU (an int8 graph whose weights this CPU's kernels would saturate is refused, runtime/cpu.py)."""
     if resolve_providers(config.providers)[0] == "CPUExecutionProvider":
         check_int8_weights_fit(name, bundle.manifest["graphs"][name], bundle.root)
-    return open_session(bundle.path(name), config)
+    session, status = open_session(bundle.path(name), config)
+    check_graph_io(session, bundle.graphs[name], bundle.root)
+    return session, status
+
+
+def check_graph_io(session: ort.InferenceSession, graph, root) -> None:
+    """The graph onnxruntime loaded has the inputs and outputs the manifest describes: the same names,
+    dtypes and ranks, and the same size wherever both fix a dim.
+
+    The runtime sizes buffers and checks inputs from the manifest (the driving runner binds its output
+    buffers from it); a manifest that disagrees with its graph would otherwise fail at the first run
+    as onnxruntime's "invalid dimensions" RuntimeError. A dim symbolic on either side may take any
+    size, so only two fixed sizes can disagree.
+    """
+    for kind, found, listed in (("input", session.get_inputs(), graph.inputs),
+                                ("output", session.get_outputs(), graph.outputs)):
+        actual = {t.name: t for t in found}
+        if set(actual) != {t.name for t in listed}:
+            raise BundleError(f"bundle {root}: {graph.file} has {kind}s {sorted(actual)}, the manifest says "
+                              f"{sorted(t.name for t in listed)}")
+        for tensor in listed:
+            onnx = actual[tensor.name]
+            dtype = ORT_DTYPES.get(onnx.type, onnx.type)
+            shape = tuple(onnx.shape)
+            fixed_differ = any(isinstance(a, int) and isinstance(b, int) and a != b
+                               for a, b in zip(tensor.shape, shape))
+            if dtype != tensor.dtype or len(shape) != len(tensor.shape) or fixed_differ:
+                raise BundleError(
+                    f"bundle {root}: graph {graph.name} ({graph.file}) {kind} {tensor.name!r}: the manifest says "
+                    f"{tensor.dtype} {list(tensor.shape)}, the graph {dtype} {list(shape)}")
 
 
 def open_session(path, config: SessionConfig) -> tuple[ort.InferenceSession, SessionStatus]:

@@ -18,16 +18,23 @@ verify signatures need not carry it (`pip install "rtvla-edge[sign]"` adds it).
 from __future__ import annotations
 
 import base64
-import binascii
 import hashlib
 import json
 import os
 from pathlib import Path
 
 from rtvla_edge.core.errors import SignatureError
+from rtvla_edge.core.schema import Object, String
+from rtvla_edge.core.untrusted import read_bounded, read_json
 
 SIGNATURE_NAME = "manifest.sig"
 SIGNATURE_FORMAT = "rtvla-edge/signature"
+# A signature file is ~200 bytes and a PEM or OpenSSH key ~100: a file of more than 64 KiB is
+# neither, and is refused before it is read (a trusted-key path may be a device that never ends).
+MAX_SIGNATURE_BYTES = 64 << 10
+MAX_KEY_BYTES = 64 << 10
+SIGNATURE = Object({"format": String(choices=(SIGNATURE_FORMAT,)), "algorithm": String(choices=("ed25519",)),
+                    "signature": String()}, {"key_id": String(allow_empty=True)}, extra=True)
 
 
 def crypto_modules():
@@ -77,10 +84,7 @@ def _public_key(key):
     where = "trusted key"
     if isinstance(key, (str, os.PathLike)):
         where = f"trusted key {key}"
-        try:
-            key = Path(key).read_bytes()
-        except OSError as exc:
-            raise SignatureError(f"{where}: cannot read it ({exc.strerror})") from None
+        key = read_bounded(key, MAX_KEY_BYTES, label=where, error=SignatureError, kind="a public key")
     if not isinstance(key, bytes):
         raise SignatureError(f"{where}: expected a path, bytes or an Ed25519PublicKey, found {type(key).__name__}")
     try:
@@ -97,10 +101,8 @@ def _public_key(key):
 
 def load_private_key(path: str | os.PathLike):
     ed25519, serialization, _ = crypto_modules()
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise SignatureError(f"signing key {path}: cannot read it ({exc.strerror})") from None
+    data = read_bounded(path, MAX_KEY_BYTES, label=f"signing key {path}", error=SignatureError,
+                        kind="an unencrypted Ed25519 private key in PEM (rtvla-edge keygen)")
     try:
         key = serialization.load_pem_private_key(data, password=None)
     except (ValueError, TypeError) as exc:  # TypeError: the key is encrypted
@@ -132,12 +134,11 @@ def verify_signature(root: Path, manifest_bytes: bytes, trusted_keys) -> str:
     if not path.is_file():
         raise SignatureError(f"bundle {root}: unsigned (no {SIGNATURE_NAME}), and trusted keys {ids} were "
                              f"given; refusing it")
+    data = read_json(path, MAX_SIGNATURE_BYTES, label=f"bundle {root}: {SIGNATURE_NAME}", kind="a signature",
+                     error=SignatureError, schema=SIGNATURE)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        if not isinstance(data, dict) or data.get("format") != SIGNATURE_FORMAT or data.get("algorithm") != "ed25519":
-            raise ValueError(f"expected format {SIGNATURE_FORMAT!r} with algorithm 'ed25519'")
         signature = base64.b64decode(data["signature"], validate=True)
-    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, RecursionError, binascii.Error) as exc:
+    except ValueError as exc:  # binascii.Error, or characters outside ASCII
         raise SignatureError(f"bundle {root}: {SIGNATURE_NAME} is not a readable signature ({exc})") from None
     for key, identity in zip(keys, ids):
         try:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from rtvla_edge.core.errors import ProfileError, UnknownProfileError
 from rtvla_edge.core.paths import CACHE_ENV, cache_root
+from rtvla_edge.core.profiles import read_profile_file
 from rtvla_edge.runtime.session import PROVIDERS, SessionConfig
 
 @dataclass(frozen=True)
@@ -54,16 +55,12 @@ def builtin_target_names() -> list[str]:
 def load_target(name_or_path: str) -> Target:
     builtin = _builtin_dir() / f"{name_or_path}.toml"
     if builtin.is_file():
-        text, source = builtin.read_text(), "builtin"
+        data, source = tomllib.loads(builtin.read_text()), "builtin"  # package data, not a file handed in
     elif name_or_path.endswith(".toml") and Path(name_or_path).is_file():
-        text, source = Path(name_or_path).read_text(), name_or_path
+        data, source = read_profile_file(Path(name_or_path), "target"), name_or_path
     else:
         raise UnknownProfileError(f"unknown target {name_or_path!r}: expected one of {builtin_target_names()} "
                                   f"or the path of a target .toml file")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ProfileError(f"target {name_or_path}: not valid TOML ({exc})") from None
     return target_from_dict(data, source)
 
 

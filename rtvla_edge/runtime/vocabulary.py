@@ -22,10 +22,18 @@ from functools import cached_property
 from pathlib import Path
 
 from rtvla_edge.core.errors import VocabError, VocabTokenizerError
+from rtvla_edge.core.schema import Int, List, Object, String, check, nullable
+from rtvla_edge.core.untrusted import contained, read_json
 
 FORMAT = "rtvla-edge/vocab"
 FORMAT_VERSION = 1
 VOCAB_NAME = "vocab.json"  # the copy a bundle ships
+# 151,669 ids (every id of Qwen2's tokenizer) take 1.1 MB; a file of more than 16 MiB is no vocabulary of ours.
+MAX_VOCAB_BYTES = 16 << 20
+GROUPS = Object({}, extra=True)  # kept / source / coverage: what the ids came from, reported, never acted on
+SCHEMA = Object({"ids": List(Int(0)), "ids_sha256": String(),
+                 "tokenizer": Object({"sha256": String(), "size": Int(1)}, extra=True)},
+                {"kept": GROUPS, "source": GROUPS, "coverage": nullable(GROUPS)}, extra=True)
 
 
 def ids_sha256(ids) -> str:
@@ -43,11 +51,10 @@ class Vocabulary:
     path: str | None = None  # where it was read from, for messages
 
     def __post_init__(self):
-        ids = self.ids
-        if not ids or any(not isinstance(i, int) or isinstance(i, bool) or i < 0 for i in ids) \
-                or any(a >= b for a, b in zip(ids, ids[1:])):
-            raise VocabError(f"vocabulary {self.where}: ids must be a non-empty, sorted list of unique "
-                             f"ints >= 0")
+        fault = _first_fault(self.ids)
+        if fault:
+            raise VocabError(f"vocabulary {self.where}: ids must be a non-empty, sorted list of unique ints >= 0; "
+                             f"{fault}")
 
     @property
     def where(self) -> str:
@@ -121,6 +128,22 @@ class Vocabulary:
         return [index[int(i)] for i in ids]
 
 
+def _first_fault(ids: tuple) -> str | None:
+    """What breaks "a non-empty, sorted list of unique ints >= 0" first, naming the id; None if nothing."""
+    if not ids:
+        return "found none"
+    for p, token in enumerate(ids):
+        if isinstance(token, bool) or not isinstance(token, int):
+            return f"ids[{p}] is {token!r}, not an int"
+        if token < 0:
+            return f"ids[{p}] = {token} is negative"
+        if p and token == ids[p - 1]:
+            return f"ids[{p}] = {token} repeats ids[{p - 1}]"
+        if p and token < ids[p - 1]:
+            return f"ids[{p}] = {token} comes after ids[{p - 1}] = {ids[p - 1]} (unsorted)"
+    return None
+
+
 def _some(values: list[int], limit: int = 8) -> str:
     """[a, b, c] or, past `limit`, [a, ..., h, ...] (n ids)."""
     if len(values) <= limit:
@@ -133,23 +156,13 @@ def load_vocabulary(path) -> Vocabulary:
     if not path.is_file():
         raise VocabError(f"vocabulary {path}: expected a vocabulary file (rtvla-edge vocab build), found "
                          f"{'a directory' if path.is_dir() else 'nothing'}")
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise VocabError(f"vocabulary {path}: unreadable JSON ({exc})") from None
+    label = f"vocabulary {path}"
+    data = read_json(path, MAX_VOCAB_BYTES, label=label, kind="a vocabulary", error=VocabError)
     if not isinstance(data, dict) or data.get("format") != FORMAT or data.get("format_version") != FORMAT_VERSION:
         found = {k: data.get(k) for k in ("format", "format_version")} if isinstance(data, dict) else type(data).__name__
         raise VocabError(f"vocabulary {path}: expected format {FORMAT!r} version {FORMAT_VERSION}, found {found!r}")
-    missing = [k for k in ("ids", "ids_sha256", "tokenizer") if k not in data]
-    if missing:
-        raise VocabError(f"vocabulary {path}: missing keys {missing}")
-    tokenizer = data["tokenizer"]
-    if not isinstance(tokenizer, dict) or not isinstance(tokenizer.get("sha256"), str) \
-            or not isinstance(tokenizer.get("size"), int):
-        raise VocabError(f"vocabulary {path}: tokenizer must be {{'sha256': str, 'size': int}}, found {tokenizer!r}")
-    ids = data["ids"]
-    if not isinstance(ids, list):
-        raise VocabError(f"vocabulary {path}: ids must be a list, found {type(ids).__name__}")
+    check(data, SCHEMA, label=label, error=VocabError)
+    ids, tokenizer = data["ids"], data["tokenizer"]
     vocab = Vocabulary(tuple(ids), tokenizer["sha256"], tokenizer["size"], data.get("kept", {}),
                        data.get("source", {}), data.get("coverage"), str(path))
     if vocab.sha256 != data["ids_sha256"]:
@@ -163,7 +176,10 @@ def bundle_vocabulary(root: Path, language: dict) -> Vocabulary | None:
     entry = language.get("vocab")
     if entry is None:
         return None
-    vocab = load_vocabulary(Path(root) / entry["file"])
+    root = Path(root)
+    contained(root, entry["file"], subject=f"bundle {root}: language.vocab.file {entry['file']!r}",
+              folder="the bundle directory", error=VocabError)
+    vocab = load_vocabulary(root / entry["file"])
     if vocab.sha256 != entry["ids_sha256"]:
         raise VocabError(f"vocabulary {vocab.where}: ids_sha256 {vocab.sha256[:16]} is not the manifest's "
                          f"{entry['ids_sha256'][:16]}")

@@ -157,3 +157,19 @@ def test_frames_that_a_log_lacks_name_the_log(fleet_logs, tiny_bundle, tmp_path)
     with pytest.raises(InputError, match=r"log1: --frames: no logged frame has id 20 \(the log holds frames 0-10\)"):
         explain_logs(fleet_logs, tiny_bundle, tmp_path / "r.jsonl", engine=LOCAL, frames=[(20, 20)])
     assert not (tmp_path / "r.jsonl").exists()
+
+
+def test_a_results_line_past_its_bound_or_not_a_row_is_refused_without_reading_the_rest(tmp_path):
+    from rtvla_edge.fleet.results import MAX_ROW_BYTES
+
+    out = tmp_path / "results.jsonl"
+    out.write_bytes(b"x" * (MAX_ROW_BYTES + 1) + b"\n")
+    with pytest.raises(ResultsFileError, match=rf"^--out {out}: line 1 is longer than 1,048,576 bytes$"):
+        ResultsFile(out)
+    out.write_text('{"format": "rtvla-edge/explain-row", "key": "k", "status": "done"}\n')
+    with pytest.raises(ResultsFileError, match=r"line 1 is not a rtvla-edge/explain-row row \(the line field 'status': "
+                                               r"expected one of \['ok', 'failed'\], found \"done\"\); refusing"):
+        ResultsFile(out)
+    out.write_text("[" * 100_000 + "\n")
+    with pytest.raises(ResultsFileError, match=r"line 1 is not a .* row \(the line nests too deeply to be a result row"):
+        ResultsFile(out)

@@ -88,17 +88,17 @@ def test_an_edited_file_is_refused_by_its_hash(tokenizer, tmp_path):
 
 
 @pytest.mark.parametrize("content, message", [
-    ("not json", "unreadable JSON"),
-    ('{"format": "other", "format_version": 1}', "expected format 'rtvla-edge/vocab' version 1, found "
+    ("not json", "is not valid JSON"),
+    ('{"format": "other", "format_version": 1}', ": expected format 'rtvla-edge/vocab' version 1, found "
                                                   "{'format': 'other', 'format_version': 1}"),
-    ('{"format": "rtvla-edge/vocab", "format_version": 1, "ids": [1]}', "missing keys ['ids_sha256', 'tokenizer']"),
+    ('{"format": "rtvla-edge/vocab", "format_version": 1, "ids": [1]}', " field 'ids_sha256' is missing"),
 ])
 def test_malformed_files_are_typed_errors(tmp_path, content, message):
     path = tmp_path / "v.json"
     path.write_text(content)
     with pytest.raises(VocabError) as info:
         load_vocabulary(path)
-    assert str(info.value).startswith(f"vocabulary {path}: ") and message in str(info.value)
+    assert str(info.value).startswith(f"vocabulary {path}") and message in str(info.value)
 
 
 def test_unsorted_or_duplicate_ids_are_refused():
