@@ -89,7 +89,10 @@ def main() -> None:
           f"CPU share {'n/a' if others is None else f'{others:.0%}'}; bounds per input {BOUND_S:g} s, {BOUND_MB:g} MB")
     print(table(rows))
     untyped = sum(r["untyped"] for r in rows)
-    print(f"untyped exceptions: {untyped}" + "".join(f"\n  {r['loader']}: {e}" for r in rows for e in r["untyped_examples"]))
+    print(f"untyped exceptions: {untyped}")
+    for r in rows:
+        for example in r["untyped_examples"]:
+            print(f"  {r['loader']}: {example}")
     over = [r["loader"] for r in rows if r["max_seconds"] >= BOUND_S or r["max_megabytes"] >= BOUND_MB]
     print(f"inputs over the bounds: {', '.join(over) if over else 'none'}")
     sys.exit(1 if untyped or over else 0)

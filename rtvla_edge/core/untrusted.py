@@ -15,7 +15,7 @@ property of the format (a signature is 200 bytes, a recorder log megabytes).
 
 Why a depth check before parsing: `json.loads` and `tomllib.loads` recurse once per level, so
 `[[[[...` a few thousand deep ends in a RecursionError (or, from a thread with a small stack, worse)
-that no caller expects. The files read here nest at most 8 levels; MAX_DEPTH leaves room for that
+that no caller expects. The files read here nest 6 levels at most; MAX_DEPTH leaves room for that
 and refuses `[` x 10^5 in linear time, without recursing.
 """
 
@@ -169,7 +169,8 @@ def contained(root: Path, relative: object, *, subject: str, folder: str, error:
         raise error(f"{subject}: expected a non-empty path inside {folder}, found {relative!r:.80}")
     if PurePath(relative).is_absolute():
         raise error(f"{subject} is an absolute path; expected one inside {folder}")
-    if max(len(os.fsencode(part)) for part in PurePath(relative).parts) > NAME_MAX or len(os.fsencode(relative)) > PATH_MAX:
+    longest = max(len(os.fsencode(part)) for part in PurePath(relative).parts)
+    if longest > NAME_MAX or len(os.fsencode(relative)) > PATH_MAX:
         # the filesystem's own limits: past them every stat raises ENAMETOOLONG, which no caller expects
         raise error(f"{subject} is longer than a path may be ({NAME_MAX} bytes a name, {PATH_MAX} in all)")
     path = ((base or root) / relative).resolve()

@@ -124,8 +124,8 @@ def read_yaml(path: Path, limit: int) -> object:
     deeper than MAX_DEPTH (the composer recurses once per level). PyYAML's parser is a state machine,
     so walking its events costs no recursion."""
     yaml = require("yaml", "pyyaml")
-    text = decode_text(read_bounded(path, limit, label=str(path), error=SourceFormatError, kind="a Hydra config"), label=str(path),
-                       error=SourceFormatError)
+    raw = read_bounded(path, limit, label=str(path), error=SourceFormatError, kind="a Hydra config")
+    text = decode_text(raw, label=str(path), error=SourceFormatError)
     loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
     depth = 0
     try:

@@ -126,7 +126,8 @@ def test_fields_are_named_by_their_path_and_unknown_fields_refused():
     assert str(info.value) == "log.json field 'frames[3].target_points[1]': expected a list of 2, found a list of 1"
     with pytest.raises(Refused, match=r"field \"files\['a.onnx'\]\": expected a non-empty string, found 7"):
         check({"frames": [], "files": {"a.onnx": 7}}, schema, label="m", error=Refused)
-    with pytest.raises(Refused, match=r"^m field 'colour' is not a field this reader knows \(known: frames, files, note\)$"):
+    with pytest.raises(Refused, match=r"^m field 'colour' is not a field this reader knows \(known: frames, files, "
+                                      r"note\)$"):
         check({"frames": [], "colour": 1}, schema, label="m", error=Refused)
     with pytest.raises(Refused, match=r"^m field 'frames' is missing$"):
         check({}, schema, label="m", error=Refused)
@@ -138,7 +139,8 @@ def test_paths_named_in_a_file_stay_inside_its_folder(tmp_path):
     (root / "frames").mkdir(parents=True)
     (tmp_path / "outside.jpg").write_bytes(b"x")
     (root / "frames" / "link.jpg").symlink_to(tmp_path / "outside.jpg")
-    assert contained(root, "frames/0.jpg", subject="s", folder="the log", error=Refused) == root.resolve() / "frames/0.jpg"
+    inside = contained(root, "frames/0.jpg", subject="s", folder="the log", error=Refused)
+    assert inside == root.resolve() / "frames" / "0.jpg"
     for name, message in (("/etc/passwd", "s is an absolute path; expected one inside the log"),
                           ("../outside.jpg", "s escapes the log"),
                           ("frames/link.jpg", "s escapes the log"),

@@ -40,7 +40,8 @@ def test_a_malformed_data_index_names_the_field(tmp_path, change, message):
     (lambda i: i["shards"][0].update(dir="../data"), "shards[0].dir '../data' escapes the targets folder"),
     (lambda i: i.update(temperature="1.0"), "field 'temperature': expected a finite number in (0, inf], found \"1.0\""),
     (lambda i: i.update(samples=3), "says 3 samples, its shards hold 2"),
-    (lambda i: i["shards"][0].update(samples=5, answer_length=3), "expected float32 (5,) + ..., found float32 (2, 20, 2)"),
+    (lambda i: i["shards"][0].update(samples=5, answer_length=3),
+     "expected float32 (5,) + ..., found float32 (2, 20, 2)"),
     (lambda i: i.pop("kept_mass"), "field 'kept_mass' is missing"),
 ])
 def test_a_malformed_teacher_targets_index_names_the_field(tmp_path, change, message):

@@ -171,5 +171,6 @@ def test_a_results_line_past_its_bound_or_not_a_row_is_refused_without_reading_t
                                                r"expected one of \['ok', 'failed'\], found \"done\"\); refusing"):
         ResultsFile(out)
     out.write_text("[" * 100_000 + "\n")
-    with pytest.raises(ResultsFileError, match=r"line 1 is not a .* row \(the line nests too deeply to be a result row"):
+    with pytest.raises(ResultsFileError, match=r"line 1 is not a .* row \(the line nests too deeply to be a "
+                                               r"result row"):
         ResultsFile(out)

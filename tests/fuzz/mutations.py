@@ -126,7 +126,8 @@ def hostile_image(jpeg: bytes):
 def u64_fields(draw, data: bytes, offsets: list[int]):
     """`data` with a u64 at one of `offsets` (a count, a length) set to an absurd or random value."""
     at = draw(st.sampled_from(offsets))
-    value = draw(st.one_of(st.sampled_from([0, 1, 2**31, 2**32 - 1, 2**40, 2**63, 2**64 - 1]), st.integers(0, 2**64 - 1)))
+    absurd = st.sampled_from([0, 1, 2**31, 2**32 - 1, 2**40, 2**63, 2**64 - 1])
+    value = draw(st.one_of(absurd, st.integers(0, 2**64 - 1)))
     return data[:at] + struct.pack("<Q", value) + data[at + 8:]
 
 

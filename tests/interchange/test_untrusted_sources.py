@@ -150,7 +150,8 @@ def test_a_gguf_tensor_with_too_many_dims_or_bytes_outside_the_file_is_named(tmp
     data[at:at + 8] = struct.pack("<Q", 10**6)
     path.write_bytes(bytes(data))
     with pytest.raises(SourceFormatError, match=r"tensor 'token_embd\.weight' \(F32 \[1000000, 16\]\): 64,000,000 "
-                                                r"bytes at offset 0, expected an offset aligned to 32 with the bytes inside the [\d,]+ bytes of tensor data"):
+                                                r"bytes at offset 0, expected an offset aligned to 32 with the bytes "
+                                                r"inside the [\d,]+ bytes of tensor data"):
         read_gguf(path)
 
 

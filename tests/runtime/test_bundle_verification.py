@@ -130,7 +130,8 @@ def test_an_absolute_external_data_location_is_refused(bundle_copy, tmp_path):
     location = str(tmp_path / "outside.bin")
     move_weight_to_external_data(bundle_copy / "resampler.onnx", location, tmp_path / "outside.bin")
     write_manifest(bundle_copy, read_manifest(bundle_copy))
-    with pytest.raises(BundleIntegrityError, match=rf"external data '{location}' of tensor '.+' in resampler\.onnx is an absolute path"):
+    with pytest.raises(BundleIntegrityError,
+                       match=rf"external data '{location}' of tensor '.+' in resampler\.onnx is an absolute path"):
         open_bundle(bundle_copy)
 
 

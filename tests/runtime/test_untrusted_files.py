@@ -218,5 +218,6 @@ def test_a_frame_file_that_is_not_a_regular_file_is_refused(tmp_path):
     log = record(tmp_path)
     (log / "frames" / "000002.jpg").unlink()
     os.mkfifo(log / "frames" / "000002.jpg")
-    with pytest.raises(LogFormatError, match=r"frames\[2\]\.image: .*000002\.jpg: expected a regular file, found a FIFO"):
+    with pytest.raises(LogFormatError,
+                       match=r"frames\[2\]\.image: .*000002\.jpg: expected a regular file, found a FIFO"):
         load_log(log)
