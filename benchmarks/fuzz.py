@@ -1,6 +1,6 @@
 """The fuzz harness at scale: every loader of a file handed in, N generated inputs each (10,000 by
 default), and per loader the inputs accepted, refused (by error type), raising anything untyped (the
-property allows none), and the worst seconds and megabytes one input cost.
+property allows none), and the worst CPU seconds, wall seconds and megabytes one input cost.
 
     python benchmarks/fuzz.py [--examples 10000] [--loaders "manifest,recorder log"] [--json] [--save FILE]
 
@@ -45,12 +45,13 @@ def fuzz(loader, root: Path, examples: int) -> tuple[Tally, float]:
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| loader | examples | accepted | refused (by type) | untyped | max s | max MB | wall s |",
-             "|---|---:|---:|---|---:|---:|---:|---:|"]
+    lines = ["| loader | examples | accepted | refused (by type) | untyped | max CPU s | max wall s | max MB | run s |",
+             "|---|---:|---:|---|---:|---:|---:|---:|---:|"]
     for r in rows:
         refused = ", ".join(f"{name} {n:,}" for name, n in sorted(r["refused"].items(), key=lambda kv: -kv[1]))
         lines.append(f"| {r['loader']} | {r['examples']:,} | {r['accepted']:,} | {refused} | {r['untyped']} | "
-                     f"{r['max_seconds']:.3f} | {r['max_megabytes']:.1f} | {r['wall_seconds']:.0f} |")
+                     f"{r['max_cpu_seconds']:.3f} | {r['max_seconds']:.3f} | {r['max_megabytes']:.1f} | "
+                     f"{r['wall_seconds']:.0f} |")
     return "\n".join(lines)
 
 
@@ -70,7 +71,8 @@ def main() -> None:
             refused = {name: count for name, count in tally.results.items() if name not in ("accepted", "untyped")}
             rows.append({"loader": loader.name, "examples": tally.examples, "accepted": tally.results["accepted"],
                          "refused": refused, "untyped": tally.results["untyped"], "untyped_examples": tally.untyped,
-                         "max_seconds": tally.max_seconds, "max_megabytes": tally.max_megabytes, "wall_seconds": wall})
+                         "max_seconds": tally.max_seconds, "max_cpu_seconds": tally.max_cpu_seconds,
+                         "max_megabytes": tally.max_megabytes, "wall_seconds": wall})
             print(f"fuzz: {loader.name}: {tally.examples:,} inputs in {wall:.0f} s", file=sys.stderr)
     import hypothesis
 
@@ -86,14 +88,15 @@ def main() -> None:
     print(format_stamp(record["stamp"]))
     others = record["stamp"]["contention"].get("others_cpu_share")
     print(f"cpu features: {record['stamp']['cpu_features']}; hypothesis {hypothesis.__version__}; other processes' "
-          f"CPU share {'n/a' if others is None else f'{others:.0%}'}; bounds per input {BOUND_S:g} s, {BOUND_MB:g} MB")
+          f"CPU share {'n/a' if others is None else f'{others:.0%}'}; bounds per input {BOUND_S:g} s of CPU, "
+          f"{BOUND_MB:g} MB")
     print(table(rows))
     untyped = sum(r["untyped"] for r in rows)
     print(f"untyped exceptions: {untyped}")
     for r in rows:
         for example in r["untyped_examples"]:
             print(f"  {r['loader']}: {example}")
-    over = [r["loader"] for r in rows if r["max_seconds"] >= BOUND_S or r["max_megabytes"] >= BOUND_MB]
+    over = [r["loader"] for r in rows if r["max_cpu_seconds"] >= BOUND_S or r["max_megabytes"] >= BOUND_MB]
     print(f"inputs over the bounds: {', '.join(over) if over else 'none'}")
     sys.exit(1 if untyped or over else 0)
 

@@ -26,7 +26,7 @@ import os
 import re
 import stat
 import tomllib
-from pathlib import Path, PurePath
+from pathlib import Path
 from typing import BinaryIO, Iterator
 
 import numpy as np
@@ -163,19 +163,25 @@ def contained(root: Path, relative: object, *, subject: str, folder: str, error:
     is a relative path without a '..' part that stays inside `root`.
 
     `subject` names the path in messages with the file and field it came from ("bundle b: graph
-    file 'x.onnx'"); `folder` names `root` ("the bundle directory").
+    file 'x.onnx'"); `folder` names `root` ("the bundle directory"). Plain `os.path` rather than
+    pathlib: a recorder log asks this of every frame, and pathlib's parsing was most of its cost.
     """
     if not isinstance(relative, str) or not relative or "\0" in relative:
         raise error(f"{subject}: expected a non-empty path inside {folder}, found {relative!r:.80}")
-    if PurePath(relative).is_absolute():
+    try:
+        encoded = os.fsencode(relative)
+    except UnicodeEncodeError:  # JSON's "\ud800": a lone surrogate no file name can hold
+        raise error(f"{subject}: expected a path inside {folder}, found characters no file name can hold") from None
+    if os.path.isabs(relative):
         raise error(f"{subject} is an absolute path; expected one inside {folder}")
-    longest = max(len(os.fsencode(part)) for part in PurePath(relative).parts)
-    if longest > NAME_MAX or len(os.fsencode(relative)) > PATH_MAX:
+    parts = encoded.split(b"/")
+    if max(map(len, parts)) > NAME_MAX or len(encoded) > PATH_MAX:
         # the filesystem's own limits: past them every stat raises ENAMETOOLONG, which no caller expects
         raise error(f"{subject} is longer than a path may be ({NAME_MAX} bytes a name, {PATH_MAX} in all)")
-    path = ((base or root) / relative).resolve()
-    if not path.is_relative_to(root.resolve()):
+    inside = os.path.realpath(root)
+    path = os.path.realpath(os.path.join(base or root, relative))
+    if os.path.commonpath([inside, path]) != inside:
         raise error(f"{subject} escapes {folder}")
-    if ".." in PurePath(relative).parts:
+    if b".." in parts:
         raise error(f"{subject} has a '..' part; expected a plain path inside {folder}")
-    return path
+    return Path(path)

@@ -270,10 +270,23 @@ def read_index(directory: Path) -> tuple[bytes, dict]:
         found = {k: index.get(k) for k in ("format", "format_version")} if isinstance(index, dict) else index
         raise DistillDataError(f"data {path}: expected format {FORMAT!r} version {FORMAT_VERSION}, found {found!r}")
     check(index, INDEX, label=label, error=DistillDataError)
-    for i, shard in enumerate(index["shards"]):
-        contained(directory, shard["dir"], subject=f"data {path}: shards[{i}].dir {shard['dir']!r}",
-                  folder=f"the data folder {directory}", error=DistillDataError)
+    check_shards(index, directory, label, f"the data folder {directory}", DistillDataError)
     return raw, index
+
+
+def check_shards(index: dict, directory: Path, label: str, folder: str, error: type[DistillDataError]) -> None:
+    """An index's shard folders inside `directory`, each named once, their samples adding up to the
+    index's: checked before any shard is opened (an index naming one shard 1,000 times would open
+    its arrays 1,000 times)."""
+    first: dict[str, int] = {}
+    for i, shard in enumerate(index["shards"]):
+        where = f"{label}: shards[{i}].dir {shard['dir']!r}"
+        contained(directory, shard["dir"], subject=where, folder=folder, error=error)
+        if first.setdefault(shard["dir"], i) != i:
+            raise error(f"{where} repeats shards[{first[shard['dir']]}]")
+    held = sum(shard["samples"] for shard in index["shards"])
+    if held != index["samples"]:
+        raise error(f"{label}: says {index['samples']} samples, its shards hold {held}")
 
 
 class DataFolder(Sequence):
@@ -291,10 +304,7 @@ class DataFolder(Sequence):
         for shard in index["shards"]:
             self.starts.append(sum(len(s["speed"]) for s in self.shards))
             self.shards.append(self._open_shard(shard, index))
-        self.samples = index["samples"]
-        if sum(len(s["speed"]) for s in self.shards) != self.samples:
-            raise DistillDataError(f"data {self.directory}: index.json says {self.samples} samples, its shards "
-                                   f"hold {sum(len(s['speed']) for s in self.shards)}")
+        self.samples = index["samples"]  # what the shards hold: check_shards, and each array's rows
 
     def __len__(self) -> int:
         return self.samples

@@ -49,8 +49,8 @@ import torch
 
 from rtvla_edge.core.errors import TeacherTargetsError
 from rtvla_edge.core.schema import Int, List, Number, Object, String, check
-from rtvla_edge.core.untrusted import contained, read_json
-from rtvla_edge.distill.data import INDEX_NAME, MAX_INDEX_BYTES, DataFolder, read_index
+from rtvla_edge.core.untrusted import read_json
+from rtvla_edge.distill.data import INDEX_NAME, MAX_INDEX_BYTES, DataFolder, check_shards, read_index
 from rtvla_edge.distill.features import DrivingFeatures, teacher_driving_features, teacher_text_states
 from rtvla_edge.distill.losses import pool_sequence, sparse_kl_loss
 
@@ -216,13 +216,8 @@ class TeacherTargets:
                 FORMAT, FORMAT_VERSION):
             raise TeacherTargetsError(f"teacher targets {path}: expected format {FORMAT!r} version {FORMAT_VERSION}")
         check(self.index, INDEX, label=label, error=TeacherTargetsError)
-        for i, shard in enumerate(self.index["shards"]):
-            contained(self.directory, shard["dir"], subject=f"{label}: shards[{i}].dir {shard['dir']!r}",
-                      folder=f"the targets folder {self.directory}", error=TeacherTargetsError)
+        check_shards(self.index, self.directory, label, f"the targets folder {self.directory}", TeacherTargetsError)
         self.shards = [self._open_shard(shard) for shard in self.index["shards"]]
-        held = sum(shard["samples"] for shard in self.index["shards"])
-        if held != self.index["samples"]:
-            raise TeacherTargetsError(f"{label}: says {self.index['samples']} samples, its shards hold {held}")
         self.starts = np.cumsum([0] + [s["samples"] for s in self.index["shards"]])[:-1]
 
     def check(self, *, teacher_sha256: str, data_sha256: str, student_tokens: int, temperature: float,

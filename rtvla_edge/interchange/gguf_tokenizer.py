@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from rtvla_edge.core.errors import SourceFormatError
+from rtvla_edge.core.schema import Int, List, Object, String, check
 
 _BYTE_LEVEL = {"type": "ByteLevel", "add_prefix_space": False, "trim_offsets": True, "use_regex": True}
 _QWEN2_SPLIT = (r"(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*"
@@ -29,25 +30,34 @@ PRE_TOKENIZERS = {
         {**_BYTE_LEVEL, "use_regex": False}]},
 }
 _CONTROL, _USER_DEFINED = 3, 4  # llama.cpp token types that are matched whole, before the BPE
+# The metadata a tokenizer is rebuilt from, in types (a mutated file may store any type under a key).
+TOKENIZER = Object({"tokenizer.ggml.model": String(),
+                    "tokenizer.ggml.tokens": List(String(allow_empty=True), min_length=1)},
+                   {"tokenizer.ggml.pre": String(), "tokenizer.ggml.merges": List(String(allow_empty=True)),
+                    "tokenizer.ggml.token_type": List(Int())})
 
 
 def tokenizer_from_gguf(path: Path, reader) -> str | None:
     """The tokenizer.json text, or None when the file carries no tokenizer."""
-    fields = reader.fields
-    if "tokenizer.ggml.model" not in fields:
+    if "tokenizer.ggml.model" not in reader.fields:
         return None
-    model = fields["tokenizer.ggml.model"].contents()
+    fields = {key: reader.fields[key].contents() for key in (*TOKENIZER.required, *TOKENIZER.optional)
+              if key in reader.fields}
+    check(fields, TOKENIZER, label=f"GGUF {path} metadata", error=SourceFormatError)
+    model = fields["tokenizer.ggml.model"]
     if model != "gpt2":
         raise SourceFormatError(f"GGUF {path}: tokenizer.ggml.model is {model!r}; import rebuilds byte-level BPE "
                                 f"('gpt2') tokenizers only")
-    pre = fields["tokenizer.ggml.pre"].contents() if "tokenizer.ggml.pre" in fields else "default"
+    pre = fields.get("tokenizer.ggml.pre", "default")
     if pre not in PRE_TOKENIZERS:
         raise SourceFormatError(f"GGUF {path}: tokenizer.ggml.pre is {pre!r}, a pre-tokenizer import does not "
                                 f"know; known: {sorted(PRE_TOKENIZERS)}")
-    tokens = fields["tokenizer.ggml.tokens"].contents()
-    merges = fields["tokenizer.ggml.merges"].contents() if "tokenizer.ggml.merges" in fields else []
-    types = (fields["tokenizer.ggml.token_type"].contents() if "tokenizer.ggml.token_type" in fields
-             else [1] * len(tokens))
+    tokens = fields["tokenizer.ggml.tokens"]
+    merges = fields.get("tokenizer.ggml.merges", [])
+    types = fields.get("tokenizer.ggml.token_type", [1] * len(tokens))
+    if len(types) != len(tokens):
+        raise SourceFormatError(f"GGUF {path}: tokenizer.ggml.token_type holds {len(types):,} types for "
+                                f"{len(tokens):,} tokens; expected one per token")
     added = [{"id": i, "content": token, "single_word": False, "lstrip": False, "rstrip": False,
               "normalized": False, "special": kind == _CONTROL}
              for i, (token, kind) in enumerate(zip(tokens, types)) if kind in (_CONTROL, _USER_DEFINED)]

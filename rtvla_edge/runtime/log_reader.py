@@ -80,30 +80,20 @@ class FrameBound:
 
 class NumericArray(Node):
     """A non-empty rectangular nested list of numbers (any finite or not) or of booleans, never both:
-    what the recorder writes for an array, and what numpy reads back without changing a value."""
+    what the recorder writes for an array, and what numpy reads back without changing a value (numpy
+    itself would turn [true, 2] into [1, 2] and [2**70] into an object array)."""
 
     expected = "a non-empty rectangular list of numbers, or of booleans"
 
     def check(self, value, path, refusal):
-        kinds: set[str] = set()
-        if _shape(value, kinds) is None or ("b" in kinds and len(kinds) > 1):
+        try:
+            leaves = np.array(value, dtype=object)  # numpy checks the nesting is rectangular
+        except ValueError:
             refusal.wrong(path, self.expected, value)
-
-
-def _shape(value: object, kinds: set[str]) -> tuple[int, ...] | None:
-    """The shape of a rectangular nested list, collecting its leaves' kinds; None when it is not one."""
-    if isinstance(value, list):
-        shapes = {_shape(item, kinds) for item in value}
-        return None if len(shapes) != 1 or None in shapes else (len(value), *shapes.pop())
-    if isinstance(value, bool):
-        kinds.add("b")
-    elif isinstance(value, int) and -2**63 <= value < 2**63:  # int64, as numpy reads it back
-        kinds.add("i")
-    elif isinstance(value, float):
-        kinds.add("f")
-    else:
-        return None
-    return ()
+        kinds = {type(leaf) for leaf in leaves.flat}
+        if not isinstance(value, list) or leaves.size == 0 or not (kinds == {bool} or kinds <= {int, float}) \
+                or (int in kinds and not -2**63 <= min(leaves.flat) <= max(leaves.flat) < 2**63):  # int64
+            refusal.wrong(path, self.expected, value)
 
 
 HEADER = Object({"format": String(), "version": Int(), "created": String(allow_empty=True),
@@ -112,7 +102,8 @@ HEADER = Object({"format": String(), "version": Int(), "created": String(allow_e
                  "frames": List(Object({"frame_id": Int(0)}, extra=True))}, extra=True)
 FRAME = Object({"frame_id": Int(0), "timestamp": Number(), "speed": Number(),
                 "target_points": List(List(Number(), length=2), length=2),
-                "plan": Map(AnyOf(Null(), Bool(), Number(finite=False), String(allow_empty=True), NumericArray())),
+                # arrays first: a plan is mostly arrays (path, speed waypoints)
+                "plan": Map(AnyOf(NumericArray(), Number(finite=False), Bool(), String(allow_empty=True), Null())),
                 "image": String()}, extra=True)
 
 

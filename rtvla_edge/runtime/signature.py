@@ -79,6 +79,7 @@ def raw_public_keys(trusted_keys) -> tuple[bytes, ...]:
 
 def _public_key(key):
     ed25519, serialization, _ = crypto_modules()
+    from cryptography.exceptions import UnsupportedAlgorithm  # present: crypto_modules checked
     if isinstance(key, ed25519.Ed25519PublicKey):
         return key
     where = "trusted key"
@@ -92,7 +93,7 @@ def _public_key(key):
             return ed25519.Ed25519PublicKey.from_public_bytes(key)
         loaded = (serialization.load_ssh_public_key(key) if key.startswith(b"ssh-")
                   else serialization.load_pem_public_key(key))
-    except ValueError as exc:
+    except (ValueError, UnsupportedAlgorithm) as exc:  # the latter: a key type (OID) cryptography lacks
         raise SignatureError(f"{where}: not an Ed25519 public key in PEM, OpenSSH or raw form ({exc})") from None
     if not isinstance(loaded, ed25519.Ed25519PublicKey):
         raise SignatureError(f"{where}: expected an Ed25519 public key, found {type(loaded).__name__}")
@@ -101,11 +102,12 @@ def _public_key(key):
 
 def load_private_key(path: str | os.PathLike):
     ed25519, serialization, _ = crypto_modules()
+    from cryptography.exceptions import UnsupportedAlgorithm  # present: crypto_modules checked
     data = read_bounded(path, MAX_KEY_BYTES, label=f"signing key {path}", error=SignatureError,
                         kind="an unencrypted Ed25519 private key in PEM (rtvla-edge keygen)")
     try:
         key = serialization.load_pem_private_key(data, password=None)
-    except (ValueError, TypeError) as exc:  # TypeError: the key is encrypted
+    except (ValueError, TypeError, UnsupportedAlgorithm) as exc:  # TypeError: the key is encrypted
         raise SignatureError(f"signing key {path}: expected an unencrypted Ed25519 private key in PEM "
                              f"(rtvla-edge keygen), could not load it ({exc})") from None
     if not isinstance(key, ed25519.Ed25519PrivateKey):

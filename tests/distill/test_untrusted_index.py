@@ -26,6 +26,7 @@ def edit(path, change):
     (lambda i: i.update(student_hw=[56.0, 112]), "field 'student_hw[0]': expected an int in [1, 16385), found 56.0"),
     (lambda i: i.update(samples=True), "field 'samples': expected an int >= 0, found true"),
     (lambda i: i.pop("shards"), "field 'shards' is missing"),
+    (lambda i: i.update(samples=4, shards=i["shards"] * 2), "shards[1].dir 'shard-00000' repeats shards[0]"),
 ])
 def test_a_malformed_data_index_names_the_field(tmp_path, change, message):
     index = edit(build_distill_data(tmp_path), change)
@@ -40,8 +41,9 @@ def test_a_malformed_data_index_names_the_field(tmp_path, change, message):
     (lambda i: i["shards"][0].update(dir="../data"), "shards[0].dir '../data' escapes the targets folder"),
     (lambda i: i.update(temperature="1.0"), "field 'temperature': expected a finite number in (0, inf], found \"1.0\""),
     (lambda i: i.update(samples=3), "says 3 samples, its shards hold 2"),
-    (lambda i: i["shards"][0].update(samples=5, answer_length=3),
+    (lambda i: (i.update(samples=5), i["shards"][0].update(samples=5)),
      "expected float32 (5,) + ..., found float32 (2, 20, 2)"),
+    (lambda i: i.update(samples=4, shards=i["shards"] * 2), "shards[1].dir 'shard-00000' repeats shards[0]"),
     (lambda i: i.pop("kept_mass"), "field 'kept_mass' is missing"),
 ])
 def test_a_malformed_teacher_targets_index_names_the_field(tmp_path, change, message):

@@ -1,9 +1,11 @@
 """Running one generated input through one loader, measured: the outcome, the seconds, the peak memory.
 
 The property every loader must hold: an input is accepted, or refused with the project's typed error
-(an `RtvlaError`), within BOUND_S seconds and BOUND_MB of memory. Memory is the process's peak
-resident set during the call over what it held before (Linux: /proc/self/clear_refs resets the
-peak, VmHWM reads it), so it counts what opencv, numpy or gguf allocate in C as well as Python.
+(an `RtvlaError`), within BOUND_S seconds of CPU and BOUND_MB of memory. CPU time (this process's,
+all its threads) is the bound rather than wall time because the machines this runs on are shared:
+wall time is recorded too, and includes whatever else ran. Memory is the process's peak resident
+set during the call over what it held before (Linux: /proc/self/clear_refs resets the peak, VmHWM
+reads it), so it counts what opencv, numpy or gguf allocate in C as well as Python.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ def _status_kb(name: str) -> int:
 @dataclass(frozen=True)
 class Outcome:
     result: str  # "accepted", the RtvlaError subclass's name, or "untyped <type>: message"
-    seconds: float
+    seconds: float  # wall
+    cpu_seconds: float
     megabytes: float
 
     @property
@@ -46,7 +49,7 @@ def run_one(loader: loaders.Loader, root: Path, target: Path, data: bytes) -> Ou
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # the peak resident set starts again from what is resident now
     before = _status_kb("VmRSS")
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     try:
         loader.load(root)
         result = "accepted"
@@ -54,8 +57,8 @@ def run_one(loader: loaders.Loader, root: Path, target: Path, data: bytes) -> Ou
         result = type(exc).__name__
     except Exception as exc:  # noqa: BLE001  what the property forbids, recorded to be reported
         result = f"untyped {type(exc).__name__}: {str(exc)[:200]}"
-    seconds = time.perf_counter() - start
-    return Outcome(result, seconds, (_status_kb("VmHWM") - before) / 1024)
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
+    return Outcome(result, seconds, cpu_seconds, (_status_kb("VmHWM") - before) / 1024)
 
 
 @dataclass
@@ -65,6 +68,7 @@ class Tally:
     examples: int = 0
     results: Counter = field(default_factory=Counter)
     max_seconds: float = 0.0
+    max_cpu_seconds: float = 0.0
     max_megabytes: float = 0.0
     untyped: list[str] = field(default_factory=list)
 
@@ -72,6 +76,7 @@ class Tally:
         self.examples += 1
         self.results["untyped" if outcome.untyped else outcome.result] += 1
         self.max_seconds = max(self.max_seconds, outcome.seconds)
+        self.max_cpu_seconds = max(self.max_cpu_seconds, outcome.cpu_seconds)
         self.max_megabytes = max(self.max_megabytes, outcome.megabytes)
         if outcome.untyped and len(self.untyped) < 5:
             self.untyped.append(outcome.result)

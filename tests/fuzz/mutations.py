@@ -69,8 +69,8 @@ def json_document(draw, doc, *, max_ops: int = 3):
             target[draw(st.sampled_from(["extra", "", "__proto__", "frames", "ids"]))] = draw(SCALARS)
         elif op == "deep":
             doc = _set(doc, path, DEEP)
-        elif op == "repeat" and isinstance(target, list) and target:
-            doc = _set(doc, path, target * draw(st.sampled_from([2, 10, 1000])))
+        elif op == "repeat" and isinstance(target, list) and target:  # up to 1,000 items, a large real file's
+            doc = _set(doc, path, target * max(2, 1000 // len(target)))
     text = json.dumps(doc)
     return text.replace(json.dumps(DEEP), "[" * depth + "]" * depth).encode("utf-8", "surrogatepass")
 

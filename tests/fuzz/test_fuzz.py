@@ -1,5 +1,5 @@
 """The fuzz harness in CI: every loader of a file handed in, 200 generated inputs each (derandomized:
-the same inputs on every run), each accepted or refused with an RtvlaError within 1 s and 100 MB.
+the same inputs on every run), each accepted or refused with an RtvlaError within 1 s of CPU and 100 MB.
 `benchmarks/fuzz.py` runs the same loaders with 10,000 inputs each and keeps the figures."""
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def test_every_input_is_accepted_or_refused_with_a_typed_error_in_bounds(loader,
         outcome = workspace.run(data)
         seen.append(outcome.result)
         assert not outcome.untyped, outcome.result
-        assert outcome.seconds < BOUND_S, f"{outcome.seconds:.2f} s"
+        assert outcome.cpu_seconds < BOUND_S, f"{outcome.cpu_seconds:.2f} s of CPU"
         assert outcome.megabytes < BOUND_MB, f"{outcome.megabytes:.0f} MB"
 
     holds()

@@ -175,7 +175,8 @@ def test_a_log_over_its_cap_is_refused_before_it_is_read(tmp_path):
     (lambda h: h["frames"][0].update(timestamp=float("nan")), "field 'frames[0].timestamp': expected a finite number, "
                                                               "found NaN"),
     (lambda h: h["frames"][3]["plan"].update(path=[[1, 2], [3]]),
-     "field \"frames[3].plan['path']\": expected null or true or false or a number"),
+     "field \"frames[3].plan['path']\": expected a non-empty rectangular list of numbers, or of booleans or a "
+     "number"),
     (lambda h: h.update(fps=0), "field 'fps': expected a finite number in (0, inf], found 0"),
 ])
 def test_a_malformed_entry_names_its_field(tmp_path, edit, message):
