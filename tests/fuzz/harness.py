@@ -5,11 +5,15 @@ The property every loader must hold: an input is accepted, or refused with the p
 all its threads) is the bound rather than wall time because the machines this runs on are shared:
 wall time is recorded too, and includes whatever else ran. Memory is the process's peak resident
 set during the call over what it held before (Linux: /proc/self/clear_refs resets the peak, VmHWM
-reads it), so it counts what opencv, numpy or gguf allocate in C as well as Python.
+reads it), so it counts what opencv, numpy or gguf allocate in C as well as Python. The cyclic
+garbage collector is off during the call: after thousands of inputs the harness's own heap (what
+Hypothesis keeps of each) is what a collection would walk, and its pause is not the loader's cost
+(the loader's garbage is collected after the call; keeping it meanwhile can only raise the peak).
 """
 
 from __future__ import annotations
 
+import gc
 import re
 import shutil
 import time
@@ -49,6 +53,7 @@ def run_one(loader: loaders.Loader, root: Path, target: Path, data: bytes) -> Ou
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")  # the peak resident set starts again from what is resident now
     before = _status_kb("VmRSS")
+    gc.disable()
     start, cpu_start = time.perf_counter(), time.process_time()
     try:
         loader.load(root)
@@ -57,7 +62,9 @@ def run_one(loader: loaders.Loader, root: Path, target: Path, data: bytes) -> Ou
         result = type(exc).__name__
     except Exception as exc:  # noqa: BLE001  what the property forbids, recorded to be reported
         result = f"untyped {type(exc).__name__}: {str(exc)[:200]}"
-    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
+    finally:
+        seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
+        gc.enable()
     return Outcome(result, seconds, cpu_seconds, (_status_kb("VmHWM") - before) / 1024)
 
 
