@@ -127,7 +127,11 @@ def build_log(root: Path) -> Path:
         recorder.record(frame, frame_id=10 * i, timestamp=i / 20, speed=5.0, target_points=[[10.0, 0.0], [20.0, 1.0]],
                         plan={"path": np.zeros((20, 2), np.float32), "latency_ms": 12.5, "deadline_missed": False,
                               "note": "ok", "flags": np.array([True, False])})
-    return recorder.dump(root / "log") / "log.json"
+    path = recorder.dump(root / "log") / "log.json"
+    # The dump's own clock, fixed: a derandomized run then mutates the same bytes on every machine.
+    text = path.read_text()
+    path.write_text(text.replace(json.loads(text)["created"], "2026-01-01T00:00:00.000000+00:00"))
+    return path
 
 
 def load_recorded_log(root: Path):
