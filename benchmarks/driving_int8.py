@@ -174,8 +174,8 @@ def main() -> None:
 
 def described(errors: dict) -> str:
     return (f"path max {errors['path_max_m']:.4f} m, p99 {errors['path_p99_m']:.4f} m; speed waypoints max "
-            f"{errors['speed_waypoints_max_m']:.4f} m, p99 {errors['speed_waypoints_p99_m']:.4f} m; visual-token "
-            f"cosine min {errors['visual_tokens_cosine_min']:.5f}")
+            f"{errors['speed_max_m']:.4f} m, p99 {errors['speed_p99_m']:.4f} m; visual-token "
+            f"cosine min {errors['visual_cosine_min']:.5f}")
 
 
 def report(record: dict, args) -> None:

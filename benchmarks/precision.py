@@ -285,14 +285,23 @@ def render(r: dict) -> str:
     line("96 + 64 total ms", "total_ms", ratio=True)
     line("resident MB", "rss_mb", "{:.0f}")
     line("bundle MB", "bundle_mb", "{:.1f}")
-    for label, graph, key in (("path max m", "driving", "path_max_m"), ("path p99 m", "driving", "path_p99_m"),
-                              ("speed wp max m", "driving", "speed_max_m"), ("visual cosine min", "driving", "visual_cosine_min"),
-                              ("random dec greedy", "decoder", "greedy_agreement"),
-                              ("random dec forced", "decoder", "forced_agreement"),
-                              ("SmolLM2 greedy", "decoder", "trained_greedy_agreement"),
-                              ("SmolLM2 forced", "decoder", "trained_forced_agreement")):
-        cells = [f"{'-' if row['gates'].get(graph, {}).get(key) is None else format(row['gates'][graph][key], '.4g'):>16}"
-                 for row in rows.values()]
+    imported, off_grid = "SmolLM2-135M as imported", "SmolLM2-135M off its Q4_1 grid"
+    for label, path in (("path max m", ("driving", "path_max_m")), ("path max rel", ("driving", "path_max_rel")),
+                        ("path p99 m", ("driving", "path_p99_m")), ("speed wp max m", ("driving", "speed_max_m")),
+                        ("visual cosine min", ("driving", "visual_cosine_min")),
+                        ("random dec kl mean", ("decoder", "kl_mean")), ("random dec same top1", ("decoder", "same_top1")),
+                        ("SmolLM2 kl mean", ("judges", imported, "kl_mean")),
+                        ("SmolLM2 same top1", ("judges", imported, "same_top1")),
+                        ("SmolLM2 ppl ratio", ("judges", imported, "ppl_ratio")),
+                        ("off-grid kl mean", ("judges", off_grid, "kl_mean")),
+                        ("off-grid same top1", ("judges", off_grid, "same_top1")),
+                        ("off-grid ppl ratio", ("judges", off_grid, "ppl_ratio"))):
+        cells = []
+        for row in rows.values():
+            value = row["gates"]
+            for key in path:
+                value = value.get(key) if isinstance(value, dict) else None
+            cells.append(f"{'-' if value is None else format(value, '.4g'):>16}")
         out.append(f"{label:<22}" + "".join(cells))
     for p, row in rows.items():
         if row.get("gate_failed"):

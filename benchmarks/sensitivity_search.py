@@ -74,8 +74,8 @@ def report(record: dict) -> str:
         e, measured = row["errors"], row["evaluations"] or {}
         lines.append(f"  group size {row['group_size']:>2}: {row['seconds']:7.1f} s, {len(row['kept_fp32']):>2} kept fp32, "
                      f"{measured.get('groups_alone', 0):>3} graphs measured alone + {measured.get('whole_graph', 0):>2} "
-                     f"whole; path max {e['path_max_m']:.4f} m, speed p99 {e['speed_waypoints_p99_m']:.4f} m, "
-                     f"visual cosine min {e['visual_tokens_cosine_min']:.4f}")
+                     f"whole; path max {e['path_max_m']:.4f} m, speed p99 {e['speed_p99_m']:.4f} m, "
+                     f"visual cosine min {e['visual_cosine_min']:.4f}")
         lines.append(f"      kept: {', '.join(row['kept_fp32']) or '-'}")
     return "\n".join(lines)
 

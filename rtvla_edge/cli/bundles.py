@@ -6,12 +6,12 @@ import click
 
 from rtvla_edge.cli.common import (ARCHITECTURE_HELP, EXPORT_OPSETS, ckpt_option, emit, file_sizes, force_option,
                                    images_option, json_option, precision_option, profile_option, progress,
-                                   quantize_options, samples_option, tokenizer_option, trained_judge_option,
-                                   trusted_key_option, vocab_option)
+                                   quantize_options, samples_option, text_option, tokenizer_option,
+                                   trained_judge_option, trusted_key_option, vocab_option)
 from rtvla_edge.core.errors import ParityError
 
 # Reduced-precision options with a default that an fp32 export ignores; any other one given is a usage error.
-_IGNORED_AT_FP32 = ("calibration_samples", "target", "trained_judge")
+_IGNORED_AT_FP32 = ("calibration_samples", "target", "trained_judge", "text")
 
 
 @click.command("export")
@@ -160,29 +160,34 @@ def _run_quantized(*, source=None, checkpoint, output, precision, force, as_json
 @images_option("Folder of camera frames (default: synthetic scenes).")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False), help="Also write the JSON report to this file.")
 @trusted_key_option
+@text_option
 @trained_judge_option("Reduced-precision bundles: skip the SmolLM2-135M trained-decoder judge (recorded as skipped).")
 @json_option
-def validate_cmd(bundle, checkpoint, profile, samples, images, report_path, trusted_keys, trained_judge,
+def validate_cmd(bundle, checkpoint, profile, samples, images, report_path, trusted_keys, text, trained_judge,
                  as_json) -> None:
     """Prove a bundle computes what its checkpoint computes (tensors and greedy tokens).
 
     Exit 0 when parity holds, 3 when it ran and failed, 1 on an error (e.g. a tampered bundle).
-    Reads the bundle only (a read-only, deployed bundle validates); --report saves the JSON report.
+    A reduced-precision bundle is held to the gates of its precision (--json: a `checks` list of
+    graph, metric, value, limit, passed); a check on a model that cannot be judged (untrained
+    weights) has passed null and does not fail the run. Reads the bundle only (a read-only,
+    deployed bundle validates); --report saves the JSON report.
 
     \b
     rtvla-edge validate bundle --ckpt ckpt.pt
     rtvla-edge validate bundle --ckpt ckpt.pt --samples 16 --images frames/ --json --report parity.json
     rtvla-edge validate bundle --ckpt ckpt.pt --trusted-key signing.pub
+    rtvla-edge validate bundle-int4 --ckpt ckpt.pt --text held-out.txt --json
     """
     from rtvla_edge.quantize.judge import trained_decoder_figures
     from rtvla_edge.validate.validation import validate_bundle
 
     result = validate_bundle(bundle, checkpoint, profile=profile, samples=samples, images=images,
-                             report_path=report_path, trusted_keys=trusted_keys, progress=progress,
+                             report_path=report_path, trusted_keys=trusted_keys, progress=progress, text=text,
                              decoder_judge=trained_decoder_figures if trained_judge else None)
     data = {**result.report.to_json(), "report_file": str(result.saved) if result.saved else None,
             "checkpoint_matches_export": result.checkpoint_matches}
     saved = f"\nreport saved to {result.saved}" if result.saved else ""
     emit(data, as_json, result.text() + saved)
-    if not result.report.passed:
+    if result.failed:
         raise ParityError(f"validate: {result.verdict} failed: " + "; ".join(result.report.failures()), result.report)

@@ -144,6 +144,12 @@ precision_option = click.option(
          "fastest per graph that passes --max-path-error / --min-token-agreement).")
 
 
+text_option = click.option(
+    "--text", type=click.Path(dir_okay=False), metavar="FILE",
+    help="Held-out UTF-8 text the language gates are measured on, teacher-forced over every position "
+         "[default: the shipped rtvla_edge/texts/held-out.txt].")
+
+
 def trained_judge_option(help: str):
     return click.option("--no-trained-judge", "trained_judge", is_flag=True, flag_value=False, default=True, help=help)
 
@@ -167,6 +173,7 @@ def quantize_options(command):
         click.option("--min-token-agreement", type=click.FloatRange(0, 1), metavar="F",
                      help="auto: the least greedy-token agreement with fp32 the decoder must keep (0..1) [default: "
                           "the profile's gate for each precision]."),
+        text_option,
         trained_judge_option("Skip the SmolLM2-135M trained-decoder judge of the language recipe (recorded as skipped)."),
     ]):
         command = option(command)

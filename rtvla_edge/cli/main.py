@@ -8,8 +8,6 @@ logic in a library module, output through `emit(result, as_json, text)`; then on
 
 from __future__ import annotations
 
-import sys
-
 import click
 
 import rtvla_edge
@@ -64,6 +62,3 @@ def main() -> None:
 
 for command in COMMANDS:
     main.add_command(command)
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -21,12 +21,15 @@ GATE_PRECISIONS = ("fp16", "int8", "int4")  # task-level gates ([gates.*], rtvla
 METRICS = {
     "path_max_m": ("driving", "max"), "path_p99_m": ("driving", "max"),
     "speed_max_m": ("driving", "max"), "speed_p99_m": ("driving", "max"),
+    "path_max_rel": ("driving", "max"), "path_p99_rel": ("driving", "max"),
+    "speed_max_rel": ("driving", "max"), "speed_p99_rel": ("driving", "max"),
     "visual_cosine_min": ("driving", "min"),
     "latents_cosine_min": ("resampler", "min"),
-    "greedy_agreement": ("decoder", "min"), "forced_agreement": ("decoder", "min"),
-    "trained_greedy_agreement": ("decoder", "min"), "trained_forced_agreement": ("decoder", "min"),
+    "ppl_ratio": ("decoder", "max"), "kl_mean": ("decoder", "max"), "kl_p99": ("decoder", "max"),
+    "same_top1": ("decoder", "min"), "greedy_agreement": ("decoder", "min"),
 }
-SETTINGS = ("clear_margin", "trained_clear_margin")  # not limits: how a metric is counted
+# What a student profile without its own [gates.<precision>] table is held to (the reasons are there).
+STUDENT_GATES = "gates/student.toml"
 
 
 @dataclass(frozen=True)
@@ -89,27 +92,41 @@ def profile_from_dict(data: dict, source: str, default_name: str) -> ModelProfil
                 f"found {tol!r}"
             )
         tolerances[precision] = Tolerance(float(tol["atol"]), float(tol["rtol"]))
+    config = from_dict(data["model"])
     return ModelProfile(
         name=name,
         description=data.get("description", ""),
-        config=from_dict(data["model"]),
+        config=config,
         tolerances=tolerances,
         source=source,
-        gates=_gate_limits(name, data.get("gates", {})),
+        gates=_gate_limits(name, data.get("gates", {}), config),
     )
 
 
-def _gate_limits(name: str, data: dict) -> dict[str, dict[str, float]]:
+def _gate_limits(name: str, data: dict, config: ModelConfig) -> dict[str, dict[str, float]]:
+    """The profile's [gates.<precision>] tables over the student defaults (STUDENT_GATES), metric by metric."""
+    if not isinstance(data, dict):
+        raise ProfileError(f"profile {name!r}: [gates] must be a table of precisions, found {data!r}")
     gates = {}
-    for precision, limits in data.items():
+    defaults = _student_gates() if config.kind == "student" else {}
+    for precision in dict.fromkeys([*defaults, *data]):
+        limits = data.get(precision, {})
         if precision not in GATE_PRECISIONS or not isinstance(limits, dict):
             raise ProfileError(f"profile {name!r}: [gates.{precision}] must be one of {GATE_PRECISIONS}, found {limits!r}")
-        unknown = set(limits) - set(METRICS) - set(SETTINGS)
+        unknown = set(limits) - set(METRICS)
         if unknown:
             raise ProfileError(f"profile {name!r}: [gates.{precision}] has unknown metrics {sorted(unknown)}; "
-                               f"known: {sorted(METRICS) + list(SETTINGS)}")
-        gates[precision] = {k: float(v) for k, v in limits.items()}
+                               f"known: {sorted(METRICS)}")
+        bad = {k: v for k, v in limits.items() if isinstance(v, bool) or not isinstance(v, (int, float))}
+        if bad:
+            raise ProfileError(f"profile {name!r}: [gates.{precision}] limits must be numbers, found {bad}")
+        gates[precision] = {**defaults.get(precision, {}), **{k: float(v) for k, v in limits.items()}}
     return gates
+
+
+def _student_gates() -> dict[str, dict[str, float]]:
+    data = tomllib.loads((_builtin_dir() / STUDENT_GATES).read_text())
+    return {precision: {k: float(v) for k, v in limits.items()} for precision, limits in data.items()}
 
 
 def _read_profile_text(name_or_path: str) -> tuple[str, str]:

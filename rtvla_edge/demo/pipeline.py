@@ -39,6 +39,7 @@ from rtvla_edge.profiling.harness import ProfileOptions, run_profile
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.profiling.students import student_rows, teacher_timings_of
 from rtvla_edge.runtime.targets import load_target
+from rtvla_edge.validate.gates import CANNOT_JUDGE
 
 
 @dataclass(frozen=True)
@@ -126,7 +127,8 @@ def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None, p
         f"{STUDENT_ITERS} are reported as such)",
         f"reduced precision: {', '.join(REDUCED_PRECISIONS)} bundles derived with {REDUCED_CALIBRATION_SAMPLES} "
         f"calibration frames, gated without the SmolLM2 judge (`export --precision` runs it), timed "
-        f"{REDUCED_ITERS} runs per mode side by side with fp32",
+        f"{REDUCED_ITERS} runs per mode side by side with fp32; their decoders: {CANNOT_JUDGE} (figures reported, "
+        f"no pass)",
     ]
     first = students[0]
     t0, cpu = time.perf_counter(), time.process_time()

@@ -38,8 +38,8 @@ from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import Bundle, as_bundle, open_bundle
 from rtvla_edge.runtime.session import open_graph
 from rtvla_edge.runtime.targets import load_target
-from rtvla_edge.validate.gate_runs import student_figures
-from rtvla_edge.validate.gates import judge
+from rtvla_edge.validate.gate_runs import language_trained, run_gates
+from rtvla_edge.validate.held_out import HeldOutText, held_out_text
 from rtvla_edge.validate.parity_runs import driving_feed
 from rtvla_edge.validate.tolerances import limits_for, reference_profile
 
@@ -49,11 +49,6 @@ DECODE_TOKENS = 64  # the decoder's figure of merit: prefill + 64 tokens, as the
 def candidates(target_providers: tuple[str, ...]) -> list[str]:
     gpu = any(p in GPU_PROVIDERS for p in target_providers)
     return ["fp32", "fp16", "int8", "int4"] if gpu else ["fp32", "int8", "int4"]
-
-
-def graph_precision_for(bundle_precision: str, graph: str) -> str | None:
-    p = GRAPH_PRECISION[bundle_precision][graph]
-    return p if p == bundle_precision else None  # int4 leaves driving/resampler at int8: not a new candidate
 
 
 def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_agreement: float | None,
@@ -76,18 +71,19 @@ def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_
         loaded = load_checkpoint(checkpoint, options.get("profile"))
         profile = reference_profile(loaded, options.get("profile"))
         calibration = Calibration(fp32.manifest, options.get("calibrate_images"), options.get("calibration_samples", 32))
+        overrides = user_bounds(max_path_error, min_token_agreement)
+        text = held_out_text(options.get("text"))
         table, converted, measured = [], {}, []
         for precision in candidates(target.providers):
             progress(f"auto: measure {precision}")
-            rows, candidate = measure_candidate(fp32, scratch / precision, precision, loaded.model, profile,
+            rows, candidate = measure_candidate(fp32, scratch / precision, precision, loaded, profile,
                                                 calibration, target, converted, samples=options.get("samples", 4),
-                                                images=options.get("images"),
+                                                images=options.get("images"), text=text,
                                                 trained_judge=options.get("trained_judge", True),
-                                                reduce_range=reduce_range, progress=progress)
+                                                reduce_range=reduce_range, bounds=overrides, progress=progress)
             table += rows
             measured.append(candidate)
-        overrides = user_bounds(max_path_error, min_token_agreement)
-        choice = decide(table, overrides)
+        choice = decide(table)
         progress("auto: chose " + ", ".join(f"{g} {p}" for g, p in choice.items()))
         result = quantize_bundle(fp32, out, precision="auto", checkpoint=checkpoint, graph_precisions=choice,
                                  limit_overrides=overrides, calibration_feeds=calibration, force=force,
@@ -100,78 +96,79 @@ def choose_auto(source, checkpoint, output, *, max_path_error: float, min_token_
 def user_bounds(max_path_error: float, min_token_agreement: float | None) -> dict[str, dict[str, float]]:
     bounds = {"driving": {"path_max_m": max_path_error}}
     if min_token_agreement is not None:
-        bounds["decoder"] = {"greedy_agreement_for_auto": min_token_agreement}
+        bounds["decoder"] = {"greedy_agreement": min_token_agreement}
     return bounds
 
 
-def measure_candidate(fp32: Bundle, directory: Path, precision: str, model, profile, calibration, target,
-                      converted: dict, *, samples: int, images, trained_judge: bool, reduce_range: bool,
-                      progress) -> tuple[list[dict], Bundle]:
-    """One row per graph that `precision` changes (its figures, whether they pass, its speed), and the
-    candidate bundle they were measured on.
+def measure_candidate(fp32: Bundle, directory: Path, precision: str, loaded, profile, calibration, target,
+                      converted: dict, *, samples: int, images, text: HeldOutText, trained_judge: bool,
+                      reduce_range: bool, bounds: dict, progress) -> tuple[list[dict], Bundle]:
+    """One row per graph that `precision` changes (its figures, its verdict under the gates and the
+    user's bounds, its speed), and the candidate bundle they were measured on.
 
     `converted` maps (graph, graph precision) to (file, recipe) already made for an earlier candidate
     (int4 reuses int8's driving graph and resampler instead of converting them again)."""
     directory.mkdir()
-    limits = limits_for(profile, precision)
-    decoder = DecoderSource.of(model.decoder, fp32)
+    model = loaded.model
     per_graph = dict(GRAPH_PRECISION[precision])  # int4 bundles carry an int8 driving graph and resampler
+    limits = {graph: {**limits_for(profile, own), **tightened(limits_for(profile, own), bounds.get(graph, {}))}
+              for graph, own in per_graph.items()}
+    decoder = DecoderSource.of(model.decoder, fp32)
 
     def make_graph(graph: str, own: str, destination: Path) -> dict:
         if (graph, own) in converted:
             shutil.copyfile(converted[graph, own][0], destination)
         else:
-            recipe = convert_graph(graph, own, fp32.path(graph), destination, calibration, limits, decoder=decoder,
-                                   reduce_range=reduce_range)
+            recipe = convert_graph(graph, own, fp32.path(graph), destination, calibration, limits[graph],
+                                   decoder=decoder, reduce_range=reduce_range)
             converted[graph, own] = (destination, recipe)
         return converted[graph, own][1]
 
     # A derived bundle as quantize_bundle writes one (but ungated), so the final build reuses its graphs.
     write_derived(fp32, directory, per_graph, make_graph, calibration, precision=precision)
     bundle = open_bundle(directory)
-    figures = student_figures(model, bundle, samples, images, clear_margin=limits.get("clear_margin", 0.0))
-    if trained_judge and precision != "fp32":
-        found, _ = trained_decoder_figures(precision, tokens=32, clear_margin=limits.get("trained_clear_margin", 1.0),
-                                           progress=progress)
-        figures["decoder"].update(found)
+    report = None if precision == "fp32" else run_gates(
+        model, bundle, per_graph, limits, samples=samples, images=images, tokens=32, text=text,
+        language_judgeable=language_trained(loaded.metadata),
+        decoder_judge=trained_decoder_figures if trained_judge else None, source=profile.name, progress=progress)
     speed = graph_speeds(bundle, target)
     rows = []
     for graph in GRAPHS:
-        if graph_precision_for(precision, graph) is None and precision != "fp32":
+        if precision != "fp32" and per_graph[graph] != precision:
             continue
-        graph_limits = {m: v for m, v in limits.items() if m in METRICS and METRICS[m][0] == graph}
-        if precision in ("fp32", "int4"):  # fp32 is the reference; int4 on SmolLM2 is reported only
-            graph_limits = {m: v for m, v in graph_limits.items() if not m.startswith("trained_")}
-        verdict = judge(precision, samples, {graph: figures[graph]}, graph_limits)
-        rows.append({"graph": graph, "precision": precision, "ms": speed[graph], "figures": figures[graph],
-                     "profile_gates_pass": precision == "fp32" or verdict.passed,
-                     "failures": [] if precision == "fp32" else verdict.failures()})
+        checks = [] if report is None else [c for c in report.checks if c.graph == graph]
+        rows.append({"graph": graph, "precision": precision, "ms": speed[graph],
+                     "figures": {} if report is None else _graph_figures(report, graph),
+                     "verdict": True if report is None else report.graph_passed(graph),
+                     "failures": [c.describe() for c in checks if c.passed is False],
+                     "not_judged": [c.describe() for c in checks if c.passed is None]})
     return rows, bundle
 
 
-def decide(table: list[dict], bounds: dict) -> dict[str, str]:
-    """Per graph, the fastest row that passes its profile gates and the user's bounds."""
+def _graph_figures(report, graph: str) -> dict:
+    """One graph's figures; the decoder's with its trained judges' beside them."""
+    figures = dict(report.figures.get(graph, {}))
+    if graph == "decoder" and report.figures.get("judges"):
+        figures["judges"] = report.figures["judges"]
+    return figures
+
+
+def tightened(limits: dict, bounds: dict) -> dict:
+    """The user's bounds where they are stricter than the profile's limits."""
+    return {metric: (min if METRICS[metric][1] == "max" else max)(limits.get(metric, bound), bound)
+            for metric, bound in bounds.items()}
+
+
+def decide(table: list[dict]) -> dict[str, str]:
+    """Per graph, the fastest row whose gates passed (the user's bounds included); fp32 when none did."""
     choice = {}
     for graph in GRAPHS:
         rows = [r for r in table if r["graph"] == graph]
-        for row in rows:
-            row["passes"] = row["profile_gates_pass"] and _within(row, bounds.get(graph, {}))
-        passing = [r for r in rows if r["passes"]]
+        passing = [r for r in rows if r["verdict"] is True]
         choice[graph] = min(passing, key=lambda r: r["ms"])["precision"] if passing else "fp32"
         for row in rows:
             row["chosen"] = row["precision"] == choice[graph]
     return choice
-
-
-def _within(row: dict, bounds: dict) -> bool:
-    figures = row["figures"]
-    if "path_max_m" in bounds and figures.get("path_max_m", 0.0) > bounds["path_max_m"]:
-        return False
-    if "greedy_agreement_for_auto" in bounds:
-        agreement = figures.get("trained_greedy_agreement", figures.get("greedy_agreement"))
-        if agreement is None or agreement < bounds["greedy_agreement_for_auto"]:
-            return False
-    return True
 
 
 def graph_speeds(bundle, target, warmup: int = 3, iters: int = 10) -> dict[str, float]:
@@ -202,16 +199,26 @@ def _median_ms(fn, warmup: int, iters: int) -> float:
 
 
 def format_table(table: dict) -> str:
-    """The table auto decided from, for stderr (or stdout without --json)."""
-    header = f"{'graph':<10} {'precision':<9} {'ms':>9}  {'path max m':>10} {'agreement':>9}  verdict"
-    lines = ["precision auto: per graph, the fastest that passes (" + ", ".join(
+    """The table auto decided from, for stderr (or stdout without --json): each candidate's speed,
+    its headline figures and why it was chosen, passed over or refused."""
+    header = f"{'graph':<10} {'precision':<9} {'ms':>9}  {'path max m':>10} {'kl mean':>9}  verdict"
+    lines = ["precision auto: per graph, the fastest that passes its gates (" + ", ".join(
         f"{g}: {', '.join(f'{k} {v:g}' for k, v in b.items())}" for g, b in table["bounds"].items()) + ")", header]
     for r in table["rows"]:
-        f = r["figures"]
-        agreement = f.get("trained_greedy_agreement", f.get("greedy_agreement"))
-        path = f.get("path_max_m")
-        verdict = ("CHOSEN" if r["chosen"] else "pass") if r["passes"] else "fails: " + "; ".join(
-            r["failures"] or ["user bound"])
+        path, kl = r["figures"].get("path_max_m"), _worst_kl(r["figures"])
+        if r["verdict"] is True:
+            verdict = "CHOSEN" if r["chosen"] else "pass (slower)"
+        elif r["verdict"] is False:
+            verdict = "fails: " + "; ".join(r["failures"])
+        else:
+            verdict = "not chosen: cannot judge (" + "; ".join(r["not_judged"][:2] or ["no check judged it"]) + ")"
         lines.append(f"{r['graph']:<10} {r['precision']:<9} {r['ms']:9.2f}  "
-                     f"{'-' if path is None else f'{path:10.4f}':>10} {'-' if agreement is None else f'{agreement:9.3f}':>9}  {verdict}")
+                     f"{'-' if path is None else f'{path:10.4f}':>10} {'-' if kl is None else f'{kl:9.4f}':>9}  {verdict}")
     return "\n".join(lines)
+
+
+def _worst_kl(figures: dict) -> float | None:
+    """The largest kl_mean of the bundle's decoder and its trained judges, where measured."""
+    values = [figures.get("kl_mean")] + [judged.get("kl_mean") for judged in figures.get("judges", {}).values()]
+    values = [v for v in values if v is not None]
+    return max(values) if values else None

@@ -33,8 +33,9 @@ from rtvla_edge.quantize.judge import trained_decoder_figures
 from rtvla_edge.quantize.precision import GRAPH_PRECISION, GRAPHS, check_precision, check_target, int8_reduce_range
 from rtvla_edge.runtime.manifest import Bundle, as_bundle, open_bundle
 from rtvla_edge.runtime.targets import load_target
-from rtvla_edge.validate.gate_runs import run_gates
+from rtvla_edge.validate.gate_runs import language_trained, run_gates
 from rtvla_edge.validate.gates import GateReport
+from rtvla_edge.validate.held_out import HeldOutText, held_out_text
 from rtvla_edge.validate.tolerances import limits_for, reference_profile
 
 GATES_NAME = "gates.json"
@@ -56,7 +57,8 @@ def quantize_bundle(source: str | Path | Bundle, out: str | Path, *, precision: 
                     images: str | Path | None = None, tokens: int = 32, target: str = "cpu",
                     trained_judge: bool = True, force: bool = False, limit_overrides: dict | None = None,
                     int8_weights: str = "auto", reuse_graphs=None, calibration_feeds: Calibration | None = None,
-                    sign: str | Path | None = None, progress=lambda message: None) -> QuantizeResult:
+                    sign: str | Path | None = None, text: str | Path | None = None,
+                    progress=lambda message: None) -> QuantizeResult:
     """Derive a `precision` bundle from the fp32 bundle `source` (a directory, or a Bundle already
     opened and verified); gates judged against `checkpoint`.
 
@@ -71,6 +73,7 @@ def quantize_bundle(source: str | Path | Bundle, out: str | Path, *, precision: 
     converted again (int4 after int8: the driving graph's search and the resampler; auto's choice
     from its candidates). A graph that does not match is converted as usual; the gates judge the
     new bundle either way.
+    text: the held-out text the language gates are measured on (None: the shipped default).
     """
     start = time.perf_counter()
     check_precision(precision)
@@ -79,6 +82,7 @@ def quantize_bundle(source: str | Path | Bundle, out: str | Path, *, precision: 
         raise PrecisionError(f"precision {precision!r} needs per-graph precisions (what --precision auto measures)")
     _check_target_precisions(per_graph, target)
     reduce_range = int8_reduce_range(int8_weights)
+    held_out = held_out_text(text)  # a bad --text fails now, not after minutes of conversion
     source_dir = source.root if isinstance(source, Bundle) else Path(source)
     publication = Publication(Path(out), force=force, sign=sign, progress=progress,
                               inputs=[("the fp32 bundle", source_dir), ("the checkpoint", Path(checkpoint))]).prepare()
@@ -96,8 +100,8 @@ def quantize_bundle(source: str | Path | Bundle, out: str | Path, *, precision: 
         raise BundleError(f"checkpoint {checkpoint} is not the one bundle {source_dir} was exported from "
                           f"(sha256 differs): the gates compare against the fp32 checkpoint of that bundle")
     derivation = _Derivation(fp32, loaded, per_graph, reference_profile(loaded, profile), calibration, precision,
-                             target, Path(checkpoint), samples, images, tokens, trained_judge, limit_overrides,
-                             reduce_range, reusable)
+                             target, Path(checkpoint), samples, images, tokens, held_out, trained_judge,
+                             limit_overrides, reduce_range, reusable)
     with publication.staged() as built:
         manifest, report = derivation.into(built, progress)
     return QuantizeResult(publication.out, manifest, report, time.perf_counter() - start)
@@ -140,6 +144,7 @@ class _Derivation:
     samples: int
     images: object
     tokens: int
+    text: HeldOutText
     trained_judge: bool
     limit_overrides: dict | None
     reduce_range: bool  # the int8 driving graph's 7-bit weights (precision.int8_reduce_range)
@@ -184,15 +189,17 @@ class _Derivation:
                                  created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
         progress(f"gates: against {self.checkpoint.name} on {self.samples} samples, {self.tokens} tokens")
         report = run_gates(self.loaded.model, open_bundle(staging), self.per_graph, limits, samples=self.samples,
-                           images=self.images, tokens=self.tokens,
+                           images=self.images, tokens=self.tokens, text=self.text,
+                           language_judgeable=language_trained(self.loaded.metadata),
                            decoder_judge=trained_decoder_figures if self.trained_judge else None,
                            source=self.gate_profile.name, overrides=self.limit_overrides, progress=progress)
         (staging / GATES_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
-        if not report.passed:
+        if report.failed:
             raise ParityError(f"{self.precision}: gate failed, no bundle written: " + "; ".join(report.failures()),
                               report)
-        manifest["parity"] = {"passed": True, "precision": self.precision, "kind": "task-level gates",
-                              "samples": self.samples, "report": GATES_NAME,
+        manifest["parity"] = {"passed": report.passed, "precision": self.precision, "kind": "task-level gates",
+                              "samples": self.samples, "report": GATES_NAME, "text": self.text.describe(),
+                              "checks": [check.to_json() for check in report.checks], "notes": report.notes,
                               "gates": {graph: report.graph_gate(graph) for graph in GRAPHS}}
         write_manifest(staging, manifest)
         return manifest, report

@@ -31,6 +31,7 @@ class DecoderSource:
     max_positions: int
     kept_ids: tuple[int, ...] | None
     opset: int  # the fp32 export's: the fused graph keeps it
+    recipe: dict | None = None  # quantize_weights' options; None: language.DECODER_RECIPES (the chosen one)
 
     @classmethod
     def of(cls, decoder, fp32) -> "DecoderSource":
@@ -56,11 +57,12 @@ def describe_graph(entry: dict, precision: str, recipe: dict) -> None:
                            for t in entry["inputs"]]
 
 
-def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration: Calibration | None,
+def convert_graph(graph: str, precision: str, src: Path | None, dst: Path, calibration: Calibration | None,
                   limits: dict, *, decoder: DecoderSource | None = None, reduce_range: bool | None = None) -> dict:
     """Write `dst` as `src` at `precision`; returns the recipe the manifest records. An int8/int4
     decoder is rebuilt from `decoder` in the fused layout (quantize/language.quantize_decoder);
-    reduce_range: the int8 driving graph's 7-bit weights (None: chosen for this CPU)."""
+    reduce_range: the int8 driving graph's 7-bit weights (None: chosen for this CPU).
+    src may be None for a fused decoder, which is built from `decoder`'s weights alone."""
     if precision == "fp32":
         shutil.copyfile(src, dst)
         return {"precision": "fp32"}
@@ -87,9 +89,12 @@ def convert_graph(graph: str, precision: str, src: Path, dst: Path, calibration:
         why_not = unfusable_reason(decoder.decoder.cfg.transformer)
         if why_not is None:
             model, recipe = quantize_decoder(decoder.decoder, bits, max_positions=decoder.max_positions,
-                                             kept_ids=decoder.kept_ids, opset=decoder.opset)
+                                             kept_ids=decoder.kept_ids, opset=decoder.opset, recipe=decoder.recipe)
             onnx.save_model(model, str(dst))
             return {"precision": precision, **recipe}
+    if src is None:
+        raise PrecisionError(f"{graph} graph at {precision}: {why_not or 'no fp32 graph to quantize'}; expected the "
+                             f"fp32 graph to quantize")
     model = onnx.load(str(src))
     recipe = quantize_weights(model, bits)
     if why_not is not None:  # the traced decoder, quantized alike; the recipe says why (slower, not wrong)

@@ -47,10 +47,12 @@ import numpy as np
 import onnx
 
 from rtvla_edge.core.errors import ExportError, InputError
+from rtvla_edge.core.profiles import METRICS
 from rtvla_edge.quantize.qdq_units import QUANTIZED_OP_TYPES, fuse_bias_into_integer_matmul, quantized_nodes, quantized_only
 from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div, unpack_split_matmuls
 from rtvla_edge.quantize.sensitivity import GROUP_SIZE, search_fp32_keep
 from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
+from rtvla_edge.validate.gates import driving_figures
 
 DEFAULT_MAX_PATH_ERROR_M = 0.05
 # The pass meets this share of each bound on its reference frames (calibration frames); the gate
@@ -262,9 +264,9 @@ def activation_products(model: onnx.ModelProto) -> list[str]:
     return [n.name for n in model.graph.node if n.op_type == "MatMul" and n.input[1] not in constants]
 
 
-# The driving gate's metrics (core.profiles.METRICS, as profiles name them) -> driving_errors' keys.
-BUDGET_METRICS = {"path_max_m": "path_max_m", "path_p99_m": "path_p99_m", "speed_max_m": "speed_waypoints_max_m",
-                  "speed_p99_m": "speed_waypoints_p99_m", "visual_cosine_min": "visual_tokens_cosine_min"}
+# The driving gate's metrics (core.profiles.METRICS): the bounds this pass budgets for, measured as
+# the gate measures them (driving_errors).
+BUDGET_METRICS = tuple(metric for metric, (graph, _) in METRICS.items() if graph == "driving")
 
 
 def driving_budget(limits: dict | None, max_path_error_m: float | None) -> dict[str, float]:
@@ -288,10 +290,10 @@ def driving_budget(limits: dict | None, max_path_error_m: float | None) -> dict[
 
 
 def _shares(errors: dict, budget: dict) -> dict[str, float]:
-    """Each budget metric's share of its bound (1 = at it): metres over metres, a cosine's distance
+    """Each budget metric's share of its bound (1 = at it): an error over its bound, a cosine's distance
     from 1 over the bound's."""
-    return {name: ((1 - errors[BUDGET_METRICS[name]]) / (1 - bound) if name == "visual_cosine_min"
-                   else errors[BUDGET_METRICS[name]] / bound) for name, bound in budget.items()}
+    return {name: ((1 - errors[name]) / (1 - bound) if name == "visual_cosine_min" else errors[name] / bound)
+            for name, bound in budget.items()}
 
 
 def over_budget(errors: dict, budget: dict) -> float:
@@ -306,7 +308,7 @@ def within_budget(errors: dict, budget: dict) -> bool:
 def worst_metric(errors: dict, budget: dict) -> str:
     shares = _shares(errors, budget)
     name = max(shares, key=shares.get)
-    return f"{name} {errors[BUDGET_METRICS[name]]:.4g} of {budget[name]:g}"
+    return f"{name} {errors[name]:.4g} of {budget[name]:g}"
 
 
 class _Evaluator:
@@ -361,23 +363,12 @@ def _save_atomically(model: onnx.ModelProto, path: Path) -> None:
 
 # --- measuring: task-level errors against the fp32 graph ------------------------------------------
 def driving_errors(expected: list[dict[str, np.ndarray]], found: list[dict[str, np.ndarray]]) -> dict:
-    """Waypoint errors in metres (Euclidean, per waypoint: max and p99 over all waypoints of all
-    frames) and the visual tokens' cosine to fp32 (per token: min and mean)."""
-    errors = {}
-    for name in ("path", "speed_waypoints"):
-        distance = np.concatenate([np.hypot(*np.moveaxis(f[name] - e[name], -1, 0)).ravel()
-                                   for e, f in zip(expected, found)])
-        errors[f"{name}_max_m"] = float(distance.max())
-        errors[f"{name}_p99_m"] = float(np.percentile(distance, 99))
-    a = np.concatenate([e["visual_tokens"].reshape(-1, e["visual_tokens"].shape[-1]) for e in expected])
-    b = np.concatenate([f["visual_tokens"].reshape(-1, f["visual_tokens"].shape[-1]) for f in found])
-    cosine = (a * b).sum(-1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-30)
-    # The scale errors are read against: the farthest fp32 path waypoint (a random init plans
-    # paths well under a metre; a trained model's reach tens of metres).
-    errors["path_extent_m"] = float(max(np.hypot(*np.moveaxis(e["path"], -1, 0)).max() for e in expected))
-    errors["visual_tokens_cosine_min"] = float(cosine.min())
-    errors["visual_tokens_cosine_mean"] = float(cosine.mean())
-    return errors
+    """The driving gate's figures (validate.gate_runs.driving_figures: waypoint errors per point in
+    metres and relative to each sample's extent, max and p99; the visual tokens' cosine) over feeds."""
+    def batch(outputs: list[dict]) -> dict:
+        return {name: np.concatenate([o[name] for o in outputs]) for name in ("path", "speed_waypoints", "visual_tokens")}
+
+    return driving_figures(batch(expected), batch(found))
 
 
 def cpu_session(graph: onnx.ModelProto | Path, threads: int, *, flush_denormals: bool = False):

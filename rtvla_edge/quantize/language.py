@@ -88,7 +88,8 @@ def pack_sibling_matmuls(model: onnx.ModelProto) -> int:
             continue
         weights = [numpy_helper.to_array(inits[n.input[1]]) for n in nodes]
         name = nodes[0].name + "_packed"
-        packed = numpy_helper.from_array(np.concatenate(weights, axis=1), name + ".weight")
+        # named after its members' weights, so a rule on weight names (quantize_weights' eight_bit) sees them
+        packed = numpy_helper.from_array(np.concatenate(weights, axis=1), "+".join(n.input[1] for n in nodes))
         sizes = numpy_helper.from_array(np.array([w.shape[1] for w in weights], np.int64), name + ".split")
         model.graph.initializer.extend([packed, sizes])
         matmul = helper.make_node("MatMul", [activation, packed.name], [name + ".out"], name=name)
@@ -103,9 +104,11 @@ def pack_sibling_matmuls(model: onnx.ModelProto) -> int:
 
 def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLOCK_SIZE,
                      accuracy_level: int = ACCURACY_LEVEL, symmetric: bool = False,
-                     embedding: str = "shared", pack_siblings: bool = True) -> dict:
+                     embedding: str = "shared", pack_siblings: bool = True, eight_bit: tuple[str, ...] = ()) -> dict:
     """Every constant-weight MatMul (and the LM head) as MatMulNBits; returns the recipe.
 
+    eight_bit: at 4 bits, the MatMuls whose weight's name contains one of these fragments take 8 bits
+    (zero points, as 8-bit weights always have): the tensors a recipe keeps at higher precision.
     embedding: "shared" (the default): the lookup reads the LM head's quantized table
     (GatherBlockQuantized); "fp16": its own fp16 copy of the table (Gather + Cast); "fp32": its own
     fp32 table as exported. benchmarks/embedding_table.py measures what each costs.
@@ -124,18 +127,15 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     # x * (1 / sqrt(v)) -> x / sqrt(v): the spelling onnxruntime's SimplifiedLayerNormFusion matches,
     # so each RMSNorm runs as one kernel instead of seven (the driving pass's own rewrite, reused).
     norms = reciprocal_sqrt_as_div(model)
-    config = DefaultWeightOnlyQuantConfig(block_size=block_size, is_symmetric=symmetric, accuracy_level=accuracy_level,
-                                          bits=bits, op_types_to_quantize=("MatMul",))
-    quantizer = MatMulNBitsQuantizer(model, algo_config=config)
-    log = logging.getLogger("onnxruntime.quantization.matmul_nbits_quantizer")
-    level = log.level
-    log.setLevel(logging.WARNING)  # it logs every node it visits at INFO, on our stderr
-    try:
-        quantizer.process()
-    finally:
-        log.setLevel(level)
-    quantized = quantizer.model.model
-    model.CopyFrom(quantized)
+    higher = [n.name for n in model.graph.node if n.op_type == "MatMul" and bits == 4
+              and any(fragment in n.input[1] for fragment in eight_bit)]
+    if higher:  # first the 8-bit ones, every other node excluded; the 4-bit pass then finds MatMuls left
+        _matmul_nbits(model, MatMulNBitsQuantizer, DefaultWeightOnlyQuantConfig(
+            block_size=block_size, is_symmetric=False, accuracy_level=accuracy_level, bits=8,
+            op_types_to_quantize=("MatMul",)), exclude=[n.name for n in model.graph.node if n.name not in higher])
+    _matmul_nbits(model, MatMulNBitsQuantizer, DefaultWeightOnlyQuantConfig(
+        block_size=block_size, is_symmetric=symmetric, accuracy_level=accuracy_level, bits=bits,
+        op_types_to_quantize=("MatMul",)))
     nbits = [n for n in model.graph.node if n.op_type == "MatMulNBits"]
     left = _matmul_weights(model)
     if left:
@@ -152,6 +152,7 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     return {
         "op": "MatMulNBits", "bits": bits, "block_size": block_size, "accuracy_level": accuracy_level,
         "symmetric": symmetric, "weights_quantized": len(weights_before), "nodes": len(nbits),
+        **({"eight_bit": {"weights": list(eight_bit), "nodes": len(higher)}} if higher else {}),
         "packed_siblings": packed, "rms_norms_respelled": norms,
         "lm_head": "MatMulNBits" if head_weight in weights_before else "none",
         "embedding": lookup,
@@ -163,12 +164,34 @@ def quantize_weights(model: onnx.ModelProto, bits: int, *, block_size: int = BLO
     }
 
 
+def _matmul_nbits(model: onnx.ModelProto, quantizer_class, config, exclude=()) -> None:
+    """onnxruntime's MatMulNBits pass over `model`, in place, quietly (it logs every node at INFO)."""
+    quantizer = quantizer_class(model, algo_config=config, nodes_to_exclude=list(exclude))
+    log = logging.getLogger("onnxruntime.quantization.matmul_nbits_quantizer")
+    level = log.level
+    log.setLevel(logging.WARNING)
+    try:
+        quantizer.process()
+    finally:
+        log.setLevel(level)
+    model.CopyFrom(quantizer.model.model)
+
+
 DECODER_LAYOUT = "fused: GroupQueryAttention, SkipSimplifiedLayerNormalization"
+# The fused decoder's recipe per bit width (quantize_weights' options), chosen from the front that
+# benchmarks/language_front.py measures on the trained judges (README, "The language recipe").
+DECODER_RECIPES = {
+    8: {"symmetric": False},
+    4: {"symmetric": True},
+}
 
 
 def quantize_decoder(decoder, bits: int, *, max_positions: int, kept_ids: tuple[int, ...] | None = None,
-                     opset: int = 18) -> tuple[onnx.ModelProto, dict]:
+                     opset: int = 18, recipe: dict | None = None) -> tuple[onnx.ModelProto, dict]:
     """A torch Decoder -> its fused graph with `bits`-bit MatMulNBits weights, and the recipe.
+
+    recipe: quantize_weights' options (default DECODER_RECIPES[bits], the one chosen from the
+    measured front); benchmarks/language_front.py passes others to measure them.
 
     Why the fused graph at reduced precision: once the weights are 4-bit, a decode step of the traced
     graph (~45 small ops a layer) spends more time dispatching ops than reading weights. On
@@ -179,21 +202,10 @@ def quantize_decoder(decoder, bits: int, *, max_positions: int, kept_ids: tuple[
     from rtvla_edge.exporters.fused_decoder import fused_decoder_graph, head_writes_logits
 
     model = fused_decoder_graph(decoder, max_positions=max_positions, kept_ids=kept_ids, opset=opset)
-    recipe = quantize_weights(model, bits, symmetric=symmetric_weights(bits))
+    recipe = quantize_weights(model, bits, **(DECODER_RECIPES[bits] if recipe is None else recipe))
     head_writes_logits(model)
     drop_unused_initializers(model)  # the two Reshapes' shapes
     return model, {"layout": DECODER_LAYOUT, **recipe}
-
-
-def symmetric_weights(bits: int) -> bool:
-    """Whether the fused decoder's `bits`-bit weights go without zero points.
-
-    4-bit: symmetric, as onnxruntime-genai's CPU int4. Measured on the AVX2 EPYC
-    (benchmarks/int8_kernels.py: one-row MatMulNBits at rtvla-small's decode shapes, interleaved),
-    4-bit ran 1.07-1.17x faster without zero points (the LM head, 512 x 151,655: 1.83 vs 2.11 ms);
-    8-bit ran level (0.98-1.01x), so 8-bit keeps its zero points and their finer fit.
-    """
-    return bits == 4
 
 
 def _share_embedding(model: onnx.ModelProto, table: str, head_weight: str, bits: int, block_size: int) -> str:

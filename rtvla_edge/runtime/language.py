@@ -195,16 +195,19 @@ class LanguageRunner:
         commentary.texts = self.decode_text(commentary.sequences())
         return commentary
 
-    def decode_text(self, sequences: list[list[int]]) -> list[str]:
-        """Text when the bundle ships a tokenizer (and `tokenizers` is installed); otherwise []."""
+    def tokenizer(self):
+        """The bundle's tokenizer (a `tokenizers.Tokenizer`, loaded once), or None when it ships none."""
         path = self.bundle.tokenizer_path
-        if path is None:
-            return []
-        if self._tokenizer is None:
+        if path is not None and self._tokenizer is None:
             from tokenizers import Tokenizer  # optional: ids are the contract, text is a convenience
 
             self._tokenizer = Tokenizer.from_file(str(path))
-        return [self._tokenizer.decode(seq) for seq in sequences]
+        return self._tokenizer
+
+    def decode_text(self, sequences: list[list[int]]) -> list[str]:
+        """Text when the bundle ships a tokenizer (and `tokenizers` is installed); otherwise []."""
+        tokenizer = self.tokenizer()
+        return [] if tokenizer is None else [tokenizer.decode(seq) for seq in sequences]
 
 
 def check_visual_tokens(value: object, shape: tuple) -> np.ndarray:

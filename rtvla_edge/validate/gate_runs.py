@@ -14,113 +14,173 @@ from rtvla_edge.core.profiles import METRICS
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import Bundle
 from rtvla_edge.runtime.session import SessionConfig, open_graph
-from rtvla_edge.validate.gates import (GateCheck, GateReport, divergence_margins, forced_agreement,
-                                      greedy_agreement, judge, token_cosine,
-                                      waypoint_errors)
+from rtvla_edge.validate.gates import (BUNDLE, CANNOT_JUDGE, GateCheck, GateReport, NextTokenFigures,
+                                       divergence_margins, driving_figures, greedy_agreement, judge, token_cosine)
+from rtvla_edge.validate.held_out import HeldOutText
 from rtvla_edge.validate.parity_runs import PARITY_TOKENS, driving_feed
 
-
-def driving_figures(expected: dict, found: dict) -> dict:
-    path, speed = waypoint_errors(expected["path"], found["path"]), waypoint_errors(
-        expected["speed_waypoints"], found["speed_waypoints"])
-    cosine = token_cosine(expected["visual_tokens"], found["visual_tokens"])
-    return {"path_max_m": path["max_m"], "path_p99_m": path["p99_m"], "speed_max_m": speed["max_m"],
-            "speed_p99_m": speed["p99_m"], "visual_cosine_min": cosine["min"], "visual_cosine_mean": cosine["mean"]}
+LANGUAGE_METRICS = ("ppl_ratio", "kl_mean", "kl_p99", "same_top1", "greedy_agreement")
+FP32_PROVEN = "fp32: the exported graph, proven by fp32 parity at export"
+_CHUNK = 64  # reference rows made at once: 64 x 151,655 fp32 logits are 39 MB
 
 
-def teacher_forced_logits(language: LanguageRunner, latents: np.ndarray, tokens: np.ndarray) -> np.ndarray:
-    """(B, T, V) logits of the bundle's decoder when it is fed the reference's tokens: step t sees
-    [latents; prompt; tokens[:, :t]] through the KV cache, exactly as greedy decoding would.
-    A pruned-vocabulary bundle reads positions and its V is the kept ids (`language.graph_ids`)."""
-    tokens = language.graph_ids(tokens, "reference tokens")
-    kv = language.kv
-    batch = latents.shape[0]
-    kv.reserve(batch, latents.shape[1] + len(language.prompt_ids) + tokens.shape[1])
-    outputs, cache = kv.step(language.prompt(batch), latents, kv.empty_cache(batch))
-    logits = [outputs["logits"]]
-    for t in range(1, tokens.shape[1]):
-        outputs, cache = kv.step(tokens[:, t - 1:t], kv.no_embeds(batch), cache)
-        logits.append(outputs["logits"])
-    return np.stack(logits, axis=1)
+def language_trained(metadata: dict) -> bool:
+    """Whether the checkpoint's language decoder holds trained weights (its provenance): `init` writes
+    trained=False; an import records which parts it seeded; a checkpoint without our metadata (training
+    code, a Lightning file) is taken as trained, as its owner would."""
+    record = metadata.get("import")
+    if isinstance(record, dict) and "decoder" in record.get("imported", []) + record.get("kept_from_into", []):
+        return "decoder" not in record.get("seeded", [])
+    return metadata.get("trained") is not False
 
 
-def language_figures(reference_tokens: np.ndarray, reference_logits: np.ndarray, greedy_tokens: np.ndarray,
-                     forced_logits: np.ndarray, clear_margin: float) -> dict:
-    forced = forced_agreement(reference_logits, forced_logits, clear_margin)
-    return {"greedy_agreement": greedy_agreement(reference_tokens, greedy_tokens),
-            "greedy_divergence_margins": divergence_margins(reference_tokens, reference_logits, greedy_tokens),
-            "forced_agreement": forced["agreement"], "forced_counted": forced["counted"],
-            "forced_positions": forced["positions"], "forced_all_positions": forced["all_positions_agreement"],
-            "median_margin": forced["median_margin"], "clear_margin": clear_margin,
-            "tokens": int(reference_tokens.shape[1])}
+def teacher_forced_figures(kv, prefill_ids: np.ndarray, prefill_embeds: np.ndarray, targets: np.ndarray,
+                           reference_rows) -> dict:
+    """The field's next-token figures of a KV-cached decoder graph fed [prefill; targets[:-1]] one id a
+    step, against `reference_rows(start, count)`: the fp32 logits predicting targets[start:start + count]
+    (batch 1; `targets` are what the graph reads: positions in a pruned vocabulary)."""
+    stats = NextTokenFigures()
+    kv.reserve(1, prefill_embeds.shape[1] + prefill_ids.shape[1] + len(targets))
+    outputs, cache = kv.step(prefill_ids, prefill_embeds, kv.empty_cache(1))
+    rows, start = [outputs["logits"]], 0  # the prefill predicts targets[0]; feeding targets[i - 1], targets[i]
+    for i in range(1, len(targets) + 1):
+        if len(rows) == _CHUNK or i == len(targets):
+            stats.add(reference_rows(start, len(rows)), np.concatenate(rows), targets[start:start + len(rows)])
+            start, rows = start + len(rows), []
+        if i < len(targets):
+            outputs, cache = kv.step(targets[i - 1:i][None], kv.no_embeds(1), cache)
+            rows.append(outputs["logits"])
+    return stats.figures()
+
+
+def held_out_figures(model, language: LanguageRunner, visual: np.ndarray, text: HeldOutText) -> tuple[dict, str | None]:
+    """Teacher-forced over the held-out text, after [latents; prompt] of one scene: the field's
+    figures (validate.gates.NextTokenFigures) of the bundle's resampler + decoder against the fp32
+    model's, and a note of what was left out. A pruned vocabulary is judged against its contract:
+    the fp32 head restricted to its ids, on the text's tokens that lie inside them."""
+    tokenizer = language.tokenizer()
+    if tokenizer is None:
+        return {}, "held-out text not measured: the bundle ships no tokenizer to encode it with"
+    prefix = language.num_latents + len(language.prompt_ids)
+    ids = text.token_ids(lambda t: tokenizer.encode(t, add_special_tokens=False).ids,
+                         language.max_positions - prefix, "the bundle's decoder")
+    dropped = 0
+    if language.vocab_ids is not None:
+        inside = np.isin(ids, language.vocab_ids)
+        dropped, ids = int((~inside).sum()), [i for i, keep in zip(ids, inside) if keep]
+    ids = np.asarray(ids, np.int64)
+    columns = None if language.vocab_ids is None else torch.from_numpy(language.vocab_ids)
+    with torch.no_grad():
+        visual_t = torch.from_numpy(visual)
+        prompt_and_text = torch.from_numpy(np.concatenate([language.prompt_ids, ids]))[None]
+        embeds = torch.cat([model.resampler(visual_t), model.decoder.embed_tokens(prompt_and_text)], dim=1)
+        hidden, _ = model.decoder.hidden_states(embeds)
+    # Row i of the reference predicts ids[i]: the hidden state at position prefix - 1 + i.
+    hidden = hidden[0, prefix - 1: prefix - 1 + len(ids)]
+
+    def reference_rows(start: int, count: int) -> np.ndarray:
+        with torch.no_grad():
+            logits = model.decoder.logits(hidden[start:start + count])
+        return (logits if columns is None else logits[:, columns]).numpy()
+
+    figures = teacher_forced_figures(language.kv, language.prompt(1), language.latents(visual),
+                                     language.graph_ids(ids, "held-out text ids"), reference_rows)
+    figures.update(text=text.source, text_sha256=text.sha256, text_tokens_dropped=dropped)
+    note = (f"held-out text: {dropped} of its tokens lie outside the bundle's vocabulary and were left out"
+            if dropped else None)
+    return figures, note
 
 
 def student_figures(model, bundle: Bundle, samples: int, images=None, tokens: int = PARITY_TOKENS,
-                    clear_margin: float = 0.0, session_config: SessionConfig = SessionConfig()) -> dict:
-    """graph -> figures: driving (metres, cosine), resampler (cosine), decoder (token agreement)."""
+                    text: HeldOutText | None = None,
+                    session_config: SessionConfig = SessionConfig()) -> tuple[dict, list[str]]:
+    """graph -> figures (driving: metres and relative, cosine; resampler: cosine; decoder: greedy
+    agreement on the scenes and, with `text`, the held-out text's figures), and notes."""
     feed = driving_feed(bundle, samples, images)  # preprocessed as the manifest says, as the runtime does
     with torch.no_grad():
         expected = {k: v.numpy() for k, v in model(**{k: torch.from_numpy(v) for k, v in feed.items()}).items()}
     driving, _ = open_graph(bundle, "driving", session_config)
     names = [o.name for o in driving.get_outputs()]
     found = dict(zip(names, driving.run(names, feed)))
-    figures = {"driving": driving_figures(expected, found)}
+    figures, notes = {"driving": driving_figures(expected, found)}, []
 
     language = LanguageRunner(bundle, session_config)
     visual = torch.from_numpy(expected["visual_tokens"])
     with torch.no_grad():
         reference_latents = model.resampler(visual).numpy()
-    latents = language.latents(expected["visual_tokens"])
-    figures["resampler"] = {"latents_cosine_min": token_cosine(reference_latents, latents)["min"]}
+    figures["resampler"] = {"latents_cosine_min": token_cosine(reference_latents,
+                                                               language.latents(expected["visual_tokens"]))["min"]}
 
     # A pruned-vocabulary bundle is judged against its contract: the fp32 head restricted to its ids.
     kept = None if language.vocab_ids is None else torch.from_numpy(language.vocab_ids)
     reference = model.explain(visual, tokens, return_logits=True, stop_ids=(), keep_ids=kept)
-    ref_logits = reference.step_logits if kept is None else reference.step_logits[..., kept]
-    ref_tokens, ref_logits = reference.tokens.numpy(), ref_logits.numpy()
-    greedy = language.generate(expected["visual_tokens"], tokens, stop_ids=())
-    forced = teacher_forced_logits(language, latents, ref_tokens)
-    figures["decoder"] = language_figures(ref_tokens, ref_logits, greedy.tokens, forced, clear_margin)
-    return figures
+    ref_logits = (reference.step_logits if kept is None else reference.step_logits[..., kept]).numpy()
+    ref_tokens = reference.tokens.numpy()
+    greedy = language.generate(expected["visual_tokens"], tokens, stop_ids=()).tokens
+    figures["decoder"] = {"greedy_agreement": greedy_agreement(ref_tokens, greedy),
+                          "greedy_divergence_margins": divergence_margins(ref_tokens, ref_logits, greedy),
+                          "greedy_tokens": int(ref_tokens.shape[1])}
+    if text is not None:
+        found_text, note = held_out_figures(model, language, expected["visual_tokens"][:1], text)
+        figures["decoder"].update(found_text)
+        notes += [note] if note else []
+    return figures, notes
 
 
 def run_gates(model, bundle: Bundle, per_graph: dict[str, str], limits: dict[str, dict], *, samples: int,
-              images, tokens: int, decoder_judge=None, source: str, overrides: dict | None = None,
-              progress=lambda m: None) -> GateReport:
+              images, tokens: int, text: HeldOutText, language_judgeable: bool, decoder_judge=None, source: str,
+              overrides: dict | None = None, progress=lambda m: None) -> GateReport:
     """The gates of each graph's precision on `bundle`, against `model` (the fp32 checkpoint's);
     `overrides` (graph -> bounds the user set) tighten the limits, the stricter of the two winning.
 
-    decoder_judge: the trained-decoder judge of a reduced decoder's recipe, called as
-    `decoder_judge(precision, tokens=, clear_margin=, progress=) -> (figures, note or None)`
-    (`rtvla_edge.quantize.judge.trained_decoder_figures`: the recipe belongs to the precision
-    passes, so it is handed in); None: not run, and the report says so."""
-    decoder_limits = limits["decoder"]
-    figures = student_figures(model, bundle, samples, images, tokens,
-                              clear_margin=decoder_limits.get("clear_margin", 0.0))
-    notes = []
-    if per_graph["decoder"] == "fp32":
-        notes.append("trained-decoder judge not needed: the decoder is fp32 (held to fp32 parity at export)")
-    elif decoder_judge is not None:
-        found, note = decoder_judge(per_graph["decoder"], tokens=tokens,
-                                    clear_margin=decoder_limits.get("trained_clear_margin", 1.0), progress=progress)
-        figures["decoder"].update(found)
-        notes += [note] if note else []
-    else:
-        notes.append("trained-decoder judge (SmolLM2-135M) not run: switched off by the caller")
+    language_judgeable: the checkpoint's decoder is trained (`language_trained`); otherwise its
+    language figures are reported with `passed: None` (validate.gates.CANNOT_JUDGE).
+    decoder_judge: the trained judges of a reduced decoder's recipe, called as
+    `decoder_judge(precision, text=, tokens=, progress=) -> ({judge: figures}, notes)`, an empty
+    figures dict for a judge that could not run (`rtvla_edge.quantize.judge.trained_decoder_figures`:
+    the recipe belongs to the precision passes, so it is handed in); None: not run, and said so.
+    An fp32 graph of a mixed bundle (auto may keep one) is proven by fp32 parity and not re-judged."""
+    reduced = {graph for graph, precision in per_graph.items() if precision != "fp32"}  # fp32 ones: FP32_PROVEN
+    figures, notes = student_figures(model, bundle, samples, images, tokens, text=text if "decoder" in reduced else None)
+    judges = {}
+    if "decoder" in reduced:
+        if not language_judgeable:
+            notes.append(f"decoder: {CANNOT_JUDGE} (its figures are reported; the recipe is judged on trained "
+                         f"decoders where the judge runs)")
+        if decoder_judge is None:
+            notes.append("trained-decoder judge (SmolLM2-135M) not run: switched off by the caller")
+        else:
+            judges, judge_notes = decoder_judge(per_graph["decoder"], text=text, tokens=tokens, progress=progress)
+            figures["judges"] = judges
+            notes += judge_notes
     checks: list[GateCheck] = []
-    for graph, precision in per_graph.items():
-        graph_limits = {m: v for m, v in limits[graph].items() if m in METRICS and METRICS[m][0] == graph}
-        # SmolLM2 sits on a 4-bit grid already: its int4 agreement is reported, not gated; an fp32
-        # decoder (auto may keep one) was proven by fp32 parity and is not re-judged.
-        if precision in ("int4", "fp32"):
-            graph_limits = {m: v for m, v in graph_limits.items() if not m.startswith("trained_")}
-        for metric, bound in (overrides or {}).get(graph, {}).items():
-            if metric == "greedy_agreement_for_auto":  # the trained judge's where it ran, else the bundle's own
-                metric = "trained_greedy_agreement" if "trained_greedy_agreement" in figures["decoder"] else "greedy_agreement"
-            stricter = min if METRICS[metric][1] == "max" else max
-            graph_limits[metric] = stricter(graph_limits.get(metric, bound), bound)
+    for graph in sorted(reduced, key=list(per_graph).index):
+        graph_limits = _limits(limits[graph], graph, (overrides or {}).get(graph, {}))
         missing = sorted(m for m in graph_limits if m not in figures.get(graph, {}))
         notes += [f"{graph}: {m} has a limit but was not measured (see the notes above)" for m in missing]
-        checks += judge(precision, samples, {graph: figures.get(graph, {})}, graph_limits).checks
+        judgeable = language_judgeable or graph != "decoder"
+        checks += _checks(per_graph[graph], samples, graph, figures.get(graph, {}), graph_limits, BUNDLE, judgeable)
+        if graph == "decoder":
+            for label, found in judges.items():
+                language_limits = {m: v for m, v in graph_limits.items() if m in LANGUAGE_METRICS}
+                checks += _checks(per_graph[graph], samples, graph, found, language_limits, label, True)
     bundle_precision = "+".join(sorted(set(per_graph.values())))
-    return GateReport(bundle_precision, samples, checks, figures, source, notes)
+    proven = {graph: FP32_PROVEN for graph, precision in per_graph.items() if precision == "fp32"}
+    return GateReport(bundle_precision, samples, checks, figures, source, notes, proven)
+
+
+def _limits(profile_limits: dict, graph: str, overrides: dict) -> dict:
+    """The profile's limits of `graph`, tightened by the user's: the stricter of the two wins."""
+    graph_limits = {m: v for m, v in profile_limits.items() if METRICS[m][0] == graph}
+    for metric, bound in overrides.items():
+        stricter = min if METRICS[metric][1] == "max" else max
+        graph_limits[metric] = stricter(graph_limits.get(metric, bound), bound)
+    return graph_limits
+
+
+def _checks(precision: str, samples: int, graph: str, found: dict, graph_limits: dict, judged_on: str,
+            judgeable: bool) -> list[GateCheck]:
+    """A check per limit; a limit whose figure is missing is checked against None (it fails)."""
+    values = {metric: found.get(metric) for metric in graph_limits}
+    return judge(precision, samples, {graph: values}, graph_limits, judged_on=judged_on,
+                 judgeable=lambda g, m: judgeable).checks

@@ -23,8 +23,9 @@ from rtvla_edge.core.scenes import read_image_folder
 from rtvla_edge.models.checkpoint import load_checkpoint
 from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.validate.compare import ParityReport, format_report
-from rtvla_edge.validate.gate_runs import run_gates
+from rtvla_edge.validate.gate_runs import language_trained, run_gates
 from rtvla_edge.validate.gates import GateReport, format_gates
+from rtvla_edge.validate.held_out import held_out_text
 from rtvla_edge.validate.parity_runs import PARITY_TOKENS, bundle_parity, manifest_mismatches
 from rtvla_edge.validate.tolerances import limits_for, reference_profile, tolerance_for
 
@@ -40,17 +41,25 @@ class ValidateResult:
         """What was proven: "parity" (fp32) or "gate" (a reduced precision)."""
         return "gate" if isinstance(self.report, GateReport) else "parity"
 
+    @property
+    def failed(self) -> bool:
+        """Parity failed, or a gate did (a gate that could not judge its model is no failure)."""
+        return self.report.failed if isinstance(self.report, GateReport) else not self.report.passed
+
     def text(self) -> str:
         return format_gates(self.report) if isinstance(self.report, GateReport) else format_report(self.report)
 
 
 def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: str | None = None, samples: int = 4,
                     images: str | Path | None = None, report_path: str | Path | None = None, trusted_keys=None,
-                    tokens: int = PARITY_TOKENS, decoder_judge=None, progress=lambda message: None) -> ValidateResult:
+                    tokens: int = PARITY_TOKENS, text: str | Path | None = None, decoder_judge=None,
+                    progress=lambda message: None) -> ValidateResult:
     """Re-run the proof of an existing bundle against a checkpoint, preprocessing as its manifest says
-    (what the runtime does). decoder_judge: a reduced decoder's trained judge (validate.gate_runs.run_gates)."""
+    (what the runtime does). text: the held-out text of a reduced bundle's language gates (None: the
+    shipped default); decoder_judge: a reduced decoder's trained judges (validate.gate_runs.run_gates)."""
     bundle_dir = Path(bundle_dir)
     report_path = check_report_path(report_path)
+    held_out = held_out_text(text)
     progress(f"verify {bundle_dir}")
     bundle = open_bundle(bundle_dir, trusted_keys)  # hashes first: a tampered file is named before any inference
     if images is not None:
@@ -73,6 +82,7 @@ def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: 
         limits = {graph: limits_for(gate_profile, p) for graph, p in per_graph.items()}
         progress(f"gates ({precision}) on {samples} samples")
         report = run_gates(loaded.model, bundle, per_graph, limits, samples=samples, images=images, tokens=tokens,
+                           text=held_out, language_judgeable=language_trained(loaded.metadata),
                            decoder_judge=decoder_judge, source=gate_profile.name, progress=progress)
     write_report(report_path, {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches})
     return ValidateResult(report, report_path, matches)

@@ -173,7 +173,7 @@ def test_a_quantized_heads_logits_come_straight_from_its_matmul():
     """quantize_decoder lets the 4-bit LM head write `logits` (B, 1, V) itself: no Reshape copies the
     vocabulary-wide row after it, and the logits are bit for bit those of the flatten/unflatten form."""
     from rtvla_edge.exporters.fused_decoder import head_writes_logits
-    from rtvla_edge.quantize.language import quantize_decoder, quantize_weights, symmetric_weights
+    from rtvla_edge.quantize.language import DECODER_RECIPES, quantize_decoder, quantize_weights
 
     decoder = random_decoder(False, True)
     rewritten, _ = quantize_decoder(decoder, 4, max_positions=64)
@@ -181,7 +181,7 @@ def test_a_quantized_heads_logits_come_straight_from_its_matmul():
     assert producer["logits"].op_type == "MatMulNBits"
     assert producer[producer["logits"].input[0]].op_type == "Slice"  # the last position, (B, 1, D)
     plain = fused_decoder_graph(decoder, max_positions=64)
-    quantize_weights(plain, 4, symmetric=symmetric_weights(4))
+    quantize_weights(plain, 4, **DECODER_RECIPES[4])
     graph = {**decoder_spec(decoder.cfg, with_hidden=False).to_json(), "attention": "GroupQueryAttention"}
     logits = []
     for model in (rewritten, plain):

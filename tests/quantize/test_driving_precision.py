@@ -90,9 +90,9 @@ def test_int8_path_stays_within_tolerance_and_the_recipe_reports_what_the_file_c
     path, recipe = int8
     measured = driving_errors(run(tiny_bundle / "driving.onnx", reference), run(path, reference))
     assert measured["path_max_m"] <= TINY_INT8_PATH_TOLERANCE_M
-    assert measured["speed_waypoints_max_m"] <= TINY_INT8_PATH_TOLERANCE_M
-    assert measured["visual_tokens_cosine_min"] >= 0.99
-    for key in ("path_max_m", "path_p99_m", "speed_waypoints_max_m", "visual_tokens_cosine_min"):
+    assert measured["speed_max_m"] <= TINY_INT8_PATH_TOLERANCE_M
+    assert measured["visual_cosine_min"] >= 0.99
+    for key in ("path_max_m", "path_p99_m", "speed_max_m", "visual_cosine_min"):
         assert recipe["errors"][key] == pytest.approx(measured[key], rel=1e-3, abs=1e-6), key
     assert recipe["errors"]["path_p99_m"] <= recipe["errors"]["path_max_m"]
     assert recipe["reference_samples"] == len(reference)
@@ -130,14 +130,14 @@ def test_a_tight_budget_keeps_the_most_sensitive_nodes_fp32_and_records_them(int
 def test_the_budget_is_every_driving_gate_bound_not_the_path_alone(int8, tiny_bundle, manifest, reference, tmp_path):
     """A graph within its path bound but over a speed-waypoint bound is swept too: the gate would refuse it."""
     _, loose = int8
-    limits = {"path_max_m": 10.0, "speed_p99_m": loose["errors"]["speed_waypoints_p99_m"] / 3,
+    limits = {"path_max_m": 10.0, "speed_p99_m": loose["errors"]["speed_p99_m"] / 3,
               "visual_cosine_min": 0.5, "latents_cosine_min": 0.99}  # a resampler bound: not this pass's
     calibration = calibration_feeds(manifest, images_dir=None, samples=8)
     recipe = quantize_driving_int8(tiny_bundle / "driving.onnx", tmp_path / "driving.onnx", calibration,
                                    reference_feeds=reference, limits=limits)
     assert recipe["budget"] == {"path_max_m": 10.0, "speed_p99_m": limits["speed_p99_m"], "visual_cosine_min": 0.5}
     assert recipe["kept_fp32"], "a speed bound below the all-int8 figure must keep some node fp32"
-    assert recipe["errors"]["speed_waypoints_p99_m"] <= BUDGET_SHARE * limits["speed_p99_m"]
+    assert recipe["errors"]["speed_p99_m"] <= BUDGET_SHARE * limits["speed_p99_m"]
 
 
 def test_bad_arguments_are_typed_errors_and_write_nothing(tiny_bundle, reference, tmp_path):
@@ -196,7 +196,7 @@ def test_fp16_keeps_norms_softmax_and_residual_sums_fp32_and_the_path_close(tiny
     assert recipe["kept_fp32_nodes"]["rms_norm"] > 0 and recipe["kept_fp32_nodes"]["residual_add"] == 8  # 2 + 2 blocks x 2
     measured = driving_errors(run(tiny_bundle / "driving.onnx", reference), run(out, reference))
     assert measured["path_max_m"] <= TINY_FP16_PATH_TOLERANCE_M
-    assert measured["visual_tokens_cosine_min"] >= 0.9999
+    assert measured["visual_cosine_min"] >= 0.9999
 
 
 def fp32_tensor_types(model: onnx.ModelProto) -> dict[str, int]:

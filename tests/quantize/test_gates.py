@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from rtvla_edge.core.errors import ProfileError
 from rtvla_edge.core.profiles import load_profile, profile_from_dict
-from rtvla_edge.validate.gates import (GateCheck, divergence_margins, forced_agreement, format_gates,
-                                       greedy_agreement, judge, token_cosine, waypoint_errors)
+from rtvla_edge.validate.gates import (CANNOT_JUDGE, GateCheck, GateReport, NextTokenFigures, divergence_margins,
+                                       format_gates, greedy_agreement, judge, token_cosine, waypoint_errors)
 
 
 def test_greedy_agreement_is_the_matching_prefix_not_the_matching_count():
@@ -31,35 +33,39 @@ def test_divergence_margins_are_the_reference_margins_where_greedy_first_differs
     assert divergence_margins(ref_tokens, ref_logits, ref_tokens) == []
 
 
-def test_forced_agreement_counts_only_positions_with_a_clear_margin():
-    ref = np.zeros((1, 3, 5))
-    ref[0, 0, [0, 1]] = [5.0, 1.0]  # clear: top-1 leads by 4
-    ref[0, 1, [2, 3]] = [1.0, 0.99]  # a near-tie: any rounding may flip it
-    ref[0, 2, [4, 0]] = [3.0, 0.0]  # clear
-    cand = ref.copy()
-    cand[0, 1, 3] = 2.0  # the near-tie flips: not counted
-    cand[0, 2, 0] = 4.0  # a clear position flips: counted
-    result = forced_agreement(ref, cand, clear_margin=0.5)
-    assert result["counted"] == 2 and result["positions"] == 3
-    assert result["agreement"] == pytest.approx(0.5)
-    assert result["all_positions_agreement"] == pytest.approx(1 / 3)
+def test_next_token_figures_are_the_fields_ppl_ratio_kl_and_same_top1():
+    # Position 0: fp32 says 60/40 for ids 0/1, the candidate 30/70; the text's next id is 1.
+    # Position 1: both put all their mass on id 2 (to within 1e-30); the text's next id is 2.
+    p = np.log(np.array([[0.6, 0.4, 1e-30], [1e-30, 1e-30, 1.0]]))
+    q = np.log(np.array([[0.3, 0.7, 1e-30], [1e-30, 1e-30, 1.0]]))
+    stats = NextTokenFigures()
+    stats.add(p[:1], q[:1], np.array([1]))
+    stats.add(p[1:], q[1:], np.array([2]))  # rows may come in several calls
+    figures = stats.figures()
+    kl0 = 0.6 * math.log(0.6 / 0.3) + 0.4 * math.log(0.4 / 0.7)
+    assert figures["kl_mean"] == pytest.approx(kl0 / 2, rel=1e-9)
+    assert figures["kl_p99"] == pytest.approx(float(np.percentile([kl0, 0.0], 99)), rel=1e-9)
+    # NLL of the text: fp32 -ln 0.4 + 0, candidate -ln 0.7 + 0: ppl ratio exp((ln 0.4 - ln 0.7) / 2)
+    assert figures["ppl_ratio"] == pytest.approx(math.sqrt(0.4 / 0.7), rel=1e-9)
+    assert figures["same_top1"] == pytest.approx(0.5)  # position 0: fp32 picks id 0, the candidate id 1
+    assert figures["positions"] == 2 and figures["reference_ppl"] == pytest.approx(math.sqrt(1 / 0.4), rel=1e-9)
+    same = NextTokenFigures()
+    same.add(p, p, np.array([1, 2]))
+    assert same.figures()["kl_mean"] == 0.0 and same.figures()["ppl_ratio"] == 1.0
 
 
-def test_forced_agreement_with_nothing_clear_is_no_evidence_and_fails_its_gate():
-    ref = np.zeros((1, 2, 4))
-    result = forced_agreement(ref, ref, clear_margin=1.0)
-    assert result["agreement"] is None and result["counted"] == 0
-    check = GateCheck("decoder", "forced_agreement", result["agreement"], 0.5, "min")
-    assert not check.passed and "could not be measured" in check.describe()
-
-
-def test_waypoint_errors_are_point_distances_in_metres():
+def test_waypoint_errors_are_point_distances_in_metres_and_relative_to_the_plans_extent():
     ref = np.zeros((2, 3, 2))
+    ref[0, :, 0] = [2.0, 5.0, 10.0]  # a 10 m plan
+    ref[1, :, 0] = [0.1, 0.2, 0.3]  # a 0.3 m plan: judged against the 1 m floor
     cand = ref.copy()
-    cand[1, 2] = [3.0, 4.0]  # one point 5 m off
+    cand[0, 2] += [0.0, 0.5]  # 0.5 m off at the far end of 10 m: 5%
+    cand[1, 1] += [0.3, 0.4]  # 0.5 m off on a stopped car's plan: 50% of the 1 m floor
     errors = waypoint_errors(ref, cand)
-    assert errors["max_m"] == pytest.approx(5.0)
-    assert 0 < errors["p99_m"] < 5.0
+    assert errors["max_m"] == pytest.approx(0.5) and errors["extent_m"] == pytest.approx(10.0)
+    assert errors["max_rel"] == pytest.approx(0.5)
+    only_far = waypoint_errors(ref[:1], cand[:1])
+    assert only_far["max_rel"] == pytest.approx(0.05) and 0 < only_far["p99_rel"] < 0.05
 
 
 def test_token_cosine():
@@ -69,30 +75,61 @@ def test_token_cosine():
 
 
 def test_a_failing_gate_names_graph_metric_and_margin():
-    report = judge("int8", 4, {"driving": {"path_max_m": 0.3, "path_p99_m": 0.01}, "decoder": {"forced_agreement": 0.95}},
-                   {"path_max_m": 0.25, "path_p99_m": 0.15, "forced_agreement": 0.9, "clear_margin": 0.1})
-    assert not report.passed
+    report = judge("int8", 4, {"driving": {"path_max_m": 0.3, "path_p99_m": 0.01}, "decoder": {"kl_mean": 0.001}},
+                   {"path_max_m": 0.25, "path_p99_m": 0.15, "kl_mean": 0.002})
+    assert report.failed and report.passed is False
     assert report.failures() == ["driving: path_max_m = 0.3, needs <= 0.25 (fails by 0.05)"]
-    assert [c.metric for c in report.checks] == ["path_max_m", "path_p99_m", "forced_agreement"]  # settings skipped
+    assert [c.metric for c in report.checks] == ["path_max_m", "path_p99_m", "kl_mean"]
     assert report.graph_gate("decoder")["passed"] is True
     assert "FAIL: driving: path_max_m" in format_gates(report)
 
 
-def test_builtin_profiles_carry_gates_for_every_reduced_precision():
-    for name in ("rtvla-tiny", "rtvla-small"):
+def test_a_model_that_cannot_be_judged_gets_no_pass_and_no_failure():
+    report = judge("int4", 2, {"driving": {"path_max_m": 0.1}, "decoder": {"kl_mean": 0.9}},
+                   {"path_max_m": 0.25, "kl_mean": 0.05}, judgeable=lambda graph, metric: graph != "decoder")
+    decoder = next(c for c in report.checks if c.graph == "decoder")
+    assert decoder.passed is None and decoder.to_json()["passed"] is None and decoder.value == 0.9
+    assert "cannot judge" in decoder.describe()
+    assert report.passed is None and not report.failed and report.failures() == []
+    assert report.graph_passed("driving") is True and report.graph_passed("decoder") is None
+    assert format_gates(report).splitlines()[-1].startswith("NOT JUDGED")
+    assert CANNOT_JUDGE == "untrained weights: the language gate cannot judge this model"
+
+
+def test_a_figure_that_could_not_be_measured_fails_its_check():
+    check = GateCheck("decoder", "kl_mean", None, 0.05, "max", judged_on="SmolLM2-135M as imported")
+    assert check.passed is False and "could not be measured" in check.describe()
+    assert GateReport("int4", 1, [check]).failed
+    assert GateCheck("decoder", "kl_mean", None, 0.05, "max", judgeable=False).passed is None
+
+
+def test_an_fp32_graph_without_checks_is_proven_only_when_said_so():
+    report = GateReport("int8+fp32", 1, [], proven={"resampler": "fp32: proven by parity"})
+    assert report.graph_passed("resampler") is True and report.graph_passed("decoder") is None
+    assert report.graph_gate("resampler")["proven"] == "fp32: proven by parity"
+
+
+def test_every_student_profile_carries_the_student_gates_with_its_own_overrides():
+    for name in ("rtvla-tiny", "rtvla-small", "rtvla-smollm2"):
         profile = load_profile(name)
         assert sorted(profile.gates) == ["fp16", "int4", "int8"]
-        assert profile.gate_limits("int8")["path_max_m"] > 0
+        assert profile.gate_limits("int8")["kl_mean"] == 0.002 and profile.gate_limits("int4")["same_top1"] == 0.9
+        assert profile.gate_limits("int8")["path_max_rel"] == 0.05
+    custom = profile_from_dict({"model": _tiny_model(), "gates": {"int8": {"path_max_m": 0.1}}}, "test", "t")
+    assert custom.gate_limits("int8")["path_max_m"] == 0.1 and custom.gate_limits("int8")["kl_mean"] == 0.002
+    assert load_profile("simlingo-tiny").gates == {}  # a teacher ships at fp32
 
 
 def test_profile_gate_errors_are_typed():
     base = {"model": _tiny_model()}
-    with pytest.raises(ProfileError, match=r"\[gates.int8\] has unknown metrics \['path_error'\]"):
-        profile_from_dict({**base, "gates": {"int8": {"path_error": 1.0}}}, "test", "t")
+    with pytest.raises(ProfileError, match=r"\[gates.int8\] has unknown metrics \['forced_agreement'\]"):
+        profile_from_dict({**base, "gates": {"int8": {"forced_agreement": 0.9}}}, "test", "t")
     with pytest.raises(ProfileError, match=r"\[gates.int3\] must be one of"):
         profile_from_dict({**base, "gates": {"int3": {}}}, "test", "t")
-    with pytest.raises(ProfileError, match=r"no \[gates.int8\] limits"):
-        profile_from_dict(base, "test", "t").gate_limits("int8")
+    with pytest.raises(ProfileError, match=r"\[gates.int8\] limits must be numbers, found \{'kl_mean': '0.1'\}"):
+        profile_from_dict({**base, "gates": {"int8": {"kl_mean": "0.1"}}}, "test", "t")
+    with pytest.raises(ProfileError, match=r"no \[gates.fp16\] limits"):
+        load_profile("simlingo-tiny").gate_limits("fp16")
 
 
 def _tiny_model() -> dict:

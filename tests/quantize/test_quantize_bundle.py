@@ -1,8 +1,9 @@
 """Reduced-precision bundles end to end on the tiny student: derive, manifest, metadata, validate,
 profile side by side, and every bad input as a typed error with nothing left behind.
 
-The tiny student's decoder is random (its gates are loose floors); the trained-decoder judge is
-switched off here (--no-trained-judge) and exercised by benchmarks/precision.py.
+The tiny student's decoder is random: its language figures are reported and cannot be judged
+(passed null); the trained-decoder judge is switched off here (--no-trained-judge) and run by
+tests/quantize/test_trained_judge.py.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import pytest
 from click.testing import CliRunner
 
 from rtvla_edge.cli import EXIT_ERROR, EXIT_OK, EXIT_PARITY, EXIT_USAGE, main
+from tests.conftest import SHARED_TOKENIZER
 
 CALIBRATION = ("--calibration-samples", "4")
 
@@ -28,8 +30,9 @@ def int4_bundle(tiny_ckpt, tmp_path_factory):
     """`export --precision int4` straight from the checkpoint (the fp32 bundle is made and proven on the way)."""
     parent = tmp_path_factory.mktemp("int4")
     out = parent / "tiny-int4"
+    tokenizer = ("--tokenizer", SHARED_TOKENIZER) if SHARED_TOKENIZER.is_file() else ()  # encodes the held-out text
     result = run("export", tiny_ckpt, "-o", out, "--precision", "int4", "--samples", 2, "--no-trained-judge",
-                 *CALIBRATION, "--json")
+                 *CALIBRATION, *tokenizer, "--json")
     assert result.exit_code == EXIT_OK, result.output
     assert [p.name for p in parent.iterdir()] == ["tiny-int4"]  # the fp32 staging bundle is gone
     return out, json.loads(result.stdout)
@@ -50,9 +53,16 @@ def test_int4_bundle_manifest_records_precision_recipe_calibration_and_gates(int
     assert calibration["kind"] == "synthetic" and calibration["samples"] == 4 and len(calibration["sha256"]) == 64
     for name in ("driving", "resampler", "decoder"):
         gate = manifest["parity"]["gates"][name]
-        assert gate["passed"] is True and gate["checks"]
+        assert gate["passed"] is (None if name == "decoder" else True) and gate["checks"]
         props = {p.key: p.value for p in onnx.load(str(out / graphs[name]["file"])).metadata_props}
         assert props["rtvla_edge.precision"] == graphs[name]["precision"]
+    assert manifest["parity"]["passed"] is None  # nothing failed, and the untrained decoder was not judged
+    entries = manifest["parity"]["checks"]
+    assert entries == json.loads((out / "gates.json").read_text())["checks"]  # the same entries, both places
+    assert {tuple(sorted(e)) for e in entries} == {("graph", "judged_on", "limit", "margin", "metric", "passed", "side",
+                                                    "value")}
+    assert {e["passed"] for e in entries if e["graph"] == "decoder"} == {None}
+    assert manifest["parity"]["text"]["source"] == "the shipped default (texts/held-out.txt)"
     assert manifest["derived_from"]["precision"] == "fp32"
     assert (out / "gates.json").is_file() and "gates.json" in manifest["files"]
     # graph I/O is the fp32 bundle's: the same runners drive it; an fp32 bundle records fp32 per graph.
@@ -88,8 +98,18 @@ def test_validate_applies_the_bundles_own_gates(int4_bundle, tiny_ckpt):
     result = run("validate", int4_bundle[0], "--ckpt", tiny_ckpt, "--samples", 2, "--no-trained-judge", "--json")
     assert result.exit_code == EXIT_OK, result.output
     data = json.loads(result.stdout)
-    assert data["passed"] and data["precision"] == "int4+int8"
-    assert {c["metric"] for c in data["checks"]} >= {"path_max_m", "visual_cosine_min", "forced_agreement"}
+    assert data["passed"] is None and data["precision"] == "int4+int8"  # an untrained decoder: not judged
+    assert {c["metric"] for c in data["checks"]} >= {"path_max_m", "path_max_rel", "visual_cosine_min", "kl_mean",
+                                                     "same_top1", "ppl_ratio"}
+    decoder = [c for c in data["checks"] if c["graph"] == "decoder"]
+    assert decoder and all(c["passed"] is None for c in decoder)
+    if SHARED_TOKENIZER.is_file():  # the bundle can encode the held-out text: its figures are measured
+        assert all(c["value"] is not None for c in decoder)
+    assert all(c["passed"] is True for c in data["checks"] if c["graph"] != "decoder")
+    assert any("untrained weights: the language gate cannot judge this model" in n for n in data["notes"])
+    text = run("validate", int4_bundle[0], "--ckpt", tiny_ckpt, "--samples", 2, "--no-trained-judge")
+    assert text.exit_code == EXIT_OK and "n/j  decoder: kl_mean" in text.stdout
+    assert text.stdout.rstrip().endswith("NOT JUDGED (nothing failed; see n/j above)")
 
 
 def test_a_failed_gate_exits_3_names_graph_metric_margin_and_leaves_no_bundle(tiny_bundle, tiny_ckpt, tmp_path):
@@ -98,7 +118,7 @@ def test_a_failed_gate_exits_3_names_graph_metric_margin_and_leaves_no_bundle(ti
 
     text = (resources.files("rtvla_edge") / "profiles" / "rtvla-tiny.toml").read_text()
     strict = tmp_path / "strict.toml"
-    strict.write_text(text.replace("[gates.int8]\npath_max_m = 0.25", "[gates.int8]\npath_max_m = 1e-9"))
+    strict.write_text(text + "\n[gates.int8]\npath_max_m = 1e-9\n")  # over the student gates, metric by metric
     assert tomllib.loads(strict.read_text())["gates"]["int8"]["path_max_m"] == 1e-9
     out = tmp_path / "int8"
     result = run("quantize", tiny_bundle, "-o", out, "--precision", "int8", "--ckpt", tiny_ckpt, "--profile", strict,
@@ -185,19 +205,24 @@ def test_auto_keeps_per_graph_the_fastest_precision_that_passes_and_prints_its_t
     assert result.exit_code == EXIT_OK, result.output
     data = json.loads(result.stdout)
     table = data["auto"]
-    assert "precision auto: per graph, the fastest that passes (driving: path_max_m 0.05)" in result.stderr
+    assert "precision auto: per graph, the fastest that passes its gates (driving: path_max_m 0.05)" in result.stderr
     for graph, chosen in table["choice"].items():
         rows = [r for r in table["rows"] if r["graph"] == graph]
         assert {r["precision"] for r in rows} >= {"fp32", "int8"}
-        passing = [r for r in rows if r["passes"]]
-        assert chosen == min(passing, key=lambda r: r["ms"])["precision"]
+        passing = [r for r in rows if r["verdict"] is True]
+        assert chosen == (min(passing, key=lambda r: r["ms"])["precision"] if passing else "fp32")
         assert [r["precision"] for r in rows if r["chosen"]] == [chosen]
         if chosen != "fp32":  # the measured candidate's graph is built into the bundle, not converted again
             assert f"{graph}: reused from " in result.stderr, result.stderr
     assert "not reused" not in result.stderr
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["precision"] == "auto" and manifest["graph_precisions"] == table["choice"]
-    assert manifest["parity"]["gates"]["driving"]["checks"]["path_max_m"]["limit"] <= 0.05  # the user's bound applied
+    path = next(c for c in manifest["parity"]["gates"]["driving"]["checks"] if c["metric"] == "path_max_m")
+    assert path["limit"] <= 0.05  # the user's bound applied
+    # An untrained decoder cannot be judged, and with the trained judge off nothing judged its recipe:
+    # auto keeps it fp32 and says why.
+    assert table["choice"]["decoder"] == "fp32"
+    assert "not chosen: cannot judge (decoder: ppl_ratio = " in result.stderr
 
 
 def test_int4_reuses_an_int8_derivations_driving_graph_and_resampler(tiny_bundle, tiny_ckpt, tmp_path):
@@ -217,7 +242,7 @@ def test_int4_reuses_an_int8_derivations_driving_graph_and_resampler(tiny_bundle
         ours, theirs = onnx.load(int4 / f"{graph}.onnx"), onnx.load(int8 / f"{graph}.onnx")
         assert [t.raw_data for t in ours.graph.initializer] == [t.raw_data for t in theirs.graph.initializer]
         assert manifest["graphs"][graph]["recipe"] == source["graphs"][graph]["recipe"]
-    assert manifest["parity"]["passed"] and manifest["graphs"]["decoder"]["precision"] == "int4"
+    assert manifest["parity"]["passed"] is not False and manifest["graphs"]["decoder"]["precision"] == "int4"
     other = run("quantize", tiny_bundle, "-o", tmp_path / "int4b", "--precision", "int4", *common[:-2],
                 "--calibration-samples", 3, "--reuse-graphs", int8)
     assert other.exit_code == EXIT_OK

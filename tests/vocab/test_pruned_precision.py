@@ -52,5 +52,8 @@ def test_int4_pruned_commentary_is_real_kept_ids_and_gated_against_the_restricte
     restricted = student.explain(visual_tokens, PARITY_TOKENS, stop_ids=(), keep_ids=torch.tensor(vocab.ids)).tokens
     expected = greedy_agreement(restricted.numpy(), tokens)
     assert int4.gates.figures["decoder"]["greedy_agreement"] == pytest.approx(expected)
-    assert int4.gates.figures["decoder"]["forced_positions"] == SAMPLES * PARITY_TOKENS
-    assert np.isfinite(int4.gates.figures["decoder"]["forced_agreement"])
+    decoder = int4.gates.figures["decoder"]
+    # The held-out text, teacher-forced through the pruned decoder against the restricted fp32 head:
+    # every kept token of the text is a position; those outside the vocabulary are counted, not hidden.
+    assert decoder["positions"] > 0 and decoder["text_tokens_dropped"] >= 0
+    assert np.isfinite(decoder["kl_mean"]) and 0 <= decoder["same_top1"] <= 1
