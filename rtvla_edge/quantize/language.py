@@ -179,10 +179,14 @@ def _matmul_nbits(model: onnx.ModelProto, quantizer_class, config, exclude=()) -
 
 DECODER_LAYOUT = "fused: GroupQueryAttention, SkipSimplifiedLayerNormalization"
 # The fused decoder's recipe per bit width (quantize_weights' options), chosen from the front that
-# benchmarks/language_front.py measures on the trained judges (README, "The language recipe").
+# benchmarks/language_front.py measures on the trained judges (README, "The language recipe front").
+# At 4 bits, zero points and the q/k/v and down projections at 8 bits: on SmolLM2-135M (as imported /
+# off its grid) mean KL 0.137 / 0.146 against 0.351 / 0.419 for symmetric 4-bit everywhere, for 5% more
+# bytes (rtvla-small's decoder 65.1 vs 60.2 MB) and no measurable time per token. Neither meets the
+# int4 gate (kl_mean <= 0.05): the gates then keep such a decoder out of a shipped bundle.
 DECODER_RECIPES = {
     8: {"symmetric": False},
-    4: {"symmetric": True},
+    4: {"symmetric": False, "eight_bit": ("qkv_proj", "down_proj")},
 }
 
 
