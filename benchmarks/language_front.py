@@ -7,6 +7,8 @@ For each candidate recipe (quantize_weights' options at 8 or 4 bits, `RECIPES` b
 1. Quality: `quantize.judge.measure_recipe` on both judges: teacher-forced over the shipped held-out
    text (ppl_ratio, kl_mean, kl_p99, same_top1 over every position) and greedy agreement, against
    the judge's own fp32 in torch.
+   Beside them, onnxruntime-genai's int4 of the same judges (its model builder's CPU default,
+   benchmarks/_genai_judge.py), when onnxruntime-genai and transformers are installed.
 2. Cost on the student a car runs: rtvla-small's decoder (seeded init, the benchmarks' cached
    checkpoint) built with the recipe: the graph's bytes and ms per token of a 64-token greedy
    decode after a 47-position prefix (latents + prompt), interleaved round by round across recipes,
@@ -57,6 +59,22 @@ def quality(text) -> dict:
             progress(f"{label}: {name}")
             figures = measure_recipe(decoder, tokenizer_json, f"int{bits}", text, 32, recipe=dict(options))
             found.setdefault(name, {})[label] = {k: figures[k] for k in QUALITY}
+    return found
+
+
+def genai_quality(text, directory: Path) -> dict:
+    """onnxruntime-genai's int4 on the same judges (benchmarks/_genai_judge.py), or why not."""
+    import _genai_judge
+    from tokenizers import Tokenizer
+
+    from rtvla_edge.quantize.judge import JUDGES, gguf_path, judge_decoder
+
+    found = {}
+    for label in JUDGES:
+        decoder, tokenizer_json = judge_decoder(gguf_path(), label)
+        ids = np.asarray(Tokenizer.from_str(tokenizer_json).encode(text.text, add_special_tokens=False).ids, np.int64)
+        progress(f"{label}: onnxruntime-genai int4")
+        found[label] = _genai_judge.figures(decoder, ids, directory / label.split()[-1])
     return found
 
 
@@ -132,6 +150,7 @@ def main() -> None:
     text = held_out_text()
     judged = quality(text)
     with tempfile.TemporaryDirectory() as tmp:
+        genai = genai_quality(text, Path(tmp))
         graphs = student_graphs(Path(tmp))
         sizes = {name: path.stat().st_size for name, path in graphs.items()}
         ms = decode_ms(graphs, args.rounds, args.threads)
@@ -139,7 +158,8 @@ def main() -> None:
              "student_ms_per_token": ms[name], "judges": judged[name],
              "fails": gate_verdicts(RECIPES[name][0], judged[name])} for name in RECIPES]
     record = {"stamp": stamp(threads=args.threads, providers=["CPUExecutionProvider"], precision="int8/int4",
-                             int8_path=cpu_int8_support()["int8_fast_path"], text=text.describe()), "rows": rows}
+                             int8_path=cpu_int8_support()["int8_fast_path"], text=text.describe()), "rows": rows,
+              "genai_int4": genai}
     lines = [format_stamp(record["stamp"]), "",
              "recipe                                    MB    ms/tok | judge          ppl_ratio  kl_mean  kl_p99  "
              "same_top1 greedy | fails its gate"]
@@ -151,6 +171,16 @@ def main() -> None:
             lines.append(f"{head} | {judge_name:<13} {figures['ppl_ratio']:9.4f} {figures['kl_mean']:8.4f} "
                          f"{figures['kl_p99']:7.4f} {figures['same_top1']:9.4f} {figures['greedy_agreement']:6.3f} | "
                          f"{', '.join(row['fails'][label]) or 'passes'}")
+    for i, (label, figures) in enumerate(genai.items()):
+        head = f"{'onnxruntime-genai int4 (its CPU default)':<40} {'-':>6} {'-':>7}" if i == 0 else " " * 55
+        judge_name = "as imported" if "imported" in label else "off-grid"
+        if "not measured" in figures:
+            lines.append(f"{head} | {judge_name:<13} not measured: {figures['not measured']}")
+            continue
+        verdict = [m for m, limit in load_profile("rtvla-small").gate_limits("int4").items() if m in figures
+                   and m in QUALITY and (figures[m] > limit if METRICS[m][1] == "max" else figures[m] < limit)]
+        lines.append(f"{head} | {judge_name:<13} {figures['ppl_ratio']:9.4f} {figures['kl_mean']:8.4f} "
+                     f"{figures['kl_p99']:7.4f} {figures['same_top1']:9.4f} {'-':>6} | {', '.join(verdict) or 'passes'}")
     text_out = "\n".join(lines)
     print(json.dumps(record, indent=2) if args.json else text_out)
     kind = record["stamp"]["int8_path"]  # amx | vnni | avx2 ...: one result file per CPU kind met

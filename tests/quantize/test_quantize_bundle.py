@@ -217,8 +217,11 @@ def test_auto_keeps_per_graph_the_fastest_precision_that_passes_and_prints_its_t
     assert "not reused" not in result.stderr
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["precision"] == "auto" and manifest["graph_precisions"] == table["choice"]
-    path = next(c for c in manifest["parity"]["gates"]["driving"]["checks"] if c["metric"] == "path_max_m")
-    assert path["limit"] <= 0.05  # the user's bound applied
+    driving = manifest["parity"]["gates"]["driving"]
+    if table["choice"]["driving"] == "fp32":  # the tiny graph may run faster unquantized: proven at export
+        assert driving["passed"] is True and driving["checks"] == [] and driving["proven"].startswith("fp32")
+    else:
+        assert next(c for c in driving["checks"] if c["metric"] == "path_max_m")["limit"] <= 0.05  # the user's bound
     # An untrained decoder cannot be judged, and with the trained judge off nothing judged its recipe:
     # auto keeps it fp32 and says why.
     assert table["choice"]["decoder"] == "fp32"
