@@ -17,8 +17,11 @@ from pathlib import Path
 import numpy as np
 
 
-def hf_folder(decoder, directory: Path) -> Path:
-    """`decoder` (rtvla_edge.models.decoder.Decoder, tied embeddings) as a LlamaForCausalLM folder."""
+def hf_folder(decoder, tokenizer_json: str, directory: Path) -> Path:
+    """`decoder` (rtvla_edge.models.decoder.Decoder, tied embeddings) and its tokenizer as a
+    LlamaForCausalLM folder (genai's builder reads the tokenizer too)."""
+    import json
+
     from transformers import LlamaConfig, LlamaForCausalLM
 
     t = decoder.cfg.transformer
@@ -34,22 +37,24 @@ def hf_folder(decoder, directory: Path) -> Path:
         raise RuntimeError(f"Llama layout mismatch: missing {missing}, unexpected {unexpected}")
     model.tie_weights()
     model.save_pretrained(directory)
+    (directory / "tokenizer.json").write_text(tokenizer_json)
+    (directory / "tokenizer_config.json").write_text(json.dumps({"tokenizer_class": "PreTrainedTokenizerFast"}))
     return directory
 
 
-def build_int4(decoder, directory: Path) -> Path:
+def build_int4(decoder, tokenizer_json: str, directory: Path) -> Path:
     import onnxruntime_genai
 
     out = directory / "genai-int4"
     builder = Path(onnxruntime_genai.__file__).parent / "models" / "builder.py"
     with open(directory / "genai-build.log", "w") as log:  # the builder narrates every node
-        subprocess.run([sys.executable, str(builder), "-i", str(hf_folder(decoder, directory / "hf")), "-o", str(out),
+        subprocess.run([sys.executable, str(builder), "-i", str(hf_folder(decoder, tokenizer_json, directory / "hf")), "-o", str(out),
                         "-p", "int4", "-e", "cpu", "-c", str(directory / "cache")], check=True, stdout=log, stderr=log,
                        cwd=builder.parent)
     return out / "model.onnx"
 
 
-def figures(decoder, ids: np.ndarray, directory: Path, threads: int = 2) -> dict:
+def figures(decoder, tokenizer_json: str, ids: np.ndarray, directory: Path, threads: int = 2) -> dict:
     """The field's figures of genai's int4 graph of `decoder` over `ids`, or {"not measured": why}."""
     try:
         import onnxruntime as ort
@@ -57,7 +62,7 @@ def figures(decoder, ids: np.ndarray, directory: Path, threads: int = 2) -> dict
 
         from rtvla_edge.validate.gates import NextTokenFigures
 
-        path = build_int4(decoder, directory)
+        path = build_int4(decoder, tokenizer_json, directory)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])

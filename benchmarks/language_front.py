@@ -74,7 +74,7 @@ def genai_quality(text, directory: Path) -> dict:
         decoder, tokenizer_json = judge_decoder(gguf_path(), label)
         ids = np.asarray(Tokenizer.from_str(tokenizer_json).encode(text.text, add_special_tokens=False).ids, np.int64)
         progress(f"{label}: onnxruntime-genai int4")
-        found[label] = _genai_judge.figures(decoder, ids, directory / label.split()[-1])
+        found[label] = _genai_judge.figures(decoder, tokenizer_json, ids, directory / label.split()[-1])
     return found
 
 
