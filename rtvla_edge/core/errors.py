@@ -151,6 +151,11 @@ class AgentConfigError(InputError, FileFormatError):
     """The CARLA agent's config file (.json / .toml) is unreadable or holds an option of the wrong type."""
 
 
+class HeldOutTextError(InputError, FileFormatError):
+    """The held-out text the language gates are measured on (`--text FILE`) is not a regular file,
+    over its cap, not UTF-8, empty, or too short to hold one next-token prediction."""
+
+
 class ProviderError(RtvlaError):
     """A requested onnxruntime execution provider is unavailable or did not load."""
 
