@@ -46,6 +46,7 @@ def build_int4(decoder, tokenizer_json: str, directory: Path) -> Path:
     import onnxruntime_genai
 
     out = directory / "genai-int4"
+    directory.mkdir(parents=True, exist_ok=True)
     builder = Path(onnxruntime_genai.__file__).parent / "models" / "builder.py"
     with open(directory / "genai-build.log", "w") as log:  # the builder narrates every node
         subprocess.run([sys.executable, str(builder), "-i", str(hf_folder(decoder, tokenizer_json, directory / "hf")), "-o", str(out),
