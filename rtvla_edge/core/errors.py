@@ -157,7 +157,16 @@ class HeldOutTextError(InputError, FileFormatError):
 
 
 class ProviderError(RtvlaError):
-    """A requested onnxruntime execution provider is unavailable or did not load."""
+    """A requested execution provider or backend (onnxruntime's, OpenVINO) is unavailable or did not load."""
+
+
+class BackendUnavailableError(ProviderError):
+    """A requested backend's package is not installed or not importable (e.g. `openvino`)."""
+
+
+class BackendUnsupportedError(ProviderError):
+    """A requested backend cannot run this graph: it failed to compile it, or the runner needs a
+    feature only onnxruntime has (the KV decoder steps through onnxruntime's IO binding)."""
 
 
 class LogFormatError(FileFormatError):

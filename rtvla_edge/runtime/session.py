@@ -1,9 +1,15 @@
-"""onnxruntime sessions with an explicit provider policy and latency-oriented options.
+"""Sessions with an explicit provider policy and latency-oriented options: onnxruntime's, or
+OpenVINO's runtime behind the same interface (`openvino`, runtime/openvino_backend.py).
 
 onnxruntime quietly runs on the CPU when a requested CUDA or TensorRT provider fails to load (a
 missing libcudnn is a warning in its log, not an error). Here the providers actually in use are
 compared with those asked for after the session opens: a miss is a `ProviderError`, or, only when
 the caller allowed it, a downgrade that is logged and recorded in `SessionStatus`.
+
+`openvino` is a backend rather than an onnxruntime provider: it takes a whole graph or none, so it
+may only come first, and only `cpu` may follow it, as where a graph goes when OpenVINO cannot take
+it and the caller allowed a downgrade. `SessionStatus` records which backend and device ran each
+graph, and at which precision the backend compiled it.
 """
 
 from __future__ import annotations
@@ -12,12 +18,16 @@ import dataclasses
 import logging
 import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import onnxruntime as ort
 
-from rtvla_edge.core.errors import BundleError, ProviderError
+from rtvla_edge.core.errors import BackendUnavailableError, BackendUnsupportedError, BundleError, ProviderError
+from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.runtime import denormals
 from rtvla_edge.runtime.cpu import check_int8_weights_fit
+from rtvla_edge.runtime.openvino_backend import NAME as OPENVINO
+from rtvla_edge.runtime.openvino_backend import open_openvino
 
 log = logging.getLogger("rtvla_edge.runtime")
 
@@ -27,15 +37,23 @@ PROVIDERS = {
     "cpu": "CPUExecutionProvider",
     "cuda": "CUDAExecutionProvider",
     "tensorrt": "TensorrtExecutionProvider",
+    "openvino": OPENVINO,
 }
 
 
 @dataclass(frozen=True)
 class SessionStatus:
-    requested: tuple[str, ...]  # onnxruntime provider names, in priority order
+    requested: tuple[str, ...]  # provider names (onnxruntime's, or "OpenVINO"), in priority order
     in_use: tuple[str, ...]
     downgraded: bool = False
     reason: str = ""
+    graph: str = ""  # the bundle graph's name, where the session was opened by open_graph
+    backend: str = "onnxruntime"  # what ran the graph: "onnxruntime" | "openvino"
+    device: str = "cpu"  # onnxruntime: the alias of its first provider in use; OpenVINO: "CPU (<its name>)"
+    precision: str = ""  # the precision the backend compiled for, where it reports one (OpenVINO: f32, bf16)
+
+    def to_json(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
 
 
 @dataclass(frozen=True)
@@ -65,7 +83,10 @@ class SessionConfig:
     # 116.0 ms with onnxruntime's flag alone and 105.0 with both (benchmarks/denormal_threads.py).
     # Values below 1.2e-38 become 0, so it cannot move a parity figure: on by default.
     flush_denormals: bool = True
-    provider_options: dict = field(default_factory=dict)  # {"cuda": {...}, "tensorrt": {...}}
+    provider_options: dict = field(default_factory=dict)  # {"cuda": {...}, "tensorrt": {...}, "openvino": {...}}
+    # Providers for one graph by name, over `providers` (a target's [graph_providers]): how a target
+    # puts the KV decoder on onnxruntime while the other graphs run on OpenVINO, by plan, not as a downgrade.
+    graph_providers: dict = field(default_factory=dict)  # {"decoder": ("cpu",)}
     enable_profiling: bool = False
     profile_prefix: str = ""
 
@@ -79,7 +100,7 @@ def one_shot(config: SessionConfig) -> SessionConfig:
 
 
 def resolve_providers(requested: tuple[str, ...] | list[str] | str) -> tuple[str, ...]:
-    """Aliases (`cpu`, `cuda`, `tensorrt`) or onnxruntime names -> onnxruntime names."""
+    """Aliases (`cpu`, `cuda`, `tensorrt`, `openvino`) or onnxruntime names -> provider names."""
     if isinstance(requested, str):
         requested = (requested,)
     names = []
@@ -92,7 +113,10 @@ def resolve_providers(requested: tuple[str, ...] | list[str] | str) -> tuple[str
             )
         names.append(name)
     if not names:
-        raise ProviderError("no provider requested: expected at least one of cpu, cuda, tensorrt")
+        raise ProviderError(f"no provider requested: expected at least one of {sorted(PROVIDERS)}")
+    if OPENVINO in names and names not in ([OPENVINO], [OPENVINO, PROVIDERS["cpu"]]):
+        raise ProviderError(f"providers {list(requested)}: openvino runs whole graphs, so it comes first and only "
+                            f"cpu may follow it (where a graph goes on a downgrade); expected openvino or openvino,cpu")
     return tuple(names)
 
 
@@ -126,13 +150,26 @@ def session_options(config: SessionConfig) -> ort.SessionOptions:
 
 
 def open_graph(bundle, name: str, config: SessionConfig) -> tuple[ort.InferenceSession, SessionStatus]:
-    """A session on graph `name` of an opened bundle, once its recipe is known to run right on this
-    CPU (an int8 graph whose weights this CPU's kernels would saturate is refused, runtime/cpu.py)."""
-    if resolve_providers(config.providers)[0] == "CPUExecutionProvider":
+    """A session on graph `name` of an opened bundle, on the providers `config` names for it, once its
+    recipe is known to run right on this CPU (an int8 graph whose weights this CPU's kernels would
+    saturate is refused, runtime/cpu.py)."""
+    config = dataclasses.replace(config, providers=tuple(config.graph_providers.get(name, config.providers)))
+    requested = resolve_providers(config.providers)
+    graph = bundle.graphs[name]
+    if requested[0] == OPENVINO and any(t.name.startswith("past_key_values.") for t in graph.inputs):
+        reason = (f"graph {name!r} takes a KV cache, and the KV decoder steps it through onnxruntime's IO binding "
+                  f"and OrtValues (runtime/kv_decoder.py), which the OpenVINO backend does not offer")
+        if not config.allow_downgrade:
+            raise BackendUnsupportedError(f"bundle {bundle.root}: {reason}; run it on onnxruntime (a target's "
+                                          f"[graph_providers] {name} = [\"cpu\"]) or allow a downgrade")
         check_int8_weights_fit(name, bundle.manifest["graphs"][name], bundle.root)
-    session, status = open_session(bundle.path(name), config)
-    check_graph_io(session, bundle.graphs[name], bundle.root)
-    return session, status
+        session, status = _downgrade(bundle.path(name), config, requested, reason)
+    else:
+        if requested[0] == "CPUExecutionProvider":
+            check_int8_weights_fit(name, bundle.manifest["graphs"][name], bundle.root)
+        session, status = open_session(bundle.path(name), config, sha256=bundle.manifest["files"][graph.file])
+    check_graph_io(session, graph, bundle.root)
+    return session, dataclasses.replace(status, graph=name)
 
 
 def check_graph_io(session: ort.InferenceSession, graph, root) -> None:
@@ -162,8 +199,12 @@ def check_graph_io(session: ort.InferenceSession, graph, root) -> None:
                     f"{tensor.dtype} {list(tensor.shape)}, the graph {dtype} {list(shape)}")
 
 
-def open_session(path, config: SessionConfig) -> tuple[ort.InferenceSession, SessionStatus]:
+def open_session(path, config: SessionConfig, sha256: str | None = None) -> tuple[ort.InferenceSession, SessionStatus]:
+    """A session on the graph at `path`. `sha256`: the graph's, where a verified manifest gave it (it
+    names OpenVINO's compiled-model cache; without it the file is hashed)."""
     requested = resolve_providers(config.providers)
+    if requested[0] == OPENVINO:
+        return _open_openvino(path, config, requested, sha256)
     available = ort.get_available_providers()
     missing = [p for p in requested if p not in available]
     if missing and not config.allow_downgrade:
@@ -186,5 +227,28 @@ def open_session(path, config: SessionConfig) -> tuple[ort.InferenceSession, Ses
         if not config.allow_downgrade:
             raise ProviderError(f"{path}: {reason}")
         log.warning("provider downgrade for %s: %s", path, reason)
-        return session, SessionStatus(requested, in_use, downgraded=True, reason=reason)
-    return session, SessionStatus(requested, in_use)
+        return session, SessionStatus(requested, in_use, downgraded=True, reason=reason, device=aliases.get(in_use[0], in_use[0]))
+    return session, SessionStatus(requested, in_use, device=aliases.get(in_use[0], in_use[0]))
+
+
+def _open_openvino(path, config: SessionConfig, requested: tuple[str, ...], sha256: str | None):
+    try:
+        session, facts = open_openvino(Path(path), sha256 or sha256_file(Path(path)),
+                                       config.provider_options.get("openvino", {}),
+                                       config.threads or physical_cores(), config.flush_denormals)
+    except (BackendUnavailableError, BackendUnsupportedError) as exc:  # a bad option stays a ProviderError
+        if not config.allow_downgrade:
+            raise
+        return _downgrade(path, config, requested, str(exc))
+    if config.flush_denormals:
+        denormals.request()  # OpenVINO flushes its own workers (CPU_DENORMALS_OPTIMIZATION); runners flush theirs
+    return session, SessionStatus(requested, (OPENVINO,), backend="openvino", device=facts["device"],
+                                  precision=facts["precision"])
+
+
+def _downgrade(path, config: SessionConfig, requested: tuple[str, ...], reason: str):
+    """The graph on onnxruntime's CPU provider instead of OpenVINO: allowed by the caller, logged, recorded."""
+    session, status = open_session(path, dataclasses.replace(config, providers=("cpu",)))
+    reason = f"requested {list(requested)}, but the session runs on onnxruntime {list(status.in_use)}: {reason}"
+    log.warning("backend downgrade for %s: %s", path, reason)
+    return session, dataclasses.replace(status, requested=requested, downgraded=True, reason=reason)

@@ -1,13 +1,18 @@
 """Target profiles (`rtvla_edge/profiles/targets/*.toml`): how to run the bundles on a kind of machine.
 
-A target names the onnxruntime providers in priority order, the execution precision it implies,
-session settings (threads, spinning) and per-provider options. `--provider cpu|cuda|tensorrt`
-selects the built-in target of that name; a path to a TOML file of the same layout also works.
+A target names the providers in priority order (onnxruntime's, or the OpenVINO backend), the
+execution precision it implies, session settings (threads, spinning) and per-provider options.
+`--provider cpu|cuda|tensorrt|openvino|...` selects the built-in target of that name; a path to a
+TOML file of the same layout also works.
 
     name, description, providers = [...], precision, note (optional)
     [session]                   threads = 0 (physical cores) | N, spin = true | false
-    [provider_options.<alias>]  string values, passed to onnxruntime as they are;
+    [provider_options.<alias>]  string values, passed to onnxruntime (or OpenVINO) as they are;
                                 `~` and $RTVLA_EDGE_CACHE (default ~/.cache/rtvla-edge) are expanded
+    [graph_providers]           <graph> = [...]: providers for one graph, over `providers`
+    [gate]                      bounds against onnxruntime fp32 on the same bundle and feeds
+                                (path_max_m, speed_max_m, path_max_rel, visual_cosine_min), and
+                                `reason`: what they protect. Fixed before measuring.
 """
 
 from __future__ import annotations
@@ -18,10 +23,10 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-from rtvla_edge.core.errors import ProfileError, UnknownProfileError
+from rtvla_edge.core.errors import ProfileError, ProviderError, UnknownProfileError
 from rtvla_edge.core.paths import CACHE_ENV, cache_root
 from rtvla_edge.core.profiles import read_profile_file
-from rtvla_edge.runtime.session import PROVIDERS, SessionConfig
+from rtvla_edge.runtime.session import PROVIDERS, SessionConfig, resolve_providers
 
 @dataclass(frozen=True)
 class Target:
@@ -34,11 +39,14 @@ class Target:
     provider_options: dict[str, dict[str, str]] = field(default_factory=dict)
     note: str = ""
     source: str = "builtin"
+    graph_providers: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    gate: dict = field(default_factory=dict)
 
     def session_config(self, threads: int | None = None, **overrides) -> SessionConfig:
         """A SessionConfig for this target; `threads` (from --threads) wins over the target's."""
         return SessionConfig(providers=self.providers, threads=threads or self.threads, spin=self.spin,
-                             provider_options=self.provider_options, **overrides)
+                             provider_options=self.provider_options, graph_providers=self.graph_providers,
+                             **overrides)
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -66,12 +74,13 @@ def load_target(name_or_path: str) -> Target:
 
 def target_from_dict(data: dict, source: str) -> Target:
     name = data.get("name", "?")
-    unknown = set(data) - {"name", "description", "providers", "precision", "note", "session", "provider_options"}
+    unknown = set(data) - {"name", "description", "providers", "precision", "note", "session", "provider_options",
+                           "graph_providers", "gate"}
     if unknown:
         raise ProfileError(f"target {name!r} ({source}): unknown keys {sorted(unknown)}")
-    providers = data.get("providers")
-    if not providers or not all(p in PROVIDERS for p in providers):
-        raise ProfileError(f"target {name!r} ({source}): providers must be a list of {sorted(PROVIDERS)}, found {providers!r}")
+    providers = _providers(name, source, "providers", data.get("providers"))
+    graph_providers = {graph: _providers(name, source, f"graph_providers.{graph}", value)
+                       for graph, value in data.get("graph_providers", {}).items()}
     session = data.get("session", {})
     threads = session.get("threads", 0)
     if not isinstance(threads, int) or isinstance(threads, bool) or threads < 0:
@@ -81,10 +90,34 @@ def target_from_dict(data: dict, source: str) -> Target:
         if alias not in PROVIDERS or not isinstance(values, dict):
             raise ProfileError(f"target {name!r} ({source}): [provider_options.{alias}] is not a provider table")
         options[alias] = {key: _expand(str(value)) for key, value in values.items()}
-    return Target(name=name, description=data.get("description", ""), providers=tuple(providers),
+    return Target(name=name, description=data.get("description", ""), providers=providers,
                   precision=data.get("precision", "fp32"), threads=threads or None,
                   spin=bool(session.get("spin", True)), provider_options=options, note=data.get("note", ""),
-                  source=source)
+                  source=source, graph_providers=graph_providers, gate=_gate(name, source, data.get("gate", {})))
+
+
+def _providers(name: str, source: str, key: str, providers: object) -> tuple[str, ...]:
+    if not isinstance(providers, list) or not providers or not all(p in PROVIDERS for p in providers):
+        raise ProfileError(f"target {name!r} ({source}): {key} must be a list of {sorted(PROVIDERS)}, found {providers!r}")
+    try:
+        resolve_providers(providers)  # an order the session would refuse is refused here, at load
+    except ProviderError as exc:
+        raise ProfileError(f"target {name!r} ({source}): {key}: {exc}") from None
+    return tuple(providers)
+
+
+GATE_BOUNDS = ("path_max_m", "speed_max_m", "path_max_rel", "visual_cosine_min")
+
+
+def _gate(name: str, source: str, gate: dict) -> dict:
+    """A [gate] table: known bounds, each a number, and the reason they protect what they do."""
+    unknown = set(gate) - {*GATE_BOUNDS, "reason"}
+    bad = [key for key in GATE_BOUNDS if key in gate
+           and (isinstance(gate[key], bool) or not isinstance(gate[key], (int, float)) or gate[key] < 0)]
+    if unknown or bad or (gate and not isinstance(gate.get("reason"), str)):
+        raise ProfileError(f"target {name!r} ({source}): [gate] takes numbers >= 0 for {list(GATE_BOUNDS)} and a "
+                           f"`reason` string; found unknown {sorted(unknown)}, non-numbers {bad}")
+    return dict(gate)
 
 
 def _expand(value: str) -> str:
