@@ -190,7 +190,7 @@ def test_target_profiles(monkeypatch, tmp_path):
     assert trt.providers == ("tensorrt", "cuda") and trt.provider_options["tensorrt"]["trt_fp16_enable"] == "1"
     assert trt.provider_options["tensorrt"]["trt_engine_cache_path"] == str(tmp_path / "trt-engines")
     assert cpu.session_config(threads=3).threads == 3
-    with pytest.raises(UnknownProfileError, match="'cpu', 'cpu-shared', 'cuda', 'tensorrt'"):
+    with pytest.raises(UnknownProfileError, match="'cpu', 'cpu-shared', 'cuda', 'openvino', 'openvino-bf16', 'tensorrt'"):
         load_target("tpu")
     assert load_target("cpu-shared").spin is False
 

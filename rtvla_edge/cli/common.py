@@ -124,7 +124,8 @@ trusted_key_option = click.option(
 providers_option = click.option(
     "--providers", default="cpu", show_default=True,
     callback=lambda ctx, param, value: tuple(name.strip() for name in value.split(",") if name.strip()),
-    help="onnxruntime providers in priority order, comma-separated: cpu, cuda, tensorrt.")
+    help="Providers in priority order, comma-separated: cpu, cuda, tensorrt (onnxruntime's), or openvino "
+         "(the OpenVINO runtime, extra [openvino]; only cpu may follow it).")
 
 downgrade_option = click.option(
     "--allow-downgrade", is_flag=True, help="Run on the next provider when a requested one does not load (logged).")

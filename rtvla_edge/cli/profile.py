@@ -15,7 +15,8 @@ from rtvla_edge.cli.common import ckpt_option, emit, json_option, profile_option
                 help="Instead of --teacher: init and export this teacher profile (seed 0) into the cache, then use it.")
 @ckpt_option("The student's checkpoint, for the PyTorch eager baseline of its driving branch.", required=False)
 @click.option("--provider", default="cpu", show_default=True, metavar="TARGET",
-              help="Target profile: cpu, cuda, tensorrt (rtvla_edge/profiles/targets), or a target .toml.")
+              help="Target profile: cpu, cpu-shared, cuda, tensorrt, openvino, openvino-bf16 "
+                   "(rtvla_edge/profiles/targets), or a target .toml.")
 @click.option("--warmup", default=3, show_default=True, type=click.IntRange(0), help="Untimed runs before each mode.")
 @click.option("--iters", default=20, show_default=True, type=click.IntRange(1), help="Timed runs per mode.")
 @click.option("--tokens", default=32, show_default=True, type=click.IntRange(1),
@@ -43,6 +44,7 @@ def profile_cmd(bundles, teacher, teacher_profile, checkpoint, provider, warmup,
     rtvla-edge profile bundle bundle-int8 bundle-int4 --teacher-profile simlingo --json
     rtvla-edge profile bundle --teacher-profile simlingo --tokens 16 --iters 10 --plot latency.png
     rtvla-edge profile bundle --provider cuda --json > profile.json
+    rtvla-edge profile bundle --provider openvino-bf16 --json > profile-openvino.json
     """
     from pathlib import Path
 

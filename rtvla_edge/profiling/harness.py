@@ -18,6 +18,7 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rtvla_edge.core.errors import ProviderError
 from rtvla_edge.profiling import efficiency
 from rtvla_edge.profiling.eager import EagerDriving, unavailable_reason
 from rtvla_edge.profiling.machine import measure_limits
@@ -60,6 +61,9 @@ class ProfileOptions:
 def run_profile(options: ProfileOptions, progress=lambda message: None, bar=None) -> dict:
     """Measure every mode; returns the report (a JSON-ready dict, see `report.build_report`)."""
     target = load_target(options.provider)
+    if options.trace_dir and "openvino" in target.providers:
+        raise ProviderError(f"--trace writes onnxruntime's profiler traces; target {target.name} runs graphs on "
+                            f"OpenVINO, which has no such trace here: profile without --trace")
     threads = options.threads or target.threads or physical_cores()
     bar = bar or (lambda label: (lambda done, total: None))
     progress(f"open {options.bundle} on {target.name} ({threads} threads)")
@@ -99,6 +103,9 @@ def run_profile(options: ProfileOptions, progress=lambda message: None, bar=None
         "providers_requested": list(student.status[0].requested),
         "providers_in_use": sorted({p for s in runners for p in s.in_use}),
         "downgrades": [s.reason for s in runners if s.downgraded],
+        # per graph, what actually ran it: backend, device, the precision it compiled for, providers
+        "graph_sessions": {"student": [s.to_json() for s in student.status],
+                           "teacher": [s.to_json() for s in teacher.status] if teacher else []},
         "precision": {"bundle": student.bundle.manifest.get("precision"), "execution": target.precision},
         "student_bundle": bundle_identity(student.bundle),
         "teacher_bundle": bundle_identity(teacher.bundle) if teacher else None,

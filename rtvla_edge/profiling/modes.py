@@ -49,6 +49,7 @@ class StudentModes:
         # comes in session_config. Its own warm-up is off: `timing.measure` warms up on the real scene.
         self.driving = DrivingRunner(bundle_dir, providers=target.providers, threads=threads, warmup=0,
                                      session_config=SessionConfig(spin=target.spin, provider_options=target.provider_options,
+                                                                  graph_providers=target.graph_providers,
                                                                   **tracing))
         self.bundle = self.driving.bundle
         language_tracing = {"enable_profiling": True, "profile_prefix": profile_prefix + "-language"} if profile_prefix else {}

@@ -187,6 +187,9 @@ def stamp_lines(report: dict) -> list[str]:
         f"machine: {st['cpu']}, {st['physical_cores']} cores, {st['threads']} threads used; GPU: {'; '.join(st['gpus'])}",
         f"providers in use: {', '.join(st['providers_in_use'])}; precision: bundle {st['precision']['bundle']}, "
         f"execution {st['precision']['execution']}",
+        "graphs ran on: " + "; ".join(
+            f"{model} {g['graph']}: {g['backend']} {g['device']}" + (f" {g['precision']}" if g["precision"] else "")
+            for model, graphs in st["graph_sessions"].items() for g in graphs),
         f"versions: rtvla-edge {v['rtvla-edge']}, onnxruntime {v['onnxruntime']}, torch {v['torch'] or 'absent'}, "
         f"numpy {v['numpy']}",
         f"student bundle {st['student_bundle']['path']} (manifest sha256 {st['student_bundle']['manifest_sha256'][:12]})"

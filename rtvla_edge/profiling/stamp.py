@@ -20,7 +20,7 @@ from rtvla_edge import __version__
 from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.runtime.manifest import MANIFEST_NAME, Bundle
 
-PACKAGES = ("onnxruntime", "onnx", "torch", "numpy", "opencv-python-headless")
+PACKAGES = ("onnxruntime", "openvino", "onnx", "torch", "numpy", "opencv-python-headless")
 
 
 def cpu_model() -> str:

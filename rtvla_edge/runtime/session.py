@@ -153,7 +153,8 @@ def open_graph(bundle, name: str, config: SessionConfig) -> tuple[ort.InferenceS
     """A session on graph `name` of an opened bundle, on the providers `config` names for it, once its
     recipe is known to run right on this CPU (an int8 graph whose weights this CPU's kernels would
     saturate is refused, runtime/cpu.py)."""
-    config = dataclasses.replace(config, providers=tuple(config.graph_providers.get(name, config.providers)))
+    if name in config.graph_providers:
+        config = dataclasses.replace(config, providers=tuple(config.graph_providers[name]))
     requested = resolve_providers(config.providers)
     graph = bundle.graphs[name]
     if requested[0] == OPENVINO and any(t.name.startswith("past_key_values.") for t in graph.inputs):

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from rtvla_edge.core.errors import ProfileError, ProviderError, UnknownProfileError
 from rtvla_edge.core.paths import CACHE_ENV, cache_root
-from rtvla_edge.core.profiles import read_profile_file
+from rtvla_edge.core.profiles import METRICS, read_profile_file
 from rtvla_edge.runtime.session import PROVIDERS, SessionConfig, resolve_providers
 
 @dataclass(frozen=True)
@@ -40,7 +40,8 @@ class Target:
     note: str = ""
     source: str = "builtin"
     graph_providers: dict[str, tuple[str, ...]] = field(default_factory=dict)
-    gate: dict = field(default_factory=dict)
+    gate: dict[str, float] = field(default_factory=dict)  # [gate] limits against onnxruntime fp32
+    gate_reason: str = ""
 
     def session_config(self, threads: int | None = None, **overrides) -> SessionConfig:
         """A SessionConfig for this target; `threads` (from --threads) wins over the target's."""
@@ -78,6 +79,10 @@ def target_from_dict(data: dict, source: str) -> Target:
                            "graph_providers", "gate"}
     if unknown:
         raise ProfileError(f"target {name!r} ({source}): unknown keys {sorted(unknown)}")
+    tables = [key for key in ("session", "provider_options", "graph_providers", "gate")
+              if not isinstance(data.get(key, {}), dict)]
+    if tables:
+        raise ProfileError(f"target {name!r} ({source}): {tables} must be tables")
     providers = _providers(name, source, "providers", data.get("providers"))
     graph_providers = {graph: _providers(name, source, f"graph_providers.{graph}", value)
                        for graph, value in data.get("graph_providers", {}).items()}
@@ -85,6 +90,7 @@ def target_from_dict(data: dict, source: str) -> Target:
     threads = session.get("threads", 0)
     if not isinstance(threads, int) or isinstance(threads, bool) or threads < 0:
         raise ProfileError(f"target {name!r} ({source}): session.threads must be an int >= 0, found {threads!r}")
+    gate, gate_reason = _gate(name, source, data.get("gate", {}))
     options = {}
     for alias, values in data.get("provider_options", {}).items():
         if alias not in PROVIDERS or not isinstance(values, dict):
@@ -93,7 +99,7 @@ def target_from_dict(data: dict, source: str) -> Target:
     return Target(name=name, description=data.get("description", ""), providers=providers,
                   precision=data.get("precision", "fp32"), threads=threads or None,
                   spin=bool(session.get("spin", True)), provider_options=options, note=data.get("note", ""),
-                  source=source, graph_providers=graph_providers, gate=_gate(name, source, data.get("gate", {})))
+                  source=source, graph_providers=graph_providers, gate=gate, gate_reason=gate_reason)
 
 
 def _providers(name: str, source: str, key: str, providers: object) -> tuple[str, ...]:
@@ -106,18 +112,21 @@ def _providers(name: str, source: str, key: str, providers: object) -> tuple[str
     return tuple(providers)
 
 
-GATE_BOUNDS = ("path_max_m", "speed_max_m", "path_max_rel", "visual_cosine_min")
+# A target's gate compares the graphs a backend runs against onnxruntime fp32: driving and resampler
+# metrics, named as the student gates name them (validate.gates computes and judges them).
+GATE_METRICS = sorted(m for m, (graph, _) in METRICS.items() if graph in ("driving", "resampler"))
 
 
-def _gate(name: str, source: str, gate: dict) -> dict:
-    """A [gate] table: known bounds, each a number, and the reason they protect what they do."""
-    unknown = set(gate) - {*GATE_BOUNDS, "reason"}
-    bad = [key for key in GATE_BOUNDS if key in gate
-           and (isinstance(gate[key], bool) or not isinstance(gate[key], (int, float)) or gate[key] < 0)]
-    if unknown or bad or (gate and not isinstance(gate.get("reason"), str)):
-        raise ProfileError(f"target {name!r} ({source}): [gate] takes numbers >= 0 for {list(GATE_BOUNDS)} and a "
-                           f"`reason` string; found unknown {sorted(unknown)}, non-numbers {bad}")
-    return dict(gate)
+def _gate(name: str, source: str, gate: dict) -> tuple[dict[str, float], str]:
+    """A [gate] table -> (limits, reason): known metrics, each a number, and what they protect."""
+    limits = {key: value for key, value in gate.items() if key != "reason"}
+    unknown = sorted(set(limits) - set(GATE_METRICS))
+    bad = sorted(k for k, v in limits.items() if isinstance(v, bool) or not isinstance(v, (int, float)))
+    reason = gate.get("reason", "")
+    if unknown or bad or (limits and (not isinstance(reason, str) or not reason)):
+        raise ProfileError(f"target {name!r} ({source}): [gate] takes numbers for {GATE_METRICS} and a `reason` "
+                           f"string; found unknown {unknown}, non-numbers {bad}, reason {reason!r}")
+    return {k: float(v) for k, v in limits.items()}, reason
 
 
 def _expand(value: str) -> str:

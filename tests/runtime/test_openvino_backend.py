@@ -1,0 +1,211 @@
+"""The OpenVINO backend (runtime/openvino_backend.py): parity with onnxruntime fp32 within each
+target's [gate], the backend recorded per graph, and typed errors where OpenVINO is absent or
+cannot take a graph.
+
+The test extra installs openvino, so these run in CI; the tests that need it skip with the reason
+where it is not importable, and those about its absence run everywhere (the import is simulated).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+import threading
+
+import numpy as np
+import pytest
+
+from rtvla_edge.core.errors import BackendUnavailableError, BackendUnsupportedError, ProfileError, ProviderError
+from rtvla_edge.core.scenes import ego_state, synthetic_frame
+from rtvla_edge.runtime import DrivingRunner, LanguageRunner, SessionConfig
+from rtvla_edge.runtime.session import open_session, resolve_providers
+from rtvla_edge.runtime.targets import load_target, target_from_dict
+from rtvla_edge.validate.gates import driving_figures, judge, token_cosine
+
+needs_openvino = pytest.mark.skipif(importlib.util.find_spec("openvino") is None,
+                                    reason="openvino is not installed (pip install 'rtvla-edge[openvino]')")
+SCENES = 4
+
+
+def scenes():
+    out = []
+    for seed in range(SCENES):
+        speed, targets = ego_state(seed)
+        out.append((synthetic_frame(seed, width=320, height=160), float(speed[0]), targets))
+    return out
+
+
+def plans_of(runner: DrivingRunner) -> dict:
+    """The driving outputs of SCENES seeded frames, batched as the gates read them."""
+    plans = [runner.step(*scene, keep_visual_tokens=True) for scene in scenes()]
+    return {name: np.stack([getattr(p, name) for p in plans]) for name in ("path", "speed_waypoints", "visual_tokens")}
+
+
+def openvino_runner(bundle, target_name: str, **kwargs) -> DrivingRunner:
+    target = load_target(target_name)
+    return DrivingRunner(bundle, providers=target.providers, threads=2, warmup=1,
+                         session_config=SessionConfig(provider_options=target.provider_options), **kwargs)
+
+
+@pytest.fixture(scope="module")
+def reference(tiny_bundle) -> dict:
+    return plans_of(DrivingRunner(tiny_bundle, threads=2, warmup=1))
+
+
+@pytest.fixture
+def own_cache(monkeypatch, tmp_path):
+    monkeypatch.setenv("RTVLA_EDGE_CACHE", str(tmp_path))
+    return tmp_path
+
+
+@pytest.fixture
+def without_openvino(monkeypatch):
+    monkeypatch.setitem(sys.modules, "openvino", None)  # `import openvino` now raises ImportError
+
+
+# --- everywhere: the provider policy and the absence of openvino --------------------------------------
+def test_openvino_comes_first_and_only_cpu_may_follow_it():
+    assert resolve_providers(("openvino", "cpu")) == ("OpenVINO", "CPUExecutionProvider")
+    assert resolve_providers("openvino") == ("OpenVINO",)
+    for order in (("cpu", "openvino"), ("openvino", "cuda"), ("openvino", "cpu", "cuda")):
+        with pytest.raises(ProviderError, match="openvino runs whole graphs, so it comes first"):
+            resolve_providers(order)
+
+
+def test_not_installed_is_a_typed_error_saying_how_to_install(tiny_bundle, without_openvino):
+    with pytest.raises(BackendUnavailableError) as info:
+        DrivingRunner(tiny_bundle, providers=("openvino", "cpu"))
+    message = str(info.value)
+    assert isinstance(info.value, ProviderError)
+    assert message.startswith("provider 'openvino' requested, but the openvino package cannot be imported by ")
+    assert sys.executable in message and "(ModuleNotFoundError: import of openvino halted" in message
+    assert message.endswith("install it with pip install 'rtvla-edge[openvino]'")
+
+
+def test_not_installed_with_downgrade_runs_on_onnxruntime_and_says_so(tiny_bundle, without_openvino, caplog):
+    runner = DrivingRunner(tiny_bundle, providers=("openvino", "cpu"), allow_downgrade=True, threads=1, warmup=1)
+    status = runner.status
+    assert status.downgraded and status.backend == "onnxruntime" and status.in_use == ("CPUExecutionProvider",)
+    assert status.requested == ("OpenVINO", "CPUExecutionProvider") and status.graph == "driving"
+    assert "requested ['OpenVINO', 'CPUExecutionProvider'], but the session runs on onnxruntime" in status.reason
+    assert "pip install 'rtvla-edge[openvino]'" in status.reason and "backend downgrade" in caplog.text
+
+
+def test_openvino_targets_load_with_their_gates(own_cache):
+    f32, bf16 = load_target("openvino"), load_target("openvino-bf16")
+    assert f32.providers == bf16.providers == ("openvino", "cpu")
+    assert f32.provider_options["openvino"]["INFERENCE_PRECISION_HINT"] == "f32"
+    assert bf16.provider_options["openvino"]["INFERENCE_PRECISION_HINT"] == "bf16"
+    assert f32.provider_options["openvino"]["CACHE_DIR"] == str(own_cache / "openvino")
+    assert f32.graph_providers == {"decoder": ("cpu",)}
+    assert f32.gate["path_max_m"] == 0.001 and bf16.gate["path_max_m"] == 0.10 and bf16.gate_reason
+
+
+@pytest.mark.parametrize("extra, message", [
+    ({"gate": {"path_max_m": 0.1}}, "reason ''"),
+    ({"gate": {"path_mean_m": 0.1, "reason": "x"}}, "unknown \\['path_mean_m'\\]"),
+    ({"gate": {"path_max_m": "0.1", "reason": "x"}}, "non-numbers \\['path_max_m'\\]"),
+    ({"graph_providers": {"decoder": ["cpu", "openvino"]}}, "graph_providers.decoder: .* comes first"),
+    ({"graph_providers": ["cpu"]}, "\\['graph_providers'\\] must be tables"),
+])
+def test_bad_openvino_target_tables_are_profile_errors(extra, message):
+    with pytest.raises(ProfileError, match=message):
+        target_from_dict({"name": "t", "providers": ["openvino"], **extra}, "test")
+
+
+# --- where openvino is installed ------------------------------------------------------------------------
+@needs_openvino
+def test_f32_matches_onnxruntime_fp32_within_its_gate(tiny_bundle, reference, own_cache):
+    runner = openvino_runner(tiny_bundle, "openvino")
+    status = runner.status
+    assert (status.backend, status.in_use, status.precision, status.downgraded) == ("openvino", ("OpenVINO",), "f32", False)
+    assert status.device.startswith("CPU (") and status.graph == "driving"
+    report = judge("openvino", SCENES, {"driving": driving_figures(reference, plans_of(runner))},
+                   load_target("openvino").gate)
+    assert report.checks and all(check.passed for check in report.checks), report.failures()
+    sha256 = runner.bundle.manifest["files"][runner.graph.file]
+    assert any((own_cache / "openvino" / sha256).iterdir())  # the compiled model, cached under the graph's sha256
+
+
+@needs_openvino
+def test_bf16_hint_within_its_own_gate_and_recorded(tiny_bundle, reference, own_cache):
+    import openvino
+
+    runner = openvino_runner(tiny_bundle, "openvino-bf16")
+    has_bf16 = "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    assert runner.status.precision == ("bf16" if has_bf16 else "f32")  # what it compiled for, not what was asked
+    figures = driving_figures(reference, plans_of(runner))
+    report = judge("openvino-bf16", SCENES, {"driving": figures}, load_target("openvino-bf16").gate)
+    assert all(check.passed for check in report.checks), report.failures()
+    if has_bf16:  # it really ran in bf16: a trace of bf16 rounding (measured: ~1e-3 m here, f32's is ~0)
+        assert figures["path_max_m"] > 1e-5
+
+
+@needs_openvino
+def test_lanes_on_threads_equal_serial_steps(tiny_bundle, own_cache):
+    runner = openvino_runner(tiny_bundle, "openvino")
+    inputs = scenes()
+    serial = [runner.step(*scene).path for scene in inputs]
+    found = {}
+
+    def worker(index: int) -> None:
+        found[index] = [runner.step(*scene).path for scene in inputs]
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(3)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for paths in found.values():
+        for got, want in zip(paths, serial):
+            np.testing.assert_array_equal(got, want)
+
+
+@needs_openvino
+def test_language_runner_resampler_on_openvino_decoder_on_onnxruntime_by_plan(tiny_bundle, reference, own_cache):
+    onnxruntime = LanguageRunner(tiny_bundle, SessionConfig(threads=2))
+    mixed = LanguageRunner(tiny_bundle, load_target("openvino").session_config(2))
+    resampler, decoder = mixed.status
+    assert (resampler.graph, resampler.backend, resampler.precision) == ("resampler", "openvino", "f32")
+    assert (decoder.graph, decoder.backend, decoder.downgraded) == ("decoder", "onnxruntime", False)
+    visual = reference["visual_tokens"][:2]
+    assert token_cosine(onnxruntime.latents(visual), mixed.latents(visual))["min"] > 0.9999
+    want = onnxruntime.generate(visual, max_new_tokens=6, stop_ids=()).tokens
+    np.testing.assert_array_equal(mixed.generate(visual, max_new_tokens=6, stop_ids=()).tokens, want)
+
+
+@needs_openvino
+def test_the_kv_decoder_is_refused_on_openvino_naming_why(tiny_bundle, own_cache):
+    with pytest.raises(BackendUnsupportedError, match="graph 'decoder' takes a KV cache, and the KV decoder steps it "
+                                                      "through onnxruntime's IO binding and OrtValues"):
+        LanguageRunner(tiny_bundle, SessionConfig(providers=("openvino", "cpu")))
+    runner = LanguageRunner(tiny_bundle, SessionConfig(providers=("openvino", "cpu"), allow_downgrade=True))
+    assert runner.status[1].downgraded and runner.status[1].backend == "onnxruntime"
+    assert runner.status[0].backend == "openvino" and not runner.status[0].downgraded
+
+
+@needs_openvino
+def test_a_graph_openvino_cannot_compile_is_a_typed_error(tmp_path, own_cache):
+    graph = tmp_path / "broken.onnx"
+    graph.write_bytes(b"not an onnx graph")
+    with pytest.raises(BackendUnsupportedError, match="could not compile this graph on its CPU plugin"):
+        open_session(graph, SessionConfig(providers=("openvino",)))
+
+
+@needs_openvino
+def test_a_precision_openvino_is_not_gated_for_is_refused(tiny_bundle, own_cache):
+    config = SessionConfig(provider_options={"openvino": {"INFERENCE_PRECISION_HINT": "f16"}})
+    with pytest.raises(ProviderError, match="INFERENCE_PRECISION_HINT 'f16': expected one of \\['f32', 'bf16'\\]"):
+        DrivingRunner(tiny_bundle, providers=("openvino", "cpu"), allow_downgrade=True, session_config=config)
+
+
+@needs_openvino
+def test_profile_json_names_the_backend_of_every_graph(tiny_bundle, own_cache):
+    from rtvla_edge.profiling.harness import ProfileOptions, run_profile
+
+    report = run_profile(ProfileOptions(bundle=tiny_bundle, provider="openvino", warmup=0, iters=1, tokens=2, threads=1))
+    graphs = {g["graph"]: g for g in report["stamp"]["graph_sessions"]["student"]}
+    assert {name: g["backend"] for name, g in graphs.items()} == {
+        "driving": "openvino", "resampler": "openvino", "decoder": "onnxruntime"}
+    assert graphs["driving"]["precision"] == "f32" and graphs["driving"]["device"].startswith("CPU (")
+    assert report["stamp"]["versions"]["openvino"]
