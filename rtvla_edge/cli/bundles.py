@@ -162,9 +162,12 @@ def _run_quantized(*, source=None, checkpoint, output, precision, force, as_json
 @trusted_key_option
 @text_option
 @trained_judge_option("Reduced-precision bundles: skip the SmolLM2-135M trained-decoder judge (recorded as skipped).")
+@click.option("--provider", metavar="TARGET",
+              help="Run the bundle's sessions on this target (cpu, cuda, openvino, openvino-bf16, ... or a target "
+                   ".toml) [default: onnxruntime CPU]. A target with a [gate] judges an fp32 bundle by it.")
 @json_option
 def validate_cmd(bundle, checkpoint, profile, samples, images, report_path, trusted_keys, text, trained_judge,
-                 as_json) -> None:
+                 provider, as_json) -> None:
     """Prove a bundle computes what its checkpoint computes (tensors and greedy tokens).
 
     Exit 0 when parity holds, 3 when it ran and failed, 1 on an error (e.g. a tampered bundle).
@@ -178,15 +181,16 @@ def validate_cmd(bundle, checkpoint, profile, samples, images, report_path, trus
     rtvla-edge validate bundle --ckpt ckpt.pt --samples 16 --images frames/ --json --report parity.json
     rtvla-edge validate bundle --ckpt ckpt.pt --trusted-key signing.pub
     rtvla-edge validate bundle-int4 --ckpt ckpt.pt --text held-out.txt --json
+    rtvla-edge validate bundle --ckpt ckpt.pt --provider openvino-bf16
     """
     from rtvla_edge.quantize.judge import trained_decoder_figures
     from rtvla_edge.validate.validation import validate_bundle
 
     result = validate_bundle(bundle, checkpoint, profile=profile, samples=samples, images=images,
                              report_path=report_path, trusted_keys=trusted_keys, progress=progress, text=text,
-                             decoder_judge=trained_decoder_figures if trained_judge else None)
+                             decoder_judge=trained_decoder_figures if trained_judge else None, target=provider)
     data = {**result.report.to_json(), "report_file": str(result.saved) if result.saved else None,
-            "checkpoint_matches_export": result.checkpoint_matches}
+            "checkpoint_matches_export": result.checkpoint_matches, "target": result.target}
     saved = f"\nreport saved to {result.saved}" if result.saved else ""
     emit(data, as_json, result.text() + saved)
     if result.failed:

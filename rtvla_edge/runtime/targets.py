@@ -10,9 +10,10 @@ TOML file of the same layout also works.
     [provider_options.<alias>]  string values, passed to onnxruntime (or OpenVINO) as they are;
                                 `~` and $RTVLA_EDGE_CACHE (default ~/.cache/rtvla-edge) are expanded
     [graph_providers]           <graph> = [...]: providers for one graph, over `providers`
-    [gate]                      bounds against onnxruntime fp32 on the same bundle and feeds
-                                (path_max_m, speed_max_m, path_max_rel, visual_cosine_min), and
-                                `reason`: what they protect. Fixed before measuring.
+    [gate]                      bounds against the fp32 reference (validate --provider: the checkpoint)
+                                in the student gates' driving and resampler metrics (path_max_m,
+                                visual_cosine_min, latents_cosine_min, ...), and `reason`: what
+                                they protect. Fixed before measuring.
 """
 
 from __future__ import annotations

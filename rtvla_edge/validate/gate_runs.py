@@ -127,9 +127,21 @@ def student_figures(model, bundle: Bundle, samples: int, images=None, tokens: in
     return figures, notes
 
 
+def target_gates(model, bundle: Bundle, target, *, samples: int, images, tokens: int) -> GateReport:
+    """An fp32 bundle run on `target` (runtime.targets.Target with a [gate]: a backend at its own
+    execution precision, as OpenVINO at f32 or at its bf16 hint), judged by the target's gate against
+    `model` at fp32. The verdict goes under the target's name, not the bundle's precision; decoder
+    figures are reported, as run where the target puts the decoder."""
+    figures, notes = student_figures(model, bundle, samples, images, tokens, session_config=target.session_config())
+    notes.append(f"target {target.name} [gate]: {target.gate_reason}")
+    return judge(target.name, samples, figures, target.gate, source=f"target {target.name} ({target.source})",
+                 notes=notes)
+
+
 def run_gates(model, bundle: Bundle, per_graph: dict[str, str], limits: dict[str, dict], *, samples: int,
               images, tokens: int, text: HeldOutText, language_judgeable: bool, decoder_judge=None, source: str,
-              overrides: dict | None = None, progress=lambda m: None) -> GateReport:
+              overrides: dict | None = None, progress=lambda m: None,
+              session_config: SessionConfig = SessionConfig()) -> GateReport:
     """The gates of each graph's precision on `bundle`, against `model` (the fp32 checkpoint's);
     `overrides` (graph -> bounds the user set) tighten the limits, the stricter of the two winning.
 
@@ -141,7 +153,8 @@ def run_gates(model, bundle: Bundle, per_graph: dict[str, str], limits: dict[str
     the recipe belongs to the precision passes, so it is handed in); None: not run, and said so.
     An fp32 graph of a mixed bundle (auto may keep one) is proven by fp32 parity and not re-judged."""
     reduced = {graph for graph, precision in per_graph.items() if precision != "fp32"}  # fp32 ones: FP32_PROVEN
-    figures, notes = student_figures(model, bundle, samples, images, tokens, text=text if "decoder" in reduced else None)
+    figures, notes = student_figures(model, bundle, samples, images, tokens, text=text if "decoder" in reduced else None,
+                                     session_config=session_config)
     judges = {}
     if "decoder" in reduced:
         if not language_judgeable:

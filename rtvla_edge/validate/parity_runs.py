@@ -52,11 +52,11 @@ def manifest_mismatches(config, bundle: Bundle) -> list[str]:
 
 
 def bundle_parity(loaded, bundle: Bundle, tol: Tolerance, samples: int, images=None,
-                  tokens: int = PARITY_TOKENS) -> ParityReport:
+                  tokens: int = PARITY_TOKENS, session_config: SessionConfig = PARITY_SESSIONS) -> ParityReport:
     """Parity of an opened bundle against the loaded checkpoint of either kind."""
     if isinstance(loaded.config, StudentConfig):
-        return student_parity(loaded.model, bundle, tol, samples, images, tokens)
-    return teacher_parity(loaded.model, bundle, tol, samples, images, tokens)
+        return student_parity(loaded.model, bundle, tol, samples, images, tokens, session_config)
+    return teacher_parity(loaded.model, bundle, tol, samples, images, tokens, session_config)
 
 
 def student_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=None,

@@ -5,6 +5,9 @@
     fp32:              element parity (validate.parity_runs), and the manifest's preprocessing
                        and camera against the checkpoint's config
     fp16, int8, int4:  the task-level gates of each graph's precision (validate.gate_runs)
+    --provider T:      the sessions open on target T; a target with a [gate] (a backend at its own
+                       execution precision: OpenVINO f32, or at its bf16 hint) judges an fp32 student
+                       bundle by that gate instead, under the target's name (gate_runs.target_gates)
 
 It reads the bundle only: a deployed, read-only bundle validates; the JSON report goes to
 `report_path` when given (atomically), never into the bundle.
@@ -12,21 +15,24 @@ It reads the bundle only: a deployed, read-only bundle validates; the JSON repor
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from rtvla_edge.core.errors import OutputDirError
+from rtvla_edge.core.config import StudentConfig
+from rtvla_edge.core.errors import OutputDirError, PrecisionError
 from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.core.scenes import read_image_folder
 from rtvla_edge.models.checkpoint import load_checkpoint
 from rtvla_edge.runtime.manifest import open_bundle
+from rtvla_edge.runtime.targets import load_target
 from rtvla_edge.validate.compare import ParityReport, format_report
-from rtvla_edge.validate.gate_runs import language_trained, run_gates
+from rtvla_edge.validate.gate_runs import language_trained, run_gates, target_gates
 from rtvla_edge.validate.gates import GateReport, format_gates
 from rtvla_edge.validate.held_out import held_out_text
-from rtvla_edge.validate.parity_runs import PARITY_TOKENS, bundle_parity, manifest_mismatches
+from rtvla_edge.validate.parity_runs import PARITY_SESSIONS, PARITY_TOKENS, bundle_parity, manifest_mismatches
 from rtvla_edge.validate.tolerances import limits_for, reference_profile, tolerance_for
 
 
@@ -35,6 +41,7 @@ class ValidateResult:
     report: ParityReport | GateReport  # fp32 parity, or the gates of a reduced precision
     saved: Path | None  # where the JSON report was written, when asked for
     checkpoint_matches: bool  # the checkpoint is the one the bundle was exported from
+    target: str | None = None  # the target whose sessions ran the bundle; None: onnxruntime CPU, as exported
 
     @property
     def verdict(self) -> str:
@@ -53,12 +60,15 @@ class ValidateResult:
 def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: str | None = None, samples: int = 4,
                     images: str | Path | None = None, report_path: str | Path | None = None, trusted_keys=None,
                     tokens: int = PARITY_TOKENS, text: str | Path | None = None, decoder_judge=None,
-                    progress=lambda message: None) -> ValidateResult:
+                    target: str | None = None, progress=lambda message: None) -> ValidateResult:
     """Re-run the proof of an existing bundle against a checkpoint, preprocessing as its manifest says
     (what the runtime does). text: the held-out text of a reduced bundle's language gates (None: the
-    shipped default); decoder_judge: a reduced decoder's trained judges (validate.gate_runs.run_gates)."""
+    shipped default); decoder_judge: a reduced decoder's trained judges (validate.gate_runs.run_gates);
+    target: a target name or .toml whose sessions run the bundle (None: onnxruntime CPU)."""
     bundle_dir = Path(bundle_dir)
     report_path = check_report_path(report_path)
+    resolved = load_target(target) if target is not None else None  # a bad name fails before any work
+    sessions = PARITY_SESSIONS if resolved is None else dataclasses.replace(resolved.session_config(), spin=False)
     held_out = held_out_text(text)
     progress(f"verify {bundle_dir}")
     bundle = open_bundle(bundle_dir, trusted_keys)  # hashes first: a tampered file is named before any inference
@@ -70,10 +80,17 @@ def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: 
     if not matches:
         progress(f"warning: {checkpoint} is not the checkpoint this bundle was exported from")
     precision = bundle.manifest["precision"]
-    if precision == "fp32":
+    if resolved is not None and resolved.gate:
+        if precision != "fp32" or not isinstance(loaded.config, StudentConfig):
+            raise PrecisionError(f"validate --provider {resolved.name}: its [gate] judges the fp32 graphs of a student "
+                                 f"bundle; this is a {precision} {type(loaded.config).__name__} bundle, which was never "
+                                 f"gated on {resolved.name}")
+        progress(f"gates of target {resolved.name} on {samples} samples")
+        report = target_gates(loaded.model, bundle, resolved, samples=samples, images=images, tokens=tokens)
+    elif precision == "fp32":
         tolerance, source = tolerance_for(loaded, profile, precision)
         progress(f"parity on {samples} samples")
-        report = bundle_parity(loaded, bundle, tolerance, samples, images)
+        report = bundle_parity(loaded, bundle, tolerance, samples, images, session_config=sessions)
         report.tolerance_source = source
         report.manifest_mismatches = manifest_mismatches(loaded.config, bundle)
     else:
@@ -83,9 +100,12 @@ def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: 
         progress(f"gates ({precision}) on {samples} samples")
         report = run_gates(loaded.model, bundle, per_graph, limits, samples=samples, images=images, tokens=tokens,
                            text=held_out, language_judgeable=language_trained(loaded.metadata),
-                           decoder_judge=decoder_judge, source=gate_profile.name, progress=progress)
-    write_report(report_path, {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches})
-    return ValidateResult(report, report_path, matches)
+                           decoder_judge=decoder_judge, source=gate_profile.name, progress=progress,
+                           session_config=sessions)
+    name = resolved.name if resolved else None
+    write_report(report_path, {**report.to_json(), "checkpoint": str(checkpoint), "checkpoint_matches_export": matches,
+                               "target": name})
+    return ValidateResult(report, report_path, matches, name)
 
 
 def check_report_path(report_path: str | Path | None) -> Path | None:

@@ -209,3 +209,22 @@ def test_profile_json_names_the_backend_of_every_graph(tiny_bundle, own_cache):
         "driving": "openvino", "resampler": "openvino", "decoder": "onnxruntime"}
     assert graphs["driving"]["precision"] == "f32" and graphs["driving"]["device"].startswith("CPU (")
     assert report["stamp"]["versions"]["openvino"]
+
+
+@needs_openvino
+@pytest.mark.parametrize("target", ["openvino", "openvino-bf16"])
+def test_validate_judges_the_bundle_on_the_target_by_its_gate(tiny_bundle, tiny_ckpt, own_cache, target):
+    import json
+
+    from click.testing import CliRunner
+
+    from rtvla_edge.cli import main
+
+    result = CliRunner().invoke(main, ["validate", str(tiny_bundle), "--ckpt", str(tiny_ckpt), "--provider", target,
+                                       "--samples", "2", "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    gate = load_target(target).gate
+    assert report["target"] == target and report["precision"] == target and report["passed"]
+    assert {c["metric"]: c["limit"] for c in report["checks"]} == gate and all(c["passed"] for c in report["checks"])
+    assert any(note.startswith(f"target {target} [gate]: ") for note in report["notes"])
