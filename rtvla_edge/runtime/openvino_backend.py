@@ -1,6 +1,6 @@
 """OpenVINO runtime sessions behind onnxruntime's InferenceSession interface, the part the runners use.
 
-    open_openvino(path, sha256, config) -> (OpenVINOSession, SessionStatus)
+    open_openvino(path, sha256, options, threads, flush_denormals) -> OpenVINOSession
     OpenVINOSession   get_inputs, get_outputs, get_providers, run, io_binding, run_with_iobinding
 
 The bundle's ONNX graphs are read by OpenVINO as they are (`Core.compile_model(path, "CPU", ...)`);
@@ -86,9 +86,7 @@ class OpenVINOBinding:
     def bind_input(self, name, device_type, device_id, element_type, shape, buffer_ptr) -> None:
         self._bind(name, device_type, element_type, shape, buffer_ptr)
 
-    def bind_output(self, name, device_type="cpu", device_id=0, element_type=None, shape=None, buffer_ptr=None) -> None:
-        if buffer_ptr is None:  # onnxruntime would allocate; this binding has only caller-owned memory
-            raise BackendUnsupportedError(f"OpenVINO binding: output {name!r} must be bound to a host buffer")
+    def bind_output(self, name, device_type, device_id, element_type, shape, buffer_ptr) -> None:
         self._bind(name, device_type, element_type, shape, buffer_ptr)
 
     def _bind(self, name, device_type, element_type, shape, pointer) -> None:
@@ -103,8 +101,9 @@ class OpenVINOSession:
     """One compiled graph. `run` is safe from many threads, as onnxruntime's is: each thread gets its
     own infer request (a request holds its tensors, so one request cannot serve two threads)."""
 
-    def __init__(self, openvino, compiled, path: Path, device: str):
-        self._openvino, self.compiled, self.path, self.device = openvino, compiled, path, device
+    def __init__(self, openvino, compiled, device: str, precision: str):
+        self._openvino, self.compiled = openvino, compiled
+        self.device, self.precision = device, precision  # as the compiled model reports them
         self._inputs, self._outputs = node_args(compiled.inputs), node_args(compiled.outputs)
         self._local = threading.local()
 
@@ -116,9 +115,6 @@ class OpenVINOSession:
 
     def get_providers(self) -> list[str]:
         return [NAME]
-
-    def get_provider_options(self) -> dict:
-        return {NAME: {"device": self.device}}
 
     def run(self, output_names, feed: dict) -> list[np.ndarray]:
         request = getattr(self._local, "request", None)
@@ -150,9 +146,9 @@ def compile_options(provider_options: dict, threads: int, flush_denormals: bool,
     return options
 
 
-def open_openvino(path: Path, sha256: str, provider_options: dict, threads: int, flush_denormals: bool):
-    """-> (OpenVINOSession, facts: device, precision, cache dir). An op OpenVINO cannot compile, or an
-    option its CPU plugin refuses, is a BackendUnsupportedError naming the graph and OpenVINO's reason."""
+def open_openvino(path: Path, sha256: str, provider_options: dict, threads: int, flush_denormals: bool) -> OpenVINOSession:
+    """The graph compiled for OpenVINO's CPU plugin. An op it cannot compile, or an option it refuses,
+    is a BackendUnsupportedError naming the graph and OpenVINO's reason."""
     openvino = import_openvino()
     options = compile_options(provider_options, threads, flush_denormals, sha256)
     core = openvino.Core()
@@ -164,6 +160,4 @@ def open_openvino(path: Path, sha256: str, provider_options: dict, threads: int,
                                       f"its CPU plugin with {options}: {first_line}") from None
     device = f"CPU ({core.get_property('CPU', 'FULL_DEVICE_NAME')})"
     precision = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()  # what it compiled for
-    facts = {"device": device, "precision": precision, "cache_dir": options["CACHE_DIR"],
-             "version": openvino.__version__}
-    return OpenVINOSession(openvino, compiled, Path(path), device), facts
+    return OpenVINOSession(openvino, compiled, device, precision)

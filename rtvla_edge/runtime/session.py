@@ -234,17 +234,16 @@ def open_session(path, config: SessionConfig, sha256: str | None = None) -> tupl
 
 def _open_openvino(path, config: SessionConfig, requested: tuple[str, ...], sha256: str | None):
     try:
-        session, facts = open_openvino(Path(path), sha256 or sha256_file(Path(path)),
-                                       config.provider_options.get("openvino", {}),
-                                       config.threads or physical_cores(), config.flush_denormals)
+        session = open_openvino(Path(path), sha256 or sha256_file(Path(path)), config.provider_options.get("openvino", {}),
+                                config.threads or physical_cores(), config.flush_denormals)
     except (BackendUnavailableError, BackendUnsupportedError) as exc:  # a bad option stays a ProviderError
         if not config.allow_downgrade:
             raise
         return _downgrade(path, config, requested, str(exc))
     if config.flush_denormals:
         denormals.request()  # OpenVINO flushes its own workers (CPU_DENORMALS_OPTIMIZATION); runners flush theirs
-    return session, SessionStatus(requested, (OPENVINO,), backend="openvino", device=facts["device"],
-                                  precision=facts["precision"])
+    return session, SessionStatus(requested, (OPENVINO,), backend="openvino", device=session.device,
+                                  precision=session.precision)
 
 
 def _downgrade(path, config: SessionConfig, requested: tuple[str, ...], reason: str):
