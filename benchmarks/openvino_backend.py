@@ -17,8 +17,8 @@ or benchmarks/precision.py make it); without one they are skipped and the output
 Path error: validate.gates' figures over 4 seeded scene frames against onnxruntime fp32, judged
 against the target's [gate] (bounds fixed in the TOML before measuring); the int8 graph has no
 OpenVINO gate, so its rows are reported, not judged. Start: an OpenVINO runner constructed and its
-first frame stepped, with an empty compiled-model cache and then with the cache warm (issue 22
-asks <= 1 s warm). Each OpenVINO row also lists at which precision its CPU plugin runs the
+first frame stepped, with an empty compiled-model cache, then 3 times with the cache warm (issue 22
+asks <= 1 s warm; `import openvino` is done before, as in a running vehicle process). Each OpenVINO row also lists at which precision its CPU plugin runs the
 compute nodes (the compiled model's runtime graph), which is where bf16 and int8 differ.
 """
 
@@ -47,6 +47,7 @@ from rtvla_edge.runtime.targets import load_target
 from rtvla_edge.validate.gates import driving_figures, judge
 
 ACCURACY_FRAMES = 4
+WARM_STARTS = 3
 COMPUTE_NODES = ("Convolution", "FullyConnected", "MatMul", "Subgraph", "ScaledDotProductAttention", "MVN", "RMS",
                  "Softmax")
 
@@ -121,8 +122,10 @@ def measure(args) -> dict:
     int8_dir = Path(args.int8) if args.int8 else bench_dir() / f"{fp32.root.name}-int8"
     int8 = open_bundle(int8_dir) if int8_dir.is_dir() else None
     frames = scenes(fp32)
-    start = {"cold_s": start_seconds(fp32, "openvino", args.threads, frames[0]),  # the cache starts empty
-             "warm_s": start_seconds(fp32, "openvino", args.threads, frames[0])}
+    contention = CpuContention().start()
+    cold = start_seconds(fp32, "openvino", args.threads, frames[0])  # the cache starts empty
+    warm = [start_seconds(fp32, "openvino", args.threads, frames[0]) for _ in range(WARM_STARTS)]
+    start = {"cold_s": cold, "warm_s": warm, "machine_load": contention.stop()}
     rows, targets, notes = build_rows(fp32, int8, args.threads)
     reference = outputs_of(rows["onnxruntime fp32"], frames)
     accuracy = {}
@@ -152,15 +155,16 @@ def measure(args) -> dict:
 
 
 def report(record: dict, args) -> str:
-    s = record["stamp"]
+    s, start = record["stamp"], record["openvino_start"]
     load = s["machine_load"]
     lines = [format_stamp(s),
              f"openvino {s['openvino']}; CPU int8: {s['cpu_int8'].get('int8_fast_path')}; other processes' CPU share "
              f"{load['others_cpu_share']:.3f} (load average {load['load_average_start'][0]:.2f} -> "
              f"{load['load_average_end'][0]:.2f}); {args.rounds} rounds x {args.repeats} steps per row, medians; "
              f"path error: max over {ACCURACY_FRAMES} scene frames vs onnxruntime fp32",
-             f"OpenVINO start to first frame (fp32 graph, f32): {record['openvino_start']['cold_s']:.2f} s with an "
-             f"empty compiled-model cache, {record['openvino_start']['warm_s']:.2f} s warm"]
+             f"OpenVINO start to first frame (fp32 graph, f32): {start['cold_s']:.2f} s with an empty compiled-model "
+             f"cache, then warm {', '.join(f'{s:.2f}' for s in start['warm_s'])} s (other processes' CPU share "
+             f"{start['machine_load']['others_cpu_share']:.3f} meanwhile)"]
     base = record["p50_ms"]["onnxruntime fp32"]
     for name, p50 in record["p50_ms"].items():
         a = record["accuracy"][name]
