@@ -9,7 +9,8 @@ interleaved rounds in one run (one untimed step per row per round, then --repeat
     onnxruntime fp32 / int8          target cpu-shared: sleeping workers, so no onnxruntime pool
                                      spins through the OpenVINO rows that follow it in a round
     OpenVINO f32 / bf16              targets openvino / openvino-bf16 (their TOML holds the options)
-    OpenVINO int8 graph, f32 / bf16  the same targets on the int8 bundle's QDQ driving graph
+    OpenVINO int8 graph, f32 / bf16  the targets' options on the int8 bundle's QDQ driving graph,
+                                     through the backend's session (UngatedGraph: the runtime refuses it)
 
 int8 rows need an int8 bundle (--int8, else <bench dir>/<name>-int8, as `rtvla-edge quantize`
 or benchmarks/precision.py make it); without one they are skipped and the output says so.
@@ -32,6 +33,7 @@ import tempfile
 import time
 from collections import Counter
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -42,7 +44,9 @@ from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.runtime.cpu import cpu_int8_support
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.manifest import open_bundle
-from rtvla_edge.runtime.session import SessionConfig
+from rtvla_edge.runtime.openvino_backend import open_openvino
+from rtvla_edge.runtime.preprocess import Preprocessor
+from rtvla_edge.runtime.session import SessionConfig, SessionStatus
 from rtvla_edge.runtime.targets import load_target
 from rtvla_edge.validate.gates import driving_figures, judge
 
@@ -67,7 +71,7 @@ def scenes(bundle) -> list[tuple]:
     return out
 
 
-def outputs_of(runner: DrivingRunner, frames: list[tuple]) -> dict:
+def outputs_of(runner, frames: list[tuple]) -> dict:
     plans = [runner.step(*frame, keep_visual_tokens=True) for frame in frames]
     return {name: np.stack([getattr(p, name) for p in plans]) for name in ("path", "speed_waypoints", "visual_tokens")}
 
@@ -79,7 +83,7 @@ def start_seconds(bundle, target_name: str, threads: int, frame: tuple) -> float
     return time.perf_counter() - t0
 
 
-def node_precisions(runner: DrivingRunner) -> str:
+def node_precisions(runner) -> str:
     """'FullyConnected 60 bf16, ...': compute nodes of the compiled runtime graph by runtime precision."""
     counts = Counter()
     for op in runner.session.compiled.get_runtime_model().get_ordered_ops():
@@ -90,17 +94,42 @@ def node_precisions(runner: DrivingRunner) -> str:
     return ", ".join(f"{kind} {n} {precision}" for (kind, precision), n in sorted(counts.items()))
 
 
+class UngatedGraph:
+    """A bundle's driving graph on OpenVINO through the backend's own session, for measurement only:
+    the runtime refuses a reduced graph there (session.openvino_refusal: no OpenVINO gate covers it),
+    so this row compiles it itself and feeds it as DrivingRunner does (same Preprocessor; `run` copies
+    the outputs out where the runner's binding does not, well under a millisecond here)."""
+
+    def __init__(self, bundle, target_name: str, threads: int):
+        graph = bundle.graphs["driving"]
+        self.session = open_openvino(bundle.path("driving"), bundle.manifest["files"][graph.file],
+                                     load_target(target_name).provider_options["openvino"], threads, True)
+        self.status = SessionStatus(("OpenVINO",), ("OpenVINO",), graph="driving", backend="openvino",
+                                    device=self.session.device, precision=self.session.precision)
+        self.preprocessor = Preprocessor(bundle.config["preprocess"])
+
+    def step(self, frame, speed: float, target_points, keep_visual_tokens: bool = False) -> SimpleNamespace:
+        t0 = time.perf_counter()
+        feed = {"image": self.preprocessor(frame), "speed": np.array([[speed]], np.float32),
+                "target_points": np.asarray(target_points, np.float32)[None]}
+        t1 = time.perf_counter()
+        path, speed_waypoints, visual = self.session.run(["path", "speed_waypoints", "visual_tokens"], feed)
+        t2 = time.perf_counter()
+        return SimpleNamespace(path=path[0], speed_waypoints=speed_waypoints[0], visual_tokens=visual[0],
+                               latency_ms=(t2 - t0) * 1e3, inference_ms=(t2 - t1) * 1e3)
+
+
 def build_rows(fp32, int8, threads: int) -> tuple[dict, dict, list[str]]:
     """-> (runners by row name, target by row name, notes)."""
-    graphs = {"": fp32} | ({" int8 graph,": int8} if int8 is not None else {})
     rows = {"onnxruntime fp32": runner_on(fp32, "cpu-shared", threads)}
     targets = {"onnxruntime fp32": "cpu-shared"}
     if int8 is not None:
         rows["onnxruntime int8"], targets["onnxruntime int8"] = runner_on(int8, "cpu-shared", threads), "cpu-shared"
-    for label, bundle in graphs.items():
-        for target, hint in (("openvino", "f32"), ("openvino-bf16", "bf16")):
-            name = f"OpenVINO{label} {hint}"
-            rows[name], targets[name] = runner_on(bundle, target, threads), target
+    for target, hint in (("openvino", "f32"), ("openvino-bf16", "bf16")):
+        rows[f"OpenVINO {hint}"], targets[f"OpenVINO {hint}"] = runner_on(fp32, target, threads), target
+    for target, hint in (("openvino", "f32"), ("openvino-bf16", "bf16")) if int8 is not None else ():
+        name = f"OpenVINO int8 graph, {hint} (ungated)"
+        rows[name], targets[name] = UngatedGraph(int8, target, threads), target
     notes = [] if int8 is not None else ["no int8 bundle: the int8 rows are skipped (--int8 DIR, or rtvla-edge quantize)"]
     return rows, targets, notes
 
@@ -169,7 +198,7 @@ def report(record: dict, args) -> str:
     for name, p50 in record["p50_ms"].items():
         a = record["accuracy"][name]
         verdict = {None: "not gated", True: "gate PASS", False: f"gate FAIL {a['failures']}"}[a["gate"]]
-        lines.append(f"  {name:<30} {p50:7.1f} ms/frame ({record['inference_p50_ms'][name]:6.1f} inference) "
+        lines.append(f"  {name:<36} {p50:7.1f} ms/frame ({record['inference_p50_ms'][name]:6.1f} inference) "
                      f"{base / p50:5.2f}x  path error max {a['path_max_m']:.4f} m ({a['path_max_rel']:.2%} of extent), "
                      f"visual cosine min {a['visual_cosine_min']:.5f}, {verdict}; ran on {_ran_on(record['status'][name])}")
     lines.append("compute nodes by runtime precision:")

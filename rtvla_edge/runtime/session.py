@@ -157,9 +157,8 @@ def open_graph(bundle, name: str, config: SessionConfig) -> tuple[ort.InferenceS
         config = dataclasses.replace(config, providers=tuple(config.graph_providers[name]))
     requested = resolve_providers(config.providers)
     graph = bundle.graphs[name]
-    if requested[0] == OPENVINO and any(t.name.startswith("past_key_values.") for t in graph.inputs):
-        reason = (f"graph {name!r} takes a KV cache, and the KV decoder steps it through onnxruntime's IO binding "
-                  f"and OrtValues (runtime/kv_decoder.py), which the OpenVINO backend does not offer")
+    reason = openvino_refusal(name, graph, bundle.manifest["graphs"][name]) if requested[0] == OPENVINO else None
+    if reason:
         if not config.allow_downgrade:
             raise BackendUnsupportedError(f"bundle {bundle.root}: {reason}; run it on onnxruntime (a target's "
                                           f"[graph_providers] {name} = [\"cpu\"]) or allow a downgrade")
@@ -171,6 +170,21 @@ def open_graph(bundle, name: str, config: SessionConfig) -> tuple[ort.InferenceS
         session, status = open_session(bundle.path(name), config, sha256=bundle.manifest["files"][graph.file])
     check_graph_io(session, graph, bundle.root)
     return session, dataclasses.replace(status, graph=name)
+
+
+def openvino_refusal(name: str, graph, entry: dict) -> str | None:
+    """Why graph `name` (its GraphInfo and manifest entry) may not run on OpenVINO, or None."""
+    if any(t.name.startswith("past_key_values.") for t in graph.inputs):
+        return (f"graph {name!r} takes a KV cache, and the KV decoder steps it through onnxruntime's IO binding "
+                f"and OrtValues (runtime/kv_decoder.py), which the OpenVINO backend does not offer")
+    precision = entry.get("precision", "fp32")
+    if precision != "fp32":
+        # A reduced graph's gate was measured on onnxruntime's kernels. OpenVINO executes QDQ its own
+        # way: rtvla-small's int8 driving graph moved the path 0.097 m there against onnxruntime's
+        # 0.026 m (benchmarks/results/openvino_backend-amd-avx512.txt), so that verdict does not carry over.
+        return (f"graph {name!r} is {precision}, gated on onnxruntime only; OpenVINO runs reduced graphs with its own "
+                f"kernels and no OpenVINO gate covers them (the fp32 graph at the openvino or openvino-bf16 target is gated)")
+    return None
 
 
 def check_graph_io(session: ort.InferenceSession, graph, root) -> None:

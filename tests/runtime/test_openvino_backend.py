@@ -8,6 +8,8 @@ where it is not importable, and those about its absence run everywhere (the impo
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import importlib.util
 import sys
 import threading
@@ -17,7 +19,7 @@ import pytest
 
 from rtvla_edge.core.errors import BackendUnavailableError, BackendUnsupportedError, ProfileError, ProviderError
 from rtvla_edge.core.scenes import ego_state, synthetic_frame
-from rtvla_edge.runtime import DrivingRunner, LanguageRunner, SessionConfig
+from rtvla_edge.runtime import DrivingRunner, LanguageRunner, SessionConfig, open_bundle
 from rtvla_edge.runtime.session import open_session, resolve_providers
 from rtvla_edge.runtime.targets import load_target, target_from_dict
 from rtvla_edge.validate.gates import driving_figures, judge, token_cosine
@@ -182,6 +184,19 @@ def test_the_kv_decoder_is_refused_on_openvino_naming_why(tiny_bundle, own_cache
     runner = LanguageRunner(tiny_bundle, SessionConfig(providers=("openvino", "cpu"), allow_downgrade=True))
     assert runner.status[1].downgraded and runner.status[1].backend == "onnxruntime"
     assert runner.status[0].backend == "openvino" and not runner.status[0].downgraded
+
+
+def test_a_reduced_graph_is_refused_on_openvino_as_never_gated_there(tiny_bundle, caplog):
+    """The refusal is decided before OpenVINO is asked, so it holds with or without the package."""
+    bundle = open_bundle(tiny_bundle)
+    manifest = copy.deepcopy(bundle.manifest)
+    manifest["graphs"]["driving"]["precision"] = "int8"  # as an int8 bundle's manifest says it
+    int8 = dataclasses.replace(bundle, manifest=manifest)
+    with pytest.raises(BackendUnsupportedError, match="graph 'driving' is int8, gated on onnxruntime only; OpenVINO "
+                                                      "runs reduced graphs with its own kernels"):
+        DrivingRunner(int8, providers=("openvino", "cpu"))
+    status = DrivingRunner(int8, providers=("openvino", "cpu"), allow_downgrade=True, threads=1, warmup=0).status
+    assert status.downgraded and status.backend == "onnxruntime" and "gated on onnxruntime only" in status.reason
 
 
 @needs_openvino
