@@ -1,11 +1,12 @@
 """The embedded runtime: what a vehicle image carries.
 
-Imports numpy, opencv, onnxruntime and the standard library only (`tokenizers` and `cryptography`
-on use, for text and signatures), never torch or onnx, and nothing from rtvla_edge but `core` and
+Imports numpy, opencv, onnxruntime and the standard library only (`tokenizers`, `cryptography` and
+`openvino` on use, for text, signatures and the OpenVINO backend), never torch or onnx, and nothing from rtvla_edge but `core` and
 this package (pyproject.toml's import contracts; tests/runtime/test_torch_free.py).
 
     manifest, schema, binding, onnx_wire, signature   open and verify a bundle
     session, cpu, denormals, targets                   onnxruntime sessions, providers, CPU facts
+    openvino_backend                                   OpenVINO sessions behind the same interface
     preprocess, checks, driving                        the driving runner
     kv_decoder, language, teacher                      KV-cached greedy decoding (student, teacher)
     vocabulary, tokenizer                              a bundle's pruned vocabulary, tokenizer identity
