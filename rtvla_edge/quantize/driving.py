@@ -36,6 +36,8 @@ prefix of the ranking that meets the budget (checked on the whole graph, since e
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import tempfile
 import time
@@ -139,15 +141,37 @@ def quantize_every_node(prepared: Path, out: Path, calibration: list[dict], redu
     MinMax on the calibration feeds), attention's activation products and MatMul outputs left fp32."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
-    quantize_static(
-        str(prepared), str(out), _Feeds(calibration), quant_format=QuantFormat.QDQ,
-        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-        reduce_range=reduce_range,
-        op_types_to_quantize=list(QUANTIZED_OP_TYPES), calibrate_method=CalibrationMethod.MinMax,
-        calibration_providers=["CPUExecutionProvider"],
-        nodes_to_exclude=activation_products(onnx.load(prepared)),
-        extra_options={"OpTypesToExcludeOutputQuantization": list(QUANTIZED_OP_TYPES)},
-    )
+    with preprocessing_advice_dropped():
+        quantize_static(
+            str(prepared), str(out), _Feeds(calibration), quant_format=QuantFormat.QDQ,
+            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+            reduce_range=reduce_range,
+            op_types_to_quantize=list(QUANTIZED_OP_TYPES), calibrate_method=CalibrationMethod.MinMax,
+            calibration_providers=["CPUExecutionProvider"],
+            nodes_to_exclude=activation_products(onnx.load(prepared)),
+            extra_options={"OpTypesToExcludeOutputQuantization": list(QUANTIZED_OP_TYPES)},
+        )
+
+
+class _PreprocessingAdvice(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Please consider") or "pre-processing" not in str(record.msg)
+
+
+@contextlib.contextmanager
+def preprocessing_advice_dropped():
+    """onnxruntime's `quantize_static` logs, on the root logger, twice per call, "Please consider to run
+    pre-processing before quantization" with a URL, whenever its input lacks the tag its own
+    `quant_pre_process` writes. A user cannot act on it: `prepare_fp32` is this graph's
+    pre-processing (onnxruntime's basic optimizations and constant folding, plus the rewrites it
+    lists), and the tag would claim a tool that did not run. So those two records are dropped, and
+    only while the quantizer runs; every other record of the quantizer still reaches the handlers."""
+    root, advice = logging.getLogger(), _PreprocessingAdvice()
+    root.addFilter(advice)
+    try:
+        yield
+    finally:
+        root.removeFilter(advice)
 
 
 @dataclass

@@ -8,6 +8,7 @@ within a stated tolerance, not how a trained model fares.
 from __future__ import annotations
 
 import json
+import logging
 from collections import Counter
 from pathlib import Path
 
@@ -20,7 +21,8 @@ import pytest
 from rtvla_edge.core.errors import CalibrationError, InputError
 from rtvla_edge.core.scenes import ego_state, synthetic_frame
 from rtvla_edge.quantize.calibration import CALIBRATION_SEED, calibration_feeds, calibration_source
-from rtvla_edge.quantize.driving import BUDGET_SHARE, driving_errors, quantize_driving_int8
+from rtvla_edge.quantize.driving import (BUDGET_SHARE, driving_errors, preprocessing_advice_dropped,
+                                        quantize_driving_int8)
 from rtvla_edge.quantize.fp16 import convert_fp16
 from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 from rtvla_edge.runtime.preprocess import Preprocessor
@@ -308,3 +310,18 @@ def test_fp16_rms_norm_of_a_large_residual_stream_stays_finite(tmp_path):
     assert np.isfinite(found).all()
     np.testing.assert_allclose(found, expected, rtol=1e-2, atol=1e-2 * np.abs(expected).max())
     assert recipe["kept_fp32_nodes"]["rms_norm"] == 7 and recipe["cast_round_trips_removed"] > 0
+
+
+def test_onnxruntimes_preprocessing_advice_is_not_passed_to_the_user(tiny_bundle, manifest, reference, tmp_path,
+                                                                      caplog):
+    # quantize_static logs it twice per call on the root logger; prepare_fp32 is this graph's
+    # pre-processing, so a user cannot act on it (quantize/driving.preprocessing_advice_dropped).
+    calibration = calibration_feeds(manifest, images_dir=None, samples=2)
+    with caplog.at_level(logging.WARNING):
+        quantize_driving_int8(tiny_bundle / "driving.onnx", tmp_path / "driving.onnx", calibration,
+                              reference_feeds=reference[:1])
+        with preprocessing_advice_dropped():
+            logging.getLogger("onnxruntime").warning("a warning that matters")
+    messages = [record.getMessage() for record in caplog.records]
+    assert not [m for m in messages if "pre-processing" in m]
+    assert "a warning that matters" in messages  # only the advice is dropped, and only while quantizing
