@@ -63,6 +63,31 @@ EPYC_AVX2 = Reference(
     others_cpu_share=0.01,
 )
 
+EPYC_AVX512 = Reference(
+    machine="AMD EPYC, 2 cores (AVX-512, VNNI, BF16; no AMX)",
+    # Its own reference because the Xeon's scaled by the probe read 429 s for this 309 s run: the
+    # 0.3 s probe reads this host's GEMM at 105 GFLOP/s where profiling's longer one read 193, so
+    # the probe ratio to the Xeon (170) over-scales every GEMM phase. The int8 recipe is the Xeon's
+    # (8-bit weights, no search: 36.0 s here against its 39.1 s).
+    stamp="cold run 2026-12-22T03:37Z (benchmarks/results/demo-amd-epyc-avx512-s7.txt), from a fresh clone; "
+          "other processes used 6% of the machine's CPU meanwhile; probe measured at its start",
+    probe=Probe(python_mops=29.0, gemm_gflops=105.0),
+    phases=(
+        Phase("student init", 2.3, "gemm", "student checkpoint", "student"),
+        Phase("student export", 64.6, "python", "student bundle", "student"),
+        Phase("student validate", 7.3, "gemm", None, "student"),
+        Phase("student int8", 36.0, "gemm", "student int8 bundle", "student"),
+        Phase("student int4", 17.3, "gemm", "student int4 bundle", "student"),
+        Phase("teacher init", 18.7, "gemm", "teacher checkpoint", "teacher"),
+        Phase("teacher export", 160.5, "python", "teacher bundle", "teacher"),
+    ),
+    profile_min_s=128.3,  # what profiling took in that run, as XEON_AMX's
+    peak_rss_cold_bytes=9_376_532 * 1024,
+    peak_rss_warm_bytes=9_376_532 * 1024,
+    teacher_parameters=939_599_108,
+    others_cpu_share=0.06,
+)
+
 # By runtime.cpu's int8 fast path. "none" (no AVX2) has no measured run: the AVX2 one is nearest, as
-# it too runs the search; a VNNI CPU derives as the AMX one does (8-bit weights, no search needed).
-REFERENCES = {"amx": XEON_AMX, "vnni": XEON_AMX, "avx2": EPYC_AVX2, "none": EPYC_AVX2}
+# it too runs the search. Each of the other kinds has a cold run of its own.
+REFERENCES = {"amx": XEON_AMX, "vnni": EPYC_AVX512, "avx2": EPYC_AVX2, "none": EPYC_AVX2}

@@ -8,7 +8,7 @@ from rtvla_edge.cli import main
 from rtvla_edge.demo import costs
 from rtvla_edge.demo.pipeline import STUDENTS, TEACHER, missing_artefacts
 from rtvla_edge.demo.plan import plan_demo
-from rtvla_edge.demo.reference import EPYC_AVX2, XEON_AMX
+from rtvla_edge.demo.reference import EPYC_AVX2, EPYC_AVX512, XEON_AMX
 from rtvla_edge.exporters.cache import artefact_dir
 from rtvla_edge.runtime import cpu
 
@@ -69,10 +69,11 @@ def test_demo_plan_prints_the_cost_and_stops(tmp_path, monkeypatch):
 
 
 def test_the_plan_scales_the_cold_run_of_a_cpu_with_the_same_int8_recipe(tmp_path, monkeypatch):
-    """An AVX2-only CPU derives int8 with 7-bit weights and a search for the nodes to keep fp32, which
-    an AMX or VNNI CPU does not run: its plan starts from the AVX2 machine's measured run."""
+    """Each CPU kind's plan starts from a measured cold run of that kind: an AVX2-only CPU derives int8
+    with 7-bit weights and a search for the nodes to keep fp32, which an AMX or VNNI CPU does not run;
+    a VNNI CPU without AMX has its own run because the probe misreads its speed against the Xeon's."""
     monkeypatch.setenv("RTVLA_EDGE_CACHE", str(tmp_path / "cache"))
-    for flags, reference in ((AMX_XEON_FLAGS, XEON_AMX), ({"avx2", "avx512f", "avx512_vnni"}, XEON_AMX),
+    for flags, reference in ((AMX_XEON_FLAGS, XEON_AMX), ({"avx2", "avx512f", "avx512_vnni"}, EPYC_AVX512),
                              ({"avx2"}, EPYC_AVX2), (set(), EPYC_AVX2)):
         monkeypatch.setattr(cpu, "cpu_flags", lambda flags=flags: frozenset(flags))
         plan = plan_demo(300.0, check=False)
