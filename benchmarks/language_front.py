@@ -31,7 +31,7 @@ import numpy as np
 
 from _bundle import bench_dir, default_bundle, progress
 from _stamp import format_stamp, stamp
-from rtvla_edge.core.profiles import METRICS, load_profile
+from rtvla_edge.core.profiles import load_profile
 from rtvla_edge.runtime.cpu import cpu_int8_support
 
 RECIPES = {  # name -> (bits, quantize_weights options)
@@ -130,13 +130,29 @@ def decode_ms(graphs: dict[str, Path], rounds: int, threads: int) -> dict[str, f
 
 
 def gate_verdicts(bits: int, judged: dict) -> dict[str, list[str]]:
-    """Per judge, the gated metrics a recipe fails (the student gates of its precision)."""
-    limits = {m: v for m, v in load_profile("rtvla-small").gate_limits(f"int{bits}").items() if m in QUALITY}
-    failing = {}
-    for label, figures in judged.items():
-        failing[label] = [m for m, limit in limits.items()
-                          if (figures[m] > limit if METRICS[m][1] == "max" else figures[m] < limit)]
-    return failing
+    """Per judge, the gated metrics a recipe fails (the student gates of its precision, judged as
+    `validate` judges them)."""
+    from rtvla_edge.validate.gates import judge
+
+    precision = f"int{bits}"
+    limits = {m: v for m, v in load_profile("rtvla-small").gate_limits(precision).items() if m in QUALITY}
+    return {label: [c.metric for c in judge(precision, 0, {"decoder": figures}, limits).checks if c.passed is False]
+            for label, figures in judged.items()}
+
+
+def figure_lines(head: str, judged: dict, fails: dict) -> list[str]:
+    """One line per judge: `head` (recipe, MB, ms/token) on the first, its figures and failed gates."""
+    lines = []
+    for i, (label, figures) in enumerate(judged.items()):
+        judge_name = "as imported" if "imported" in label else "off-grid"
+        start = f"{head if i == 0 else ' ' * len(head)} | {judge_name:<13}"
+        if "not measured" in figures:
+            lines.append(f"{start} not measured: {figures['not measured']}")
+            continue
+        greedy = f"{figures['greedy_agreement']:6.3f}" if "greedy_agreement" in figures else f"{'-':>6}"
+        lines.append(f"{start} {figures['ppl_ratio']:9.4f} {figures['kl_mean']:8.4f} {figures['kl_p99']:7.4f} "
+                     f"{figures['same_top1']:9.4f} {greedy} | {', '.join(fails[label]) or 'passes'}")
+    return lines
 
 
 def main() -> None:
@@ -164,23 +180,11 @@ def main() -> None:
              "recipe                                    MB    ms/tok | judge          ppl_ratio  kl_mean  kl_p99  "
              "same_top1 greedy | fails its gate"]
     for row in rows:
-        for i, (label, figures) in enumerate(row["judges"].items()):
-            head = (f"{row['recipe']:<40} {row['student_decoder_mb']:6.1f} {row['student_ms_per_token']:7.3f}"
-                    if i == 0 else " " * 55)
-            judge_name = "as imported" if "imported" in label else "off-grid"
-            lines.append(f"{head} | {judge_name:<13} {figures['ppl_ratio']:9.4f} {figures['kl_mean']:8.4f} "
-                         f"{figures['kl_p99']:7.4f} {figures['same_top1']:9.4f} {figures['greedy_agreement']:6.3f} | "
-                         f"{', '.join(row['fails'][label]) or 'passes'}")
-    for i, (label, figures) in enumerate(genai.items()):
-        head = f"{'onnxruntime-genai int4 (its CPU default)':<40} {'-':>6} {'-':>7}" if i == 0 else " " * 55
-        judge_name = "as imported" if "imported" in label else "off-grid"
-        if "not measured" in figures:
-            lines.append(f"{head} | {judge_name:<13} not measured: {figures['not measured']}")
-            continue
-        verdict = [m for m, limit in load_profile("rtvla-small").gate_limits("int4").items() if m in figures
-                   and m in QUALITY and (figures[m] > limit if METRICS[m][1] == "max" else figures[m] < limit)]
-        lines.append(f"{head} | {judge_name:<13} {figures['ppl_ratio']:9.4f} {figures['kl_mean']:8.4f} "
-                     f"{figures['kl_p99']:7.4f} {figures['same_top1']:9.4f} {'-':>6} | {', '.join(verdict) or 'passes'}")
+        head = f"{row['recipe']:<40} {row['student_decoder_mb']:6.1f} {row['student_ms_per_token']:7.3f}"
+        lines += figure_lines(head, row["judges"], row["fails"])
+    measured = {label: figures for label, figures in genai.items() if "not measured" not in figures}
+    genai_fails = {**gate_verdicts(4, measured), **{label: [] for label in genai if label not in measured}}
+    lines += figure_lines(f"{'onnxruntime-genai int4 (its CPU default)':<40} {'-':>6} {'-':>7}", genai, genai_fails)
     text_out = "\n".join(lines)
     print(json.dumps(record, indent=2) if args.json else text_out)
     kind = record["stamp"]["int8_path"]  # amx | vnni | avx2 ...: one result file per CPU kind met

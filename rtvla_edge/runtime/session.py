@@ -156,17 +156,16 @@ def open_graph(bundle, name: str, config: SessionConfig) -> tuple[ort.InferenceS
     if name in config.graph_providers:
         config = dataclasses.replace(config, providers=tuple(config.graph_providers[name]))
     requested = resolve_providers(config.providers)
-    graph = bundle.graphs[name]
-    reason = openvino_refusal(name, graph, bundle.manifest["graphs"][name]) if requested[0] == OPENVINO else None
+    graph, entry = bundle.graphs[name], bundle.manifest["graphs"][name]
+    reason = openvino_refusal(name, graph, entry) if requested[0] == OPENVINO else None
+    if reason and not config.allow_downgrade:
+        raise BackendUnsupportedError(f"bundle {bundle.root}: {reason}; run it on onnxruntime (a target's "
+                                      f"[graph_providers] {name} = [\"cpu\"]) or allow a downgrade")
+    if reason or requested[0] == "CPUExecutionProvider":  # it runs on onnxruntime's CPU kernels
+        check_int8_weights_fit(name, entry, bundle.root)
     if reason:
-        if not config.allow_downgrade:
-            raise BackendUnsupportedError(f"bundle {bundle.root}: {reason}; run it on onnxruntime (a target's "
-                                          f"[graph_providers] {name} = [\"cpu\"]) or allow a downgrade")
-        check_int8_weights_fit(name, bundle.manifest["graphs"][name], bundle.root)
         session, status = _downgrade(bundle.path(name), config, requested, reason)
     else:
-        if requested[0] == "CPUExecutionProvider":
-            check_int8_weights_fit(name, bundle.manifest["graphs"][name], bundle.root)
         session, status = open_session(bundle.path(name), config, sha256=bundle.manifest["files"][graph.file])
     check_graph_io(session, graph, bundle.root)
     return session, dataclasses.replace(status, graph=name)
