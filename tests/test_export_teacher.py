@@ -47,14 +47,16 @@ def test_tiny_teacher_passes_parity(teacher_export):
     report = teacher_export.report
     assert report.passed, report.failures()
     names = {o.name for o in report.outputs}
-    assert {"prefix_embeds", "query_embeds", "path", "speed_waypoints", "logits", "logits (KV cache vs recompute)",
-            "path after commentary", "speed_waypoints after commentary"} <= names
+    assert {"prefix_embeds", "query_embeds", "path", "speed_waypoints", "logits", "path after commentary",
+            "speed_waypoints after commentary", "hidden states per step (KV cache vs recompute)",
+            "keys and values, every layer and position (KV cache vs recompute)",
+            "path after commentary (KV cache vs recompute)"} <= names
     for o in report.outputs:
         assert o.max_abs <= 1e-4, o
     assert report.checks["commentary_ids (prefix graph vs torch)"].equal
     assert report.checks["driving_ids (prefix graph vs torch)"].equal
-    for name in ("greedy tokens (onnxruntime vs torch)", "greedy tokens (KV cache vs recompute)"):
-        assert report.checks[name].equal and report.checks[name].compared >= 16
+    tokens = report.checks["greedy tokens (onnxruntime vs torch)"]
+    assert tokens.equal and tokens.compared >= 16
 
 
 def test_manifest_lists_every_graph_with_its_io(teacher_export):
@@ -213,3 +215,67 @@ def test_parity_from_one_shared_prefix_still_catches_a_wrong_part(teacher_export
     assert failing <= failed, failed
     if part == "llm":
         assert "prefix_embeds" not in failed and "query_embeds" not in failed
+
+
+def test_one_recompute_stands_for_every_step_of_simlingo_as_shipped(runner, scene):
+    """Parity's KV-cache check feeds the whole sequence once; SimLingo as shipped feeds it at every
+    step. Every shipped step's hidden state is the one pass's at that position, and the shipped run's
+    last pass is that pass: so the one pass proves what the per-step passes would."""
+    prefix = runner.prefix(**scene)
+    shipped = runner.explain_from_prefix(prefix, 6, use_cache=False, stop_ids=(), return_states=True)
+    cached = runner.explain_from_prefix(prefix, 6, use_cache=True, stop_ids=(), return_states=True)
+    np.testing.assert_array_equal(shipped.tokens, cached.tokens)
+    recomputed = runner.recompute(prefix, cached.tokens)
+    first = prefix["prefix_embeds"].shape[1] + prefix["commentary_ids"].shape[1] - 1
+    assert shipped.states.step_hidden.shape == (2, 6, runner.kv.hidden)
+    np.testing.assert_allclose(recomputed.text_hidden[:, first:first + 6], shipped.states.step_hidden, atol=1e-5)
+    np.testing.assert_allclose(cached.states.step_hidden, shipped.states.step_hidden, atol=1e-5)
+    for ours, theirs in zip(recomputed.cache, shipped.states.cache):
+        np.testing.assert_array_equal(ours, theirs)
+    np.testing.assert_array_equal(recomputed.path, shipped.path)
+
+
+@pytest.mark.parametrize("corrupt, failing", [
+    ("cache", "keys and values, every layer and position (KV cache vs recompute)"),
+    ("step_hidden", "hidden states per step (KV cache vs recompute)"),
+])
+def test_the_one_pass_kv_check_catches_one_wrong_position(runner, scene, corrupt, failing):
+    from rtvla_edge.core.profiles import load_profile
+    from rtvla_edge.validate.parity_runs import kv_cache_against_recompute
+
+    prefix = runner.prefix(**scene)
+    cached = runner.explain_from_prefix(prefix, 5, use_cache=True, stop_ids=(), return_states=True)
+    if corrupt == "cache":
+        cached.states.cache[3][1, 0, -40] += 1e-2  # one key vector of one layer, at a commentary position
+    else:
+        cached.states.step_hidden[0, 2] += 1e-2
+    reports = kv_cache_against_recompute(runner, prefix, cached, load_profile("simlingo-tiny").tolerance("fp32"))
+    assert {r.name for r in reports if not r.passed} == {failing}
+
+
+def test_the_stop_id_pass_is_skipped_only_when_no_stop_id_occurs(teacher_export, teacher_ckpt):
+    """Skipped exactly when it would repeat the stop-disabled runs; run and compared when a stop id
+    occurs (here: the checkpoint's stop ids replaced by its first greedy token)."""
+    import copy
+    import dataclasses
+
+    from rtvla_edge.core.profiles import load_profile
+    from rtvla_edge.validate.parity_runs import teacher_parity
+
+    check = "commentary with stop ids (onnxruntime vs torch explain)"
+    report = teacher_export.report
+    assert check not in report.checks
+    assert report.skipped == {check: f"no stop id {list(teacher_ckpt[1].cfg.language.stop_ids)} among the 32 greedy "
+                                     f"tokens of either side: with stopping on, both runs are the stop-disabled runs "
+                                     f"above, token for token"}
+
+    model = copy.deepcopy(teacher_ckpt[1])
+    first = report.checks["greedy tokens (onnxruntime vs torch)"].reference_head[0]
+    model.cfg = dataclasses.replace(model.cfg, language=dataclasses.replace(model.cfg.language, stop_ids=(first,)))
+    stopping = teacher_parity(model, open_bundle(teacher_export.bundle), load_profile("simlingo-tiny").tolerance("fp32"),
+                              samples=1, tokens=6)
+    assert stopping.passed, stopping.failures()
+    assert stopping.skipped == {}
+    assert stopping.checks[check].equal and stopping.checks[check].compared == 1  # stopped at its first token
+    assert {"path after commentary with stop ids", "speed_waypoints after commentary with stop ids"} <= {
+        o.name for o in stopping.outputs}

@@ -180,18 +180,20 @@ class SimLingoTeacher(nn.Module):
     @torch.no_grad()
     def explain(self, image: torch.Tensor, speed: torch.Tensor, target_points: torch.Tensor,
                 max_new_tokens: int, use_cache: bool, return_logits: bool = False,
-                prefix: torch.Tensor | None = None) -> tuple[Generation, dict[str, torch.Tensor]]:
+                prefix: torch.Tensor | None = None,
+                stop_ids: tuple[int, ...] | None = None) -> tuple[Generation, dict[str, torch.Tensor]]:
         """Greedy commentary, then the waypoint pass after "{commentary} Waypoints:".
 
         use_cache=False is SimLingo as shipped: every step and the waypoint pass re-run the whole
         sequence. use_cache=True decodes against the KV cache and feeds the waypoint pass only what
         the cache lacks. Commentary tokens enter the waypoint pass as generated: a sample that stopped
         early carries its repeated stop id, which keeps the batch rectangular without a padding mask.
-        prefix: as in `forward`.
+        prefix: as in `forward`. stop_ids: None for the checkpoint's, () to disable stopping.
         """
         prefix = self.prefix_embeds(image, target_points) if prefix is None else prefix
         prompt = self.prompt_ids(speed, commentary=True)
-        generation = greedy_generate(self.llm, prefix, prompt, max_new_tokens, self.cfg.language.stop_ids,
+        stop_ids = self.cfg.language.stop_ids if stop_ids is None else tuple(stop_ids)
+        generation = greedy_generate(self.llm, prefix, prompt, max_new_tokens, stop_ids,
                                      use_cache=use_cache, return_logits=return_logits)
         text = torch.cat([prompt, generation.tokens, _batched(WAYPOINTS_IDS, prompt.shape[0], prompt.device)], dim=1)
         past = generation.past_key_values

@@ -46,10 +46,31 @@ class Explanation:
     token_ms: list[float]  # one per later token
     waypoints_ms: float  # the " Waypoints:" and query passes and the heads
     step_logits: np.ndarray | None = None  # (B, steps, V) when asked for
+    states: "DecoderStates | None" = None  # when asked for (return_states)
 
     def sequences(self) -> list[list[int]]:
         """Per sample, the ids before the first stop token."""
         return before_stop(self.tokens.tolist(), self.stop_ids)
+
+
+@dataclass
+class DecoderStates:
+    """What a commentary left in the decoder, for parity's KV-cache check (validate.parity_runs):
+    the final-norm hidden state from which each step's token was chosen, and the cache after the
+    waypoint pass, which holds every layer's keys and values at every position of the sequence."""
+
+    step_hidden: np.ndarray  # (B, steps, hidden): the last fed position of each step's pass
+    cache: list[np.ndarray]  # per past_key_values.{i}.key|value: (B, kv_heads, positions, head_dim)
+
+
+@dataclass
+class Recomputation:
+    """The whole sequence of a commentary fed once from position 0 (`TeacherRunner.recompute`)."""
+
+    text_hidden: np.ndarray  # (B, text positions, hidden): [prefix; prompt; tokens; " Waypoints:"]
+    cache: list[np.ndarray]  # as DecoderStates.cache
+    path: np.ndarray
+    speed_waypoints: np.ndarray
 
 
 def check_speed(speed: np.ndarray, integer_digits: int) -> None:
@@ -98,7 +119,7 @@ class TeacherRunner:
         has `prefix(...)` already (the vision encoder is most of a frame). prefix_ms is 0."""
         start = time.perf_counter()
         batch = prefix["prefix_embeds"].shape[0]
-        hidden = self._query_pass(prefix, prefix["driving_ids"], prefix["prefix_embeds"], self.kv.empty_cache(batch))
+        _, hidden, _ = self._query_pass(prefix, prefix["driving_ids"], prefix["prefix_embeds"], self.kv.empty_cache(batch))
         after_decoder = time.perf_counter()
         path, speed_waypoints = self.heads.run(None, {"query_hidden_states": hidden})
         end = time.perf_counter()
@@ -120,8 +141,10 @@ class TeacherRunner:
         return dataclasses.replace(explanation, prefix_ms=prefix_ms)
 
     def explain_from_prefix(self, prefix: dict[str, np.ndarray], max_new_tokens: int | None, use_cache: bool,
-                            stop_ids: tuple[int, ...] | None = None, return_logits: bool = False) -> Explanation:
-        """`explain` after the prefix graph (see `driving_from_prefix`); prefix_ms is 0."""
+                            stop_ids: tuple[int, ...] | None = None, return_logits: bool = False,
+                            return_states: bool = False) -> Explanation:
+        """`explain` after the prefix graph (see `driving_from_prefix`); prefix_ms is 0.
+        return_states: also keep each step's hidden state and the final cache (`DecoderStates`)."""
         stop_ids = self.stop_ids if stop_ids is None else tuple(stop_ids)
         steps = self.max_new_tokens if max_new_tokens is None else max_new_tokens
         batch = prefix["prefix_embeds"].shape[0]
@@ -130,12 +153,15 @@ class TeacherRunner:
         around = embeds.shape[1] + ids.shape[1] + len(self.after_commentary_ids) + prefix["query_embeds"].shape[1]
         steps = check_new_tokens(steps, around, self.max_positions)
         self.kv.reserve(batch, around + steps)
+        step_hidden = []
 
         def next_logits(last_ids):
             nonlocal cache, embeds, ids
             if last_ids is not None:  # the token just chosen joins what the next pass feeds
                 ids = np.concatenate([ids, last_ids[:, None]], axis=1)
             outputs, extended = self.kv.step(ids, embeds, cache)
+            if return_states:
+                step_hidden.append(outputs["hidden_states"][:, -1])
             if use_cache:  # later passes feed only what this one has not
                 cache, embeds, ids = extended, self.kv.no_embeds(batch), ids[:, :0]
             # else SimLingo as shipped: the cache stays empty, each pass feeds the whole sequence
@@ -146,18 +172,35 @@ class TeacherRunner:
         after = np.broadcast_to(self.after_commentary_ids, (batch, len(self.after_commentary_ids)))
         # The last token chosen has not been fed yet (nothing, when no token was asked for).
         waypoint_ids = np.concatenate([ids, result.tokens[:, -1:], after], axis=1)
-        hidden = self._query_pass(prefix, waypoint_ids, embeds, cache)
+        _, hidden, cache = self._query_pass(prefix, waypoint_ids, embeds, cache)
         path, speed_waypoints = self.heads.run(None, {"query_hidden_states": hidden})
+        states = None
+        if return_states:
+            states = DecoderStates(np.stack(step_hidden, axis=1) if step_hidden else np.zeros((batch, 0, self.kv.hidden),
+                                                                                            np.float32),
+                                   cache.arrays())
         return Explanation(
             tokens=result.tokens, path=path, speed_waypoints=speed_waypoints, stop_ids=stop_ids,
             prefix_ms=0.0, prefill_ms=result.first_ms, token_ms=result.token_ms,
-            waypoints_ms=(time.perf_counter() - t0) * 1e3, step_logits=result.step_logits,
+            waypoints_ms=(time.perf_counter() - t0) * 1e3, step_logits=result.step_logits, states=states,
         )
 
-    def _query_pass(self, prefix: dict, ids: np.ndarray, embeds: np.ndarray, cache: KVCache) -> np.ndarray:
+    def recompute(self, prefix: dict[str, np.ndarray], tokens: np.ndarray) -> Recomputation:
+        """[prefix; commentary prompt; tokens; " Waypoints:"; queries] in one pass from position 0: the
+        sequence a KV-cached `explain_from_prefix` of `tokens` built step by step, fed whole once
+        (the last pass SimLingo as shipped makes). Its states are what the cache's must equal."""
+        batch = tokens.shape[0]
+        after = np.broadcast_to(self.after_commentary_ids, (batch, len(self.after_commentary_ids)))
+        text = np.concatenate([prefix["commentary_ids"], tokens, after], axis=1)
+        text_hidden, hidden, cache = self._query_pass(prefix, text, prefix["prefix_embeds"], self.kv.empty_cache(batch))
+        path, speed_waypoints = self.heads.run(None, {"query_hidden_states": hidden})
+        return Recomputation(text_hidden, cache.arrays(), path, speed_waypoints)
+
+    def _query_pass(self, prefix: dict, ids: np.ndarray, embeds: np.ndarray,
+                    cache: KVCache) -> tuple[np.ndarray, np.ndarray, KVCache]:
         """Feed the text the cache lacks, then the queries (which follow text, so a second call):
-        the queries' final hidden states (B, 30, hidden)."""
+        (the text positions' final hidden states, the queries' (B, 30, hidden), the cache after both)."""
         batch = ids.shape[0]
-        _, cache = self.kv.step(ids, embeds, cache)
-        outputs, _ = self.kv.step(np.zeros((batch, 0), np.int64), prefix["query_embeds"], cache)
-        return outputs["hidden_states"]
+        text, cache = self.kv.step(ids, embeds, cache)
+        outputs, cache = self.kv.step(np.zeros((batch, 0), np.int64), prefix["query_embeds"], cache)
+        return text["hidden_states"], outputs["hidden_states"], cache

@@ -104,6 +104,9 @@ class ParityReport:
     # A pruned vocabulary: its size and how often the full head's unrestricted argmax fell outside
     # it along the compared trajectory (reported, not a failure: the cost of pruning).
     vocab: dict | None = None
+    # Checks not run, each with why it would have proven nothing the others do not (e.g. a pass that
+    # equals another exactly on these inputs): named, so a reader sees what was left out.
+    skipped: dict[str, str] = field(default_factory=dict)
 
     @property
     def passed(self) -> bool:
@@ -126,6 +129,7 @@ class ParityReport:
             "checks": {k: asdict(v) for k, v in self.checks.items()},
             "manifest_mismatches": list(self.manifest_mismatches),
             "vocab": self.vocab,
+            "skipped": dict(self.skipped),
             "failures": self.failures(),
         }
 
@@ -155,6 +159,7 @@ def format_report(report: ParityReport) -> str:
     for name, check in report.checks.items():
         verdict = "ok" if check.equal else f"FAIL at sample {check.first_mismatch[0]}, step {check.first_mismatch[1]}"
         lines.append(f"{name}: {check.samples} x {check.compared} tokens {verdict}")
+    lines += [f"not run: {name}: {why}" for name, why in report.skipped.items()]
     if report.vocab:
         out = report.vocab["unrestricted_argmax"]
         lines.append(f"vocabulary ({report.vocab['size']} ids): the full head's unrestricted argmax fell outside it "

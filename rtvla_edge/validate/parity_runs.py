@@ -119,8 +119,22 @@ def teacher_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=N
     exactly those (torch: its own prefix). Both are deterministic, so every comparison is the one a
     fresh prefix per mode would make, for one vision pass per side instead of three (torch) and
     five (onnxruntime): InternViT over two 448x448 tiles is the bulk of a true-size frame.
+
+    What each check proves, and why its passes suffice (every pass is deterministic, so one run
+    of a check is all it can show on these inputs; `samples` scenes widen the inputs, not the proof):
+      prefix_embeds, query_embeds, ids   the prefix graph computes torch's embeddings, spells the
+                                         speed and prompts as torch does: one pass per side
+      path, speed_waypoints              the vision-only chain (prompt pass, query pass, heads)
+      greedy tokens, logits              the KV-cached decoder follows torch's greedy trajectory for
+                                         `tokens` steps: one stop-disabled explain per side
+      ... after commentary               the waypoint pass after "{commentary} Waypoints:": the same
+                                         two explains, no further pass
+      ... (KV cache vs recompute)        the cache equals recomputation at every step: one pass over
+                                         the whole sequence (`kv_cache_against_recompute`), not one
+                                         per step as SimLingo as shipped runs
+      commentary with stop ids           run only when a stop id occurs; otherwise it would repeat the
+                                         stop-disabled runs exactly, and `report.skipped` says so
     """
-    from rtvla_edge.models.decoder import greedy_generate
     from rtvla_edge.runtime.teacher import TeacherRunner
 
     feed = driving_feed(bundle, samples, images)
@@ -146,25 +160,58 @@ def teacher_parity(model, bundle: Bundle, tol: Tolerance, samples: int, images=N
     outputs += [compare(name, expected[name].numpy(), getattr(driving, name), tol, metres=True)
                 for name in ("path", "speed_waypoints")]
 
-    # Commentary with stop ids disabled: torch vs the KV-cached bundle, and KV-cached vs SimLingo's
-    # full recomputation at every step (as shipped), both in onnxruntime.
-    reference = greedy_generate(model.llm, prefix, commentary_ids, tokens, stop_ids=(), use_cache=True, return_logits=True)
-    cached = runner.explain_from_prefix(found, max_new_tokens=tokens, use_cache=True, stop_ids=(), return_logits=True)
-    shipped = runner.explain_from_prefix(found, max_new_tokens=tokens, use_cache=False, stop_ids=(), return_logits=True)
+    # Commentary with stop ids disabled, so every sample decodes exactly `tokens` steps: torch's
+    # explain against the KV-cached bundle (tokens exactly, logits to the tolerance) and the waypoint
+    # pass after "{commentary} Waypoints:".
+    reference, reference_waypoints = model.explain(**inputs, max_new_tokens=tokens, use_cache=True, return_logits=True,
+                                                   prefix=prefix, stop_ids=())
+    cached = runner.explain_from_prefix(found, max_new_tokens=tokens, use_cache=True, stop_ids=(), return_logits=True,
+                                        return_states=True)
     checks["greedy tokens (onnxruntime vs torch)"] = compare_tokens(reference.tokens.numpy(), cached.tokens)
     agree = _agreeing_steps(reference.tokens.numpy(), cached.tokens)
     outputs.append(compare("logits", reference.step_logits[:, :agree].numpy(), cached.step_logits[:, :agree], tol))
-    checks["greedy tokens (KV cache vs recompute)"] = compare_tokens(shipped.tokens, cached.tokens)
-    agree = _agreeing_steps(shipped.tokens, cached.tokens)
-    outputs.append(compare("logits (KV cache vs recompute)", shipped.step_logits[:, :agree], cached.step_logits[:, :agree], tol))
-    outputs += [compare(f"{name} after commentary (KV cache vs recompute)", getattr(shipped, name),
-                        getattr(cached, name), tol, metres=True) for name in ("path", "speed_waypoints")]
+    outputs += [compare(f"{name} after commentary", reference_waypoints[name].numpy(), getattr(cached, name), tol,
+                        metres=True) for name in ("path", "speed_waypoints")]
+    outputs += kv_cache_against_recompute(runner, found, cached, tol)
 
-    # The waypoint pass after "{commentary} Waypoints:", with the checkpoint's stop ids as explain uses them.
-    generation, waypoints = model.explain(**inputs, max_new_tokens=tokens, use_cache=True, prefix=prefix)
-    explained = runner.explain_from_prefix(found, max_new_tokens=tokens, use_cache=True,
-                                           stop_ids=model.cfg.language.stop_ids)
-    checks["commentary tokens (onnxruntime vs torch explain)"] = compare_tokens(generation.tokens.numpy(), explained.tokens)
-    outputs += [compare(f"{name} after commentary", waypoints[name].numpy(), getattr(explained, name), tol, metres=True)
-                for name in ("path", "speed_waypoints")]
-    return ParityReport("fp32", tol, samples, outputs, checks, inputs="synthetic" if images is None else "image-folder")
+    # The commentary as `explain` runs it, with the checkpoint's stop ids. Where none occurs among the
+    # greedy tokens of either side, stopping changes nothing: greedy decoding is deterministic, so both
+    # runs would repeat the ones above token for token. They are then not run, and the report says so.
+    stop_ids = tuple(model.cfg.language.stop_ids)
+    skipped = {}
+    check = "commentary with stop ids (onnxruntime vs torch explain)"
+    if any(np.isin(t, stop_ids).any() for t in (reference.tokens.numpy(), cached.tokens)):
+        generation, waypoints = model.explain(**inputs, max_new_tokens=tokens, use_cache=True, prefix=prefix)
+        explained = runner.explain_from_prefix(found, max_new_tokens=tokens, use_cache=True, stop_ids=stop_ids)
+        checks[check] = compare_tokens(generation.tokens.numpy(), explained.tokens)
+        outputs += [compare(f"{name} after commentary with stop ids", waypoints[name].numpy(), getattr(explained, name),
+                            tol, metres=True) for name in ("path", "speed_waypoints")]
+    else:
+        skipped[check] = (f"no stop id {list(stop_ids)} among the {tokens} greedy tokens of either side: with "
+                         f"stopping on, both runs are the stop-disabled runs above, token for token")
+    return ParityReport("fp32", tol, samples, outputs, checks, inputs="synthetic" if images is None else "image-folder",
+                        skipped=skipped)
+
+
+def kv_cache_against_recompute(runner, prefix: dict, cached, tol: Tolerance) -> list:
+    """The KV-cached commentary against recomputation, both in onnxruntime.
+
+    SimLingo as shipped feeds the whole sequence again at every step; its last pass, over
+    [prefix; prompt; tokens; " Waypoints:"; queries], sees everything the cached run built step by
+    step. So that one pass (`TeacherRunner.recompute`) stands for all of them: equal keys and values
+    at every layer and position, and an equal final hidden state at every step's position (the one
+    the step's logits come from, through the same head), mean every step of the cache saw what a
+    recompute would have. One pass instead of `tokens` passes over the sequence.
+    """
+    recomputed = runner.recompute(prefix, cached.tokens)
+    first = prefix["prefix_embeds"].shape[1] + prefix["commentary_ids"].shape[1] - 1  # the prefill's last position
+    steps = cached.tokens.shape[1]
+    flat = lambda arrays: np.concatenate([a.reshape(-1) for a in arrays])  # noqa: E731
+    return [
+        compare("hidden states per step (KV cache vs recompute)", recomputed.text_hidden[:, first:first + steps],
+                cached.states.step_hidden, tol),
+        compare("keys and values, every layer and position (KV cache vs recompute)", flat(recomputed.cache),
+                flat(cached.states.cache), tol),
+        *[compare(f"{name} after commentary (KV cache vs recompute)", getattr(recomputed, name), getattr(cached, name),
+                  tol, metres=True) for name in ("path", "speed_waypoints")],
+    ]
