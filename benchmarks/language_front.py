@@ -103,7 +103,7 @@ def decode_ms(graphs: dict[str, Path], rounds: int, threads: int) -> dict[str, f
 
     from rtvla_edge.core.profiles import load_profile as profile_of
     from rtvla_edge.exporters.decoder import decoder_spec
-    from rtvla_edge.quantize.convert import FUSED_ATTENTION
+    from rtvla_edge.exporters.fused_decoder import FUSED_ATTENTION
     from rtvla_edge.runtime.kv_decoder import KVDecoder
     from rtvla_edge.runtime.session import SessionConfig, session_options
 

@@ -17,7 +17,6 @@ from rtvla_edge.models.teacher import speed_text_ids
 from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.teacher import TeacherRunner
 
-from tests.decoder_feeds import decoder_feed
 
 GRAPHS = ("prefix.onnx", "decoder.onnx", "waypoint_heads.onnx")
 
@@ -83,14 +82,27 @@ def test_manifest_lists_every_graph_with_its_io(teacher_export):
     assert manifest["parity"]["passed"] is True
 
 
-@pytest.mark.parametrize("name", GRAPHS)
-def test_graphs_pass_the_full_onnx_checker(teacher_export, name):
+@pytest.mark.parametrize("name", ("prefix.onnx", "waypoint_heads.onnx"))
+def test_traced_graphs_pass_the_full_onnx_checker(teacher_export, name):
     onnx.checker.check_model(str(teacher_export.bundle / name), full_check=True)
+
+
+def test_the_decoder_is_built_fused_and_the_manifest_says_so(teacher_export):
+    """onnx.checker knows no onnxruntime contrib op (SimplifiedLayerNormalization sits in the default
+    domain), so the fused decoder is proven by parity; here: it is the fused form, and described as one."""
+    from rtvla_edge.exporters.fused_decoder import FUSED_ATTENTION, FUSED_MASK
+
+    entry = teacher_export.manifest["graphs"]["decoder"]
+    assert entry["attention"] == FUSED_ATTENTION
+    assert next(t for t in entry["inputs"] if t["name"] == "attention_mask")["description"] == FUSED_MASK
+    ops = [n.op_type for n in onnx.load(str(teacher_export.bundle / "decoder.onnx")).graph.node]
+    assert ops.count("GroupQueryAttention") == entry["num_layers"] and "Softmax" not in ops
 
 
 def test_decoder_weights_are_stored_once(teacher_export, teacher_ckpt):
     model = onnx.load(str(teacher_export.bundle / "decoder.onnx"))
-    stored = sum(int(np.prod(t.dims)) for t in model.graph.initializer)
+    # the fused graph's rotary cos/sin tables and small constants are not weights
+    stored = sum(int(np.prod(t.dims)) for t in model.graph.initializer if not t.name.startswith(("rotary.", "const.")))
     assert stored <= sum(p.numel() for p in teacher_ckpt[1].llm.parameters())
     vocab_sized = [t.name for t in model.graph.initializer if 151655 in t.dims]
     assert len(vocab_sized) == 2, vocab_sized  # the embedding and the untied LM head, once each
@@ -101,24 +113,25 @@ def test_decoder_weights_are_stored_once(teacher_export, teacher_ckpt):
 @pytest.mark.parametrize("batch", [1, 2])
 @pytest.mark.parametrize("past", [0, 1, 17])
 @pytest.mark.parametrize("ids, prefix", [(15, 8), (1, 0), (0, 30)])  # prefill, decode step, the query pass
-def test_decoder_runs_at_any_batch_past_and_length(runner, batch, past, ids, prefix):
-    kv = runner.kv
-    outputs = dict(zip(kv.output_names, kv.session.run(None, decoder_feed(kv, batch, ids, prefix, past))))
-    assert outputs["logits"].shape == (batch, 1, 151655)
-    assert outputs["present.1.value"].shape == (batch, kv.kv_heads, past + prefix + ids, kv.head_dim)
-    assert outputs["hidden_states"].shape == (batch, prefix + ids, kv.hidden)
-    assert np.isfinite(outputs["hidden_states"]).all()
-
-
-def test_input_ids_of_length_zero_match_torch(runner, teacher_ckpt):
-    """The query pass: embeddings only, no ids, after a cache; as torch computes it."""
-    llm = teacher_ckpt[1].llm
-    feed = decoder_feed(runner.kv, batch=2, ids=0, prefix=30, past=5, seed=1)
-    outputs = dict(zip(runner.kv.output_names, runner.kv.session.run(None, feed)))
-    past = [(torch.from_numpy(feed[f"past_key_values.{i}.key"]), torch.from_numpy(feed[f"past_key_values.{i}.value"]))
-            for i in range(runner.kv.layers)]
+def test_decoder_matches_torch_at_any_batch_past_and_length(runner, teacher_ckpt, batch, past, ids, prefix):
+    """Through the runner's KVDecoder, as the teacher runs it: the fused graph takes several positions
+    after a past for one sequence at a time, and the decoder steps a batch's sequences alone there."""
+    llm, kv = teacher_ckpt[1].llm, runner.kv
+    rng = np.random.default_rng(past * 100 + ids + batch)
+    history = rng.integers(0, 151655, (batch, past))
+    new_ids = rng.integers(0, 151655, (batch, ids))
+    embeds = rng.normal(size=(batch, prefix, kv.hidden)).astype(np.float32)
+    cache = kv.empty_cache(batch)
     with torch.no_grad():
-        hidden, _ = llm.hidden_states(torch.from_numpy(feed["inputs_embeds"]), past_key_values=past)
+        torch_past = llm(torch.from_numpy(history))[1] if past else None
+        hidden, _ = llm.hidden_states(torch.cat([torch.from_numpy(embeds), llm.embed_tokens(torch.from_numpy(new_ids))],
+                                                dim=1), past_key_values=torch_past)
+    if past:
+        _, cache = kv.step(history, kv.no_embeds(batch), cache)
+    outputs, cache = kv.step(new_ids, embeds, cache)
+    assert outputs["logits"].shape == (batch, 151655)
+    assert cache.length == past + prefix + ids
+    assert outputs["hidden_states"].shape == (batch, prefix + ids, kv.hidden)
     np.testing.assert_allclose(outputs["hidden_states"], hidden.numpy(), atol=1e-5, rtol=1e-4)
 
 
@@ -186,8 +199,7 @@ def test_external_data_path_is_hashed_and_passes_parity(tmp_path, teacher_ckpt, 
     assert data.stat().st_size > 38e6 and (bundle / "decoder.onnx").stat().st_size < 1e6
     assert result.manifest["files"]["decoder.onnx.data"] == sha256_file(data)
     assert data.stat().st_mode == (bundle / "decoder.onnx").stat().st_mode  # not onnx's owner-only 0600
-    onnx.checker.check_model(str(bundle / "decoder.onnx"), full_check=True)
-    open_bundle(bundle)  # the hashes and the graph's own external-data locations verify
+    TeacherRunner(open_bundle(bundle))  # the hashes and the graph's own external-data locations verify, and it loads
 
 
 @pytest.mark.parametrize("part, failing", [

@@ -23,6 +23,8 @@ other graph's, and packs q/k/v (already packed here, as GroupQueryAttention take
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
@@ -41,12 +43,33 @@ def unfusable_reason(transformer) -> str | None:
     return None
 
 
+FUSED_ATTENTION = "GroupQueryAttention"  # the manifest's decoder "attention" for a graph built here
+FUSED_MASK = ("1 for every past and new position to attend to: ones, then zeros on the right only "
+              "(GroupQueryAttention attends to each sequence's first sum(mask) positions)")
+
+
+def describe_fused(entry: dict) -> None:
+    """A fused decoder's manifest entry (JSON): the attention it runs and the narrower attention_mask it takes."""
+    entry["attention"] = FUSED_ATTENTION
+    entry["inputs"] = [{**t, "description": FUSED_MASK} if t["name"] == "attention_mask" else t
+                       for t in entry["inputs"]]
+
+
+def fuse_spec(spec) -> None:
+    """`describe_fused` on a GraphSpec, before the manifest is written from it."""
+    spec.metadata["attention"] = FUSED_ATTENTION
+    spec.inputs = [dataclasses.replace(t, description=FUSED_MASK) if t.name == "attention_mask" else t
+                   for t in spec.inputs]
+
+
 def fused_decoder_graph(decoder, *, max_positions: int, kept_ids: tuple[int, ...] | None = None,
-                        opset: int = 18) -> onnx.ModelProto:
-    """The decoder (rtvla_edge.models.decoder.Decoder) as one fused ONNX graph; see the module docstring."""
+                        opset: int = 18, with_hidden: bool = False) -> onnx.ModelProto:
+    """The decoder (rtvla_edge.models.decoder.Decoder) as one fused ONNX graph; see the module docstring.
+    with_hidden: also output `hidden_states`, the final-norm states of every new position (a teacher's
+    waypoint heads read its queries'), as the traced graph does."""
     cfg = decoder.cfg.transformer
     builder = _Builder()
-    spec = decoder_spec(decoder.cfg, with_hidden=False, kept=None if kept_ids is None else len(kept_ids))
+    spec = decoder_spec(decoder.cfg, with_hidden=with_hidden, kept=None if kept_ids is None else len(kept_ids))
     table = decoder.embed_tokens.weight.detach().float().numpy()
     head = decoder.head_weight.detach().float().numpy()
     if kept_ids is not None:
@@ -95,6 +118,9 @@ def fused_decoder_graph(decoder, *, max_positions: int, kept_ids: tuple[int, ...
         pending = builder.node("MatMul", [builder.node("Mul", [silu, up]),
                                           builder.weight(f"layers.{i}.down_proj.weight", _t(mlp.down_proj.weight))])
     hidden, _ = builder.norm(residual, pending, decoder.stack.norm, "norm")
+    if with_hidden:  # the final norm writes the graph output itself: no copy of every position's states
+        builder.rename(hidden, "hidden_states")
+        hidden = "hidden_states"
     # The last position only, as the traced graph: one vocabulary-wide row per call.
     last = builder.node("Slice", [hidden, builder.constant("last_start", np.array([-1], np.int64)),
                                   builder.constant("last_end", np.array([np.iinfo(np.int64).max], np.int64)),
@@ -174,6 +200,11 @@ class _Builder:
         output = f"{name}.out"
         self.nodes.append(helper.make_node(op, inputs, [output, *extra_outputs], name=name, domain=domain, **attrs))
         return output
+
+    def rename(self, output: str, name: str) -> None:
+        """Give a node's output another name (a graph output's); no node reads it yet."""
+        node = next(n for n in self.nodes if output in n.output)
+        node.output[list(node.output).index(output)] = name
 
     def norm(self, residual: str, pending: str | None, norm, name: str) -> tuple[str, str]:
         """RMSNorm of residual (+ pending, when a sub-layer's output waits to be added): (normed, new residual)."""

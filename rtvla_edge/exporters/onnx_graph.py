@@ -103,7 +103,6 @@ def name_symbolic_dims(model: onnx.ModelProto, spec: GraphSpec) -> None:
 def export_graph(module: torch.nn.Module, example_args: tuple, arg_names: list[str], spec: GraphSpec,
                  directory: Path, opset: int, metadata_props: dict[str, str], passes=()) -> Path:
     """Export `module(*example_args)` to `directory/spec.file` and check it (onnx.checker, full)."""
-    path = directory / spec.file
     dynamic = dynamic_shapes_for(spec, arg_names)
     with _quiet_exporter():
         try:
@@ -119,6 +118,17 @@ def export_graph(module: torch.nn.Module, example_args: tuple, arg_names: list[s
     for graph_pass in passes:  # graph passes (exporters.passes): each rewrites `model` in place
         rewrites = graph_pass(model)
         spec.metadata.setdefault("graph_passes", []).append({"pass": graph_pass.__name__, "rewrites": rewrites})
+    return save_graph(model, spec, directory, metadata_props)
+
+
+def save_graph(model: onnx.ModelProto, spec: GraphSpec, directory: Path, metadata_props: dict[str, str],
+               checked: bool = True) -> Path:
+    """Write `model` as `directory/spec.file` with the metadata props, its weights as external data
+    when protobuf could not hold them (spec.external_data records the file), and check it
+    (onnx.checker, full) unless `checked` is False: a graph in onnxruntime's contrib ops (a fused
+    decoder's SimplifiedLayerNormalization sits in the default domain, where onnx has no such op)
+    is proven by parity on onnxruntime instead."""
+    path = directory / spec.file
     for key, value in metadata_props.items():
         model.metadata_props.add(key=key, value=value)
     size = sum(t.ByteSize() for t in model.graph.initializer)
@@ -131,10 +141,11 @@ def export_graph(module: torch.nn.Module, example_args: tuple, arg_names: list[s
         spec.external_data = [data_name]
     else:
         onnx.save_model(model, str(path))
-    try:
-        onnx.checker.check_model(str(path), full_check=True)
-    except onnx.checker.ValidationError as exc:
-        raise ExportError(f"graph {spec.name}: onnx.checker rejected the exported graph: {exc}") from exc
+    if checked:
+        try:
+            onnx.checker.check_model(str(path), full_check=True)
+        except onnx.checker.ValidationError as exc:
+            raise ExportError(f"graph {spec.name}: onnx.checker rejected the exported graph: {exc}") from exc
     return path
 
 

@@ -27,7 +27,9 @@ from torch import nn
 
 from rtvla_edge.core.config import TeacherConfig
 from rtvla_edge.exporters.decoder import DecoderGraph, decoder_example, decoder_spec
-from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec
+from rtvla_edge.exporters.fused_decoder import fuse_spec, fused_decoder_graph, unfusable_reason
+from rtvla_edge.exporters.manifest import MAX_POSITIONS
+from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec, save_graph
 from rtvla_edge.exporters.side_by_side import ForkedExport, export_jobs
 from rtvla_edge.exporters.student import EGO
 from rtvla_edge.models.teacher import (
@@ -146,23 +148,40 @@ def waypoint_heads_spec(cfg: TeacherConfig) -> GraphSpec:
 def export_teacher(teacher, directory: Path, opset: int, metadata_props: dict[str, str], progress) -> list[GraphSpec]:
     """Write the three teacher graphs into `directory`; returns their specs (for the manifest).
 
-    The prefix and heads graphs are exported in a forked child while this process exports the
-    decoder (`exporters.side_by_side`): on 2 cores the export takes about as long as the
-    decoder's alone.
+    The prefix and heads graphs are exported in a forked child while this process writes the
+    decoder (`exporters.side_by_side`). The decoder is Qwen2, the student decoder's family, so it is
+    built from its weights in onnxruntime's fused ops (`exporters.fused_decoder`), not traced:
+    SimLingo's 0.5B decoder took 96 s to trace on this project's AVX-512 EPYC, 30 s to build
+    (benchmarks/results/teacher_export-*.txt). A decoder GroupQueryAttention cannot run (a head size
+    not a multiple of 16) is traced, and the manifest says which it is.
     """
     cfg: TeacherConfig = teacher.cfg
     example = teacher.example_inputs(batch=2)
     queries = torch.randn(2, teacher.num_queries, cfg.llm.transformer.hidden, generator=torch.Generator().manual_seed(0))
     prefix = (PrefixGraph(teacher), prefix_spec(cfg), (example["image"], example["speed"], example["target_points"]))
-    decoder = (DecoderGraph(teacher.llm, with_hidden=True), decoder_spec(cfg.llm, with_hidden=True),
-               decoder_example(cfg.llm))
     heads = (WaypointHeadsGraph(teacher), waypoint_heads_spec(cfg), (queries,))
-    progress(f"export {prefix[1].file} and {heads[1].file} (a child process) beside {decoder[1].file}")
+    decoder = decoder_spec(cfg.llm, with_hidden=True)
+    progress(f"export {prefix[1].file} and {heads[1].file} (a child process) beside {decoder.file}")
     child = ForkedExport([prefix, heads], directory, opset, metadata_props)
     try:
-        export_jobs([decoder], directory, opset, metadata_props)
-        progress(f"{decoder[1].file} done; waiting for {prefix[1].file} and {heads[1].file}")
+        write_decoder(teacher.llm, decoder, directory, opset, metadata_props)
+        progress(f"{decoder.file} done; waiting for {prefix[1].file} and {heads[1].file}")
         child.join()
     finally:
         child.kill()
-    return [prefix[1], decoder[1], heads[1]]
+    return [prefix[1], decoder, heads[1]]
+
+
+def write_decoder(llm, spec: GraphSpec, directory: Path, opset: int, metadata_props: dict[str, str]) -> None:
+    """The teacher's decoder graph: built fused where GroupQueryAttention takes it, else traced;
+    `spec` records which (its `attention`, and the narrower attention_mask a fused graph takes)."""
+    props = {**metadata_props, "rtvla_edge.graph": spec.name}
+    why_not = unfusable_reason(llm.cfg.transformer)
+    if why_not is None:
+        model = fused_decoder_graph(llm, max_positions=MAX_POSITIONS, opset=opset, with_hidden=True)
+        fuse_spec(spec)
+        save_graph(model, spec, directory, props, checked=False)  # onnx has no contrib ops: parity proves it
+        return
+    spec.metadata["attention_why_traced"] = why_not
+    export_jobs([(DecoderGraph(llm, with_hidden=True), spec, decoder_example(llm.cfg))], directory, opset,
+                metadata_props)

@@ -16,6 +16,7 @@ from pathlib import Path
 import onnx
 
 from rtvla_edge.core.errors import PrecisionError
+from rtvla_edge.exporters.fused_decoder import describe_fused
 from rtvla_edge.quantize.calibration import Calibration
 from rtvla_edge.quantize.language import DECODER_LAYOUT, quantize_decoder, quantize_weights
 
@@ -42,19 +43,12 @@ class DecoderSource:
                    int(fp32.manifest["opset"]))
 
 
-FUSED_ATTENTION = "GroupQueryAttention"
-FUSED_MASK = ("1 for every past and new position to attend to: ones, then zeros on the right only "
-              "(GroupQueryAttention attends to each sequence's first sum(mask) positions)")
-
-
 def describe_graph(entry: dict, precision: str, recipe: dict) -> None:
     """A converted graph's manifest entry: its precision, recipe and, for a fused decoder, the attention
     it runs and the narrower attention_mask it takes."""
     entry["precision"], entry["recipe"] = precision, recipe
     if recipe.get("layout") == DECODER_LAYOUT:
-        entry["attention"] = FUSED_ATTENTION
-        entry["inputs"] = [{**t, "description": FUSED_MASK} if t["name"] == "attention_mask" else t
-                           for t in entry["inputs"]]
+        describe_fused(entry)
 
 
 def convert_graph(graph: str, precision: str, src: Path | None, dst: Path, calibration: Calibration | None,

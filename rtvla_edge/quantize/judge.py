@@ -201,7 +201,7 @@ def judge_session(decoder, graph: Path, recipe: dict):
     import onnxruntime as ort
 
     from rtvla_edge.exporters.decoder import decoder_spec
-    from rtvla_edge.quantize.convert import FUSED_ATTENTION
+    from rtvla_edge.exporters.fused_decoder import FUSED_ATTENTION
     from rtvla_edge.quantize.language import DECODER_LAYOUT
     from rtvla_edge.runtime.kv_decoder import KVDecoder
     from rtvla_edge.runtime.session import SessionConfig, session_options

@@ -100,12 +100,21 @@ class _SharedBuffers:
         self.binding.bind_cpu_input("position_ids", positions(self.batch, self.length, new))
         self.one_position_bound = False
 
-    def bind_logits(self) -> ort.OrtValue:
-        """A fresh value for this step's logits (B, 1, V): a bound output would be written again by
-        the next step, and each step's logits must stay the caller's."""
-        logits = ort.OrtValue.ortvalue_from_shape_and_type((self.batch, 1, self.decoder.logits_width), np.float32)
-        self.binding.bind_ortvalue_output("logits", logits)
-        return logits
+    def bind_host_outputs(self, new: int) -> dict[str, ort.OrtValue]:
+        return host_outputs(self.binding, self.decoder, self.batch, new)
+
+
+def host_outputs(binding, decoder: "KVDecoder", batch: int, new: int) -> dict[str, ort.OrtValue]:
+    """Fresh values for a step's host outputs, bound: logits (B, 1, V) and, where the graph has them,
+    hidden_states (B, new, hidden). Fresh, because a bound output would be written again by the next
+    step, and each step's outputs must stay the caller's."""
+    shapes = {"logits": (batch, 1, decoder.logits_width)}
+    if decoder.has_hidden:
+        shapes["hidden_states"] = (batch, new, decoder.hidden)
+    values = {name: ort.OrtValue.ortvalue_from_shape_and_type(shape, np.float32) for name, shape in shapes.items()}
+    for name, value in values.items():
+        binding.bind_ortvalue_output(name, value)
+    return values
 
 
 class KVDecoder:
@@ -122,13 +131,15 @@ class KVDecoder:
         self.head_dim, self.hidden = graph["head_dim"], graph["hidden"]
         self.vocab_size = graph["vocab_size"]
         self.output_names = [o.name for o in session.get_outputs()]
+        self.has_hidden = "hidden_states" in self.output_names  # a teacher's decoder (its waypoint heads read them)
         self.past_names = [f"past_key_values.{i}.{kind}" for i in range(self.layers) for kind in ("key", "value")]
         self.present_names = [name.replace("past_key_values", "present") for name in self.past_names]
         self.device = kv_device(session)
-        # GroupQueryAttention (a fused reduced-precision decoder) takes several new positions after a
-        # past only for one sequence at a time; the traced graph takes any. On the CPU its past and
-        # present share one buffer (KVCache's docstring); GPU caches stay onnxruntime's own values. A
-        # fused graph's only host output is logits (exporters/fused_decoder.py), which _SharedBuffers binds.
+        # GroupQueryAttention (a fused decoder) takes several new positions after a past only for one
+        # sequence at a time; the traced graph takes any. On the CPU its past and present share one
+        # buffer (KVCache's docstring), whose rows let a batch run such a step one sequence at a time;
+        # GPU caches stay onnxruntime's own values. A fused graph's host outputs are logits and, in a
+        # teacher's, hidden_states, which _SharedBuffers binds.
         fused = graph.get("attention", "traced") != "traced"
         self.chunks_after_past = not fused
         self.shares_buffers = fused and self.device[0] == "cpu"
@@ -168,7 +179,7 @@ class KVDecoder:
         check_token_ids("input_ids", input_ids, self.vocab_size)
         flush_denormals_on_this_thread()  # a thread-local check after the first call on a thread
         batch, new = input_ids.shape[0], inputs_embeds.shape[1] + input_ids.shape[1]
-        if cache.length and new > 1 and batch > 1 and not self.chunks_after_past:
+        if cache.length and new > 1 and batch > 1 and not self.chunks_after_past and cache.shared is None:
             raise InputError(f"decoder step: {new} new positions after a past of {cache.length} for a batch of "
                              f"{batch}; this bundle's decoder (GroupQueryAttention) takes several positions after "
                              f"a past only for a batch of 1: feed one position at a time or one sequence at a time")
@@ -205,12 +216,39 @@ class KVDecoder:
         if input_ids.shape[0] != shared.batch:
             raise InputError(f"decoder step: a batch of {input_ids.shape[0]} against a cache of {shared.batch}")
         shared.fit(total)
-        shared.bind_inputs(input_ids, inputs_embeds)
-        shared.binding.bind_cpu_input("attention_mask", self.attention_mask(shared.batch, total))
-        logits = shared.bind_logits()
-        self.session.run_with_iobinding(shared.binding)
+        new = total - cache.length
+        if cache.length and new > 1 and shared.batch > 1:
+            outputs = self._step_each_sequence(input_ids, inputs_embeds, shared, total)
+        else:
+            shared.bind_inputs(input_ids, inputs_embeds)
+            shared.binding.bind_cpu_input("attention_mask", self.attention_mask(shared.batch, total))
+            values = shared.bind_host_outputs(new)
+            self.session.run_with_iobinding(shared.binding)
+            outputs = {name: value.numpy() for name, value in values.items()}
         shared.length = total
-        return {"logits": logits.numpy()[:, -1]}, KVCache(values=shared.values, length=total, shared=shared)
+        outputs["logits"] = outputs["logits"][:, -1]
+        return outputs, KVCache(values=shared.values, length=total, shared=shared)
+
+    def _step_each_sequence(self, input_ids, inputs_embeds, shared: "_SharedBuffers", total: int) -> dict:
+        """Several positions after a past for a batch (a teacher's query pass): GroupQueryAttention takes
+        those one sequence at a time, so each sample runs alone on its own rows of the shared buffers
+        (views: written in place like the whole batch's), and the host outputs are stacked."""
+        past, new = shared.length, total - shared.length
+        per_sample = []
+        for i in range(shared.batch):
+            binding = self.session.io_binding()
+            for past_name, present_name, array in zip(self.past_names, self.present_names, shared.arrays):
+                rows = ort.OrtValue.ortvalue_from_numpy(array[i:i + 1])
+                binding.bind_ortvalue_input(past_name, rows)
+                binding.bind_ortvalue_output(present_name, rows)
+            binding.bind_cpu_input("input_ids", np.ascontiguousarray(input_ids[i:i + 1], np.int64))
+            binding.bind_cpu_input("inputs_embeds", np.ascontiguousarray(inputs_embeds[i:i + 1], np.float32))
+            binding.bind_cpu_input("position_ids", positions(1, past, new))
+            binding.bind_cpu_input("attention_mask", self.attention_mask(1, total))
+            values = host_outputs(binding, self, 1, new)
+            self.session.run_with_iobinding(binding)
+            per_sample.append({name: value.numpy() for name, value in values.items()})
+        return {name: np.concatenate([sample[name] for sample in per_sample]) for name in per_sample[0]}
 
 
 MIN_SHARED_CAPACITY = 64  # positions a shared cache starts with when nothing was reserved; it doubles as needed

@@ -159,7 +159,8 @@ class TeacherRunner:
             nonlocal cache, embeds, ids
             if last_ids is not None:  # the token just chosen joins what the next pass feeds
                 ids = np.concatenate([ids, last_ids[:, None]], axis=1)
-            outputs, extended = self.kv.step(ids, embeds, cache)
+            # As shipped, every pass starts from an empty cache (a fused decoder's is written in place).
+            outputs, extended = self.kv.step(ids, embeds, cache if use_cache else self.kv.empty_cache(batch))
             if return_states:
                 step_hidden.append(outputs["hidden_states"][:, -1])
             if use_cache:  # later passes feed only what this one has not
@@ -172,7 +173,8 @@ class TeacherRunner:
         after = np.broadcast_to(self.after_commentary_ids, (batch, len(self.after_commentary_ids)))
         # The last token chosen has not been fed yet (nothing, when no token was asked for).
         waypoint_ids = np.concatenate([ids, result.tokens[:, -1:], after], axis=1)
-        _, hidden, cache = self._query_pass(prefix, waypoint_ids, embeds, cache)
+        _, hidden, cache = self._query_pass(prefix, waypoint_ids, embeds,
+                                            cache if use_cache else self.kv.empty_cache(batch))
         path, speed_waypoints = self.heads.run(None, {"query_hidden_states": hidden})
         states = None
         if return_states:

@@ -6,6 +6,8 @@ one intra-op thread makes it several times faster (and stable on a busy CI machi
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -24,7 +26,14 @@ def one_thread():
 
 @pytest.fixture(scope="session")
 def configs():
-    return load_profile("rtvla-tiny").config, load_profile("simlingo-tiny").config
+    """rtvla-tiny and simlingo-tiny, the teacher's decoder at the 4 query / 2 KV heads these tests'
+    bounds were set against: the profile went to 2 / 1 heads (a head size of 16, so that its decoder
+    exports fused as SimLingo's does), which reseeds its weights; the training bounds are about the
+    loop, and should not move with an export-test profile."""
+    teacher = load_profile("simlingo-tiny").config
+    transformer = dataclasses.replace(teacher.llm.transformer, heads=4, kv_heads=2)
+    teacher = dataclasses.replace(teacher, llm=dataclasses.replace(teacher.llm, transformer=transformer))
+    return load_profile("rtvla-tiny").config, teacher
 
 
 @pytest.fixture(scope="session")

@@ -5,6 +5,7 @@ GroupQueryAttention cannot take."""
 from __future__ import annotations
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import pytest
 import torch
@@ -95,8 +96,25 @@ def test_one_position_steps_and_chunks_interleave():
     assert_cache_equal(cache, past)
 
 
-def test_several_positions_after_a_past_for_a_batch_is_a_typed_error():
+def test_several_positions_after_a_past_for_a_batch_step_each_sequence_alone():
+    """GroupQueryAttention refuses them for a batch; on the CPU the shared buffers' rows let each
+    sequence take its step alone, with torch's numbers."""
+    decoder = random_decoder(False, True)
+    kv = fused(decoder)
+    ids = torch.randint(0, VOCAB, (2, 5), generator=torch.Generator().manual_seed(6))
+    with torch.no_grad():
+        _, past = decoder(ids[:, :2])
+        reference, past = decoder(ids[:, 2:], past_key_values=past)
+    _, cache = kv.step(ids[:, :2].numpy(), kv.no_embeds(2), kv.empty_cache(2))
+    outputs, cache = kv.step(ids[:, 2:].numpy(), kv.no_embeds(2), cache)
+    np.testing.assert_allclose(outputs["logits"], reference[:, -1].numpy(), atol=ATOL)
+    assert_cache_equal(cache, past)
+
+
+def test_several_positions_after_a_past_for_a_batch_without_shared_buffers_is_a_typed_error():
+    """Where the cache is onnxruntime's own values (a GPU's), there are no rows to step alone."""
     kv = fused(random_decoder(False, True))
+    kv.shares_buffers = False  # as on a GPU provider
     _, cache = kv.step(np.zeros((2, 2), np.int64), kv.no_embeds(2), kv.empty_cache(2))
     with pytest.raises(InputError) as err:
         kv.step(np.zeros((2, 3), np.int64), kv.no_embeds(2), cache)
@@ -195,3 +213,65 @@ def test_a_quantized_heads_logits_come_straight_from_its_matmul():
         head_writes_logits(rewritten)  # applied twice: the head no longer sits between two Reshapes
     assert str(err.value) == ("fused decoder graph: expected Reshape -> MatMulNBits -> Reshape -> logits at the LM "
                               "head, found SkipSimplifiedLayerNormalization -> Slice -> MatMulNBits")
+
+
+def test_a_teacher_decoder_built_fused_equals_the_traced_graph(tmp_path):
+    """The teacher's decoder (Qwen2's form: q/k/v biases, an untied head, hidden_states out) written
+    both ways: traced, as export wrote it before, and built fused, as it writes it now. Greedy tokens
+    exactly, logits and hidden states at fp32 tolerance, through a prefill of embeddings and ids, 12
+    decode steps and a batch's query pass after the cache (GroupQueryAttention's one-sequence path)."""
+    from rtvla_edge.exporters.decoder import DecoderGraph, decoder_example
+    from rtvla_edge.exporters.onnx_graph import export_graph
+    from rtvla_edge.runtime.language import greedy
+
+    decoder = random_decoder(qkv_bias=True, tied=False)
+    spec = decoder_spec(decoder.cfg, with_hidden=True)
+    export_graph(DecoderGraph(decoder, with_hidden=True), decoder_example(decoder.cfg), [t.name for t in spec.inputs],
+                 spec, tmp_path, 18, {})
+    cpu = ["CPUExecutionProvider"]
+    traced = KVDecoder(ort.InferenceSession(str(tmp_path / "decoder.onnx"), providers=cpu), spec.to_json())
+    built = fused_decoder_graph(decoder, max_positions=256, with_hidden=True)
+    fused_kv = KVDecoder(ort.InferenceSession(built.SerializeToString(), providers=cpu),
+                         {**spec.to_json(), "attention": "GroupQueryAttention"})
+    assert fused_kv.shares_buffers and not traced.shares_buffers
+
+    gen = torch.Generator().manual_seed(5)
+    embeds = torch.randn(2, 6, 64, generator=gen).numpy()
+    prompt = torch.randint(0, VOCAB, (2, 3), generator=gen).numpy()
+    queries = torch.randn(2, 5, 64, generator=gen).numpy()
+    runs = []
+    for kv in (traced, fused_kv):
+        state = {"cache": kv.empty_cache(2), "ids": prompt, "embeds": embeds, "hidden": []}
+
+        def next_logits(last, kv=kv, state=state):
+            if last is not None:
+                state["ids"], state["embeds"] = last[:, None], kv.no_embeds(2)
+            outputs, state["cache"] = kv.step(state["ids"], state["embeds"], state["cache"])
+            state["hidden"].append(outputs["hidden_states"][:, -1])
+            return outputs["logits"]
+
+        result = greedy(next_logits, 2, 12, (), return_logits=True)
+        _, state["cache"] = kv.step(result.tokens[:, -1:], kv.no_embeds(2), state["cache"])
+        query_pass, _ = kv.step(np.zeros((2, 0), np.int64), queries, state["cache"])
+        runs.append((result, np.stack(state["hidden"], axis=1), query_pass["hidden_states"]))
+    (ref, ref_hidden, ref_queries), (ours, our_hidden, our_queries) = runs
+    np.testing.assert_array_equal(ours.tokens, ref.tokens)
+    assert len(set(ref.tokens[0].tolist())) > 3  # a trajectory, not one repeated id
+    np.testing.assert_allclose(ours.step_logits, ref.step_logits, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(our_hidden, ref_hidden, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(our_queries, ref_queries, atol=1e-4, rtol=1e-4)
+
+
+def test_a_teacher_decoder_gqa_cannot_run_is_traced_and_says_why(tmp_path):
+    from rtvla_edge.exporters.teacher import write_decoder
+
+    torch.manual_seed(0)
+    cfg = DecoderConfig(TransformerConfig(hidden=32, layers=1, heads=4, kv_heads=2, ffn=48, rope_theta=10000.0,
+                                          qkv_bias=True), vocab_size=VOCAB, tie_embeddings=False)
+    spec = decoder_spec(cfg, with_hidden=True)
+    write_decoder(Decoder(cfg).eval(), spec, tmp_path, 18, {})
+    assert "attention" not in spec.metadata
+    assert spec.metadata["attention_why_traced"] == ("GroupQueryAttention needs a head_dim that is a multiple of 16, "
+                                                     "this decoder's is 8")
+    ops = {n.op_type for n in onnx.load(str(tmp_path / "decoder.onnx")).graph.node}
+    assert "GroupQueryAttention" not in ops
