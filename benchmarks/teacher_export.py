@@ -146,7 +146,7 @@ def main() -> None:
         teacher = load_checkpoint(checkpoint).model.eval()
         directory = Path(tmp) / "graphs"
         directory.mkdir()
-        record = stamp(threads=1, providers=["CPUExecutionProvider"], int8_path=cpu_int8_support())
+        record = stamp(threads=1, providers=["CPUExecutionProvider"], int8_path=cpu_int8_support()["int8_fast_path"])
         rows = (decoder_rows(teacher, directory) if args.only != "prefix" else []) + \
                (prefix_rows(teacher, directory) if args.only != "decoder" else [])
     record["load_average_end"] = os.getloadavg()[0]

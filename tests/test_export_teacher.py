@@ -213,15 +213,11 @@ def test_parity_from_one_shared_prefix_still_catches_a_wrong_part(teacher_export
     disagrees with the checkpoint in any part must still fail where that part acts."""
     import copy
 
-    from rtvla_edge.core.profiles import load_profile
-    from rtvla_edge.validate.parity_runs import teacher_parity
-
     model = copy.deepcopy(teacher_ckpt[1])
     with torch.no_grad():
         for param in getattr(model, part).parameters():
             param.add_(torch.randn_like(param) * 0.05, alpha=1.0)
-    report = teacher_parity(model, open_bundle(teacher_export.bundle), load_profile("simlingo-tiny").tolerance("fp32"),
-                            samples=1, tokens=4)
+    report = parity_of(model, teacher_export.bundle, tokens=4)
     assert not report.passed
     failed = {o.name for o in report.outputs if not o.passed}
     assert failing <= failed, failed
@@ -253,7 +249,7 @@ def test_one_recompute_stands_for_every_step_of_simlingo_as_shipped(runner, scen
 ])
 def test_the_one_pass_kv_check_catches_one_wrong_position(runner, scene, corrupt, failing):
     from rtvla_edge.core.profiles import load_profile
-    from rtvla_edge.validate.parity_runs import kv_cache_against_recompute
+    from rtvla_edge.validate.teacher_parity import kv_cache_against_recompute
 
     prefix = runner.prefix(**scene)
     cached = runner.explain_from_prefix(prefix, 5, use_cache=True, stop_ids=(), return_states=True)
@@ -265,29 +261,69 @@ def test_the_one_pass_kv_check_catches_one_wrong_position(runner, scene, corrupt
     assert {r.name for r in reports if not r.passed} == {failing}
 
 
-def test_the_stop_id_pass_is_skipped_only_when_no_stop_id_occurs(teacher_export, teacher_ckpt):
-    """Skipped exactly when it would repeat the stop-disabled runs; run and compared when a stop id
-    occurs (here: the checkpoint's stop ids replaced by its first greedy token)."""
+def parity_of(model, bundle, tokens: int):
+    """teacher parity of `bundle` against `model`, on one synthetic scene, as export runs it."""
+    from rtvla_edge.core.profiles import load_profile
+    from rtvla_edge.validate.parity_runs import driving_feed
+    from rtvla_edge.validate.teacher_parity import teacher_parity, teacher_references
+
+    opened = open_bundle(bundle)
+    references = teacher_references(model, driving_feed(opened, 1, None), tokens)
+    return teacher_parity(references, opened, load_profile("simlingo-tiny").tolerance("fp32"))
+
+
+def test_a_stop_id_run_is_reused_only_when_no_stop_id_occurs(teacher_export, teacher_ckpt):
+    """Each side's explain with stop ids is its stop-disabled run exactly when that run holds no stop
+    id: then it stands for it, and the report says so; when one occurs (here: the checkpoint's stop
+    ids replaced by its first greedy token) both sides run it and it is compared on its own."""
     import copy
     import dataclasses
 
-    from rtvla_edge.core.profiles import load_profile
-    from rtvla_edge.validate.parity_runs import teacher_parity
+    from rtvla_edge.validate.teacher_parity import STOP_CHECK
 
-    check = "commentary with stop ids (onnxruntime vs torch explain)"
     report = teacher_export.report
-    assert check not in report.checks
-    assert report.skipped == {check: f"no stop id {list(teacher_ckpt[1].cfg.language.stop_ids)} among the 32 greedy "
-                                     f"tokens of either side: with stopping on, both runs are the stop-disabled runs "
-                                     f"above, token for token"}
+    why = (f"not run: no stop id {list(teacher_ckpt[1].cfg.language.stop_ids)} among this side's 32 stop-disabled "
+           f"greedy tokens, so with stopping on it decodes exactly that run, which stands for it")
+    assert report.reused == {"torch explain with stop ids": why, "onnxruntime explain with stop ids": why}
+    assert report.checks[STOP_CHECK].equal and report.checks[STOP_CHECK].compared == 32
 
     model = copy.deepcopy(teacher_ckpt[1])
     first = report.checks["greedy tokens (onnxruntime vs torch)"].reference_head[0]
     model.cfg = dataclasses.replace(model.cfg, language=dataclasses.replace(model.cfg.language, stop_ids=(first,)))
-    stopping = teacher_parity(model, open_bundle(teacher_export.bundle), load_profile("simlingo-tiny").tolerance("fp32"),
-                              samples=1, tokens=6)
+    stopping = parity_of(model, teacher_export.bundle, tokens=6)
     assert stopping.passed, stopping.failures()
-    assert stopping.skipped == {}
-    assert stopping.checks[check].equal and stopping.checks[check].compared == 1  # stopped at its first token
+    assert stopping.reused == {}
+    assert stopping.checks[STOP_CHECK].equal and stopping.checks[STOP_CHECK].compared == 1  # stopped at its first token
     assert {"path after commentary with stop ids", "speed_waypoints after commentary with stop ids"} <= {
         o.name for o in stopping.outputs}
+
+
+def test_export_drops_the_teachers_torch_weights_before_onnxruntime_opens_them(teacher_ckpt, tmp_path, monkeypatch):
+    """Held once at a time: when the bundle's first onnxruntime session opens, the torch model is gone."""
+    import gc
+    import weakref
+
+    import rtvla_edge.runtime.teacher as runtime_teacher
+    from rtvla_edge.models import checkpoint as checkpoint_module
+
+    loaded_models = []
+    real_load = checkpoint_module.load_checkpoint
+
+    def tracked_load(*args, **kwargs):
+        loaded = real_load(*args, **kwargs)
+        loaded_models.append(weakref.ref(loaded.model))
+        return loaded
+
+    alive_at_open = []
+    real_runner = runtime_teacher.TeacherRunner.__init__
+
+    def tracked_runner(self, *args, **kwargs):
+        gc.collect()
+        alive_at_open.append([ref() is not None for ref in loaded_models])
+        real_runner(self, *args, **kwargs)
+
+    monkeypatch.setattr("rtvla_edge.exporters.bundle.load_checkpoint", tracked_load)
+    monkeypatch.setattr(runtime_teacher.TeacherRunner, "__init__", tracked_runner)
+    result = export_bundle(teacher_ckpt[0], tmp_path / "bundle", samples=1)
+    assert result.report.passed
+    assert alive_at_open == [[False]]

@@ -8,6 +8,7 @@ other, never against a speed this machine might not have.
 from __future__ import annotations
 
 import json
+import time
 
 import cv2
 import numpy as np
@@ -230,3 +231,91 @@ def test_patch_rope_pass_keeps_the_driving_graph_s_outputs(tiny_bundle, tmp_path
                            for p in (tiny_bundle / "driving.onnx", fused))
     for expected, found in zip(original.run(None, feed), rewritten.run(None, feed)):
         np.testing.assert_allclose(found, expected, atol=1e-5, rtol=1e-4)
+
+
+class FakeClock:
+    """perf_counter for `measure`: time moves only when the measured call says so."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_the_median_interval_is_the_order_statistics_that_cover_95_percent():
+    from math import comb
+
+    from rtvla_edge.profiling.timing import median_interval
+
+    assert [median_interval(list(range(n))) for n in range(1, 6)] == [None] * 5  # no pair covers 95% yet
+    assert median_interval([5.0, 1.0, 4.0, 2.0, 6.0, 3.0]) == (1.0, 6.0)  # n = 6: the extremes, 96.9%
+    assert median_interval(list(range(1, 21))) == (6, 15)  # n = 20: x(6) and x(15), the textbook pair
+    for n in range(6, 40):
+        low, _ = median_interval(list(range(1, n + 1)))  # rank j = low
+        covered = 1 - 2 * sum(comb(n, k) for k in range(low)) / 2 ** n
+        wider = 1 - 2 * sum(comb(n, k) for k in range(low + 1)) / 2 ** n
+        assert covered >= 0.95 > wider, n  # the narrowest pair that still covers 95%
+
+
+def test_a_steady_mode_stops_once_its_median_is_known(monkeypatch):
+    from rtvla_edge.profiling.timing import StopRule
+
+    clock = FakeClock()
+    monkeypatch.setattr(timing_module.time, "perf_counter", clock)
+
+    def steady():
+        clock.now += 0.100 + 0.001 * (clock.now * 1000 % 3)  # 100-102 ms
+
+    result = measure(steady, warmup=0, iters=20, stop=StopRule(0.02))
+    assert len(result.samples_ms) == 6 and result.stopped_by_rule and not result.truncated
+    assert result.note.startswith("stopped after 6 of at most 20 runs: the median's 95% interval [")
+    assert result.to_json()["median_ci95_half_width"] <= 0.02
+
+
+def test_a_noisy_mode_runs_to_its_most_calls(monkeypatch):
+    from rtvla_edge.profiling.timing import StopRule
+
+    clock = FakeClock()
+    monkeypatch.setattr(timing_module.time, "perf_counter", clock)
+    durations = iter([0.1, 0.2] * 20)
+
+    def noisy():
+        clock.now += next(durations)
+
+    result = measure(noisy, warmup=0, iters=20, stop=StopRule(0.02))
+    assert len(result.samples_ms) == 20 and not result.stopped_by_rule and not result.truncated
+    assert result.note == "" and result.median_half_width > 0.02
+
+
+def test_side_by_side_rounds_stop_only_when_every_row_is_known(monkeypatch):
+    from rtvla_edge.profiling import students
+    from rtvla_edge.profiling.timing import StopRule
+
+    clock = FakeClock()
+    monkeypatch.setattr(time, "perf_counter", clock)  # interleaved() reads time.perf_counter
+    noisy = iter([0.1, 0.2] * 4 + [0.1] * 40)
+
+    def steady():
+        clock.now += 0.1
+
+    def settles():
+        clock.now += next(noisy)
+
+    timings = students.interleaved([steady, settles], warmup=0, iters=20, stop=StopRule(0.02))
+    counts = {len(t.samples_ms) for t in timings}
+    assert len(counts) == 1 and 6 < counts.pop() < 20  # one count for both rows, past the steady one's 6
+    assert all(t.stopped_by_rule for t in timings)
+
+
+def test_a_teacher_frame_from_the_shared_prefix_adds_its_median():
+    from rtvla_edge.profiling.harness import with_shared_prefix
+    from rtvla_edge.profiling.timing import Timing
+
+    prefix = Timing([10_000.0, 10_400.0, 10_200.0], 0, 3, cpu_ms=[20_000.0] * 3)
+    own = Timing([600.0, 650.0], 0, 3, cpu_ms=[1_200.0, 1_300.0], parts={"decoder_ms": [590.0, 640.0]})
+    frame = with_shared_prefix(prefix, own)
+    assert frame.samples_ms == [10_800.0, 10_850.0] and frame.cpu_ms == [21_200.0, 21_300.0]
+    assert frame.parts == {"prefix_ms": [10_000.0, 10_400.0, 10_200.0], "decoder_ms": [590.0, 640.0]}
+    assert frame.note.startswith("frame = the shared prefix pass (p50 10,200.0 ms of 3 run(s), timed once for the "
+                                 "three modes) + this mode's own passes (timed after it, 2 run(s))")

@@ -9,7 +9,8 @@ from rtvla_edge.cli.common import emit, json_option, progress
 
 @click.command("demo")
 @click.option("--budget", default=300.0, show_default=True, type=click.FloatRange(min=0, min_open=True),
-              help="Seconds the whole demo may take; profiling gets what init, export and validate leave.")
+              help="Seconds the whole demo should take: the plan says before it starts whether this machine can, "
+                   "and the report compares.")
 @click.option("--plan", "plan_only", is_flag=True,
               help="Print what the run would cost here (time, disk, memory) and whether it fits, then stop.")
 @json_option
@@ -19,8 +20,8 @@ def demo_cmd(budget, plan_only, as_json) -> None:
     Seeded random weights (untrained): rtvla-small and simlingo at their real sizes, cached under
     $RTVLA_EDGE_CACHE/demo (default ~/.cache/rtvla-edge/demo), so a second run starts at profiling.
     Before starting it prints its cost estimate and refuses (exit 1) when free disk or available
-    memory cannot hold the run; at the end, the Table-1-shaped comparison, what it chose to fit the
-    budget, and what it cost against the estimate.
+    memory cannot hold the run; at the end, the Table-1-shaped comparison, what it chose (how many
+    runs each figure rests on), and what it cost against the estimate.
 
     \b
     rtvla-edge demo

@@ -18,7 +18,15 @@ from rtvla_edge.cli.common import ckpt_option, emit, json_option, profile_option
               help="Target profile: cpu, cpu-shared, cuda, tensorrt, openvino, openvino-bf16 "
                    "(rtvla_edge/profiles/targets), or a target .toml.")
 @click.option("--warmup", default=3, show_default=True, type=click.IntRange(0), help="Untimed runs before each mode.")
-@click.option("--iters", default=20, show_default=True, type=click.IntRange(1), help="Timed runs per mode.")
+@click.option("--iters", default=20, show_default=True, type=click.IntRange(1),
+              help="Timed runs per mode (with --stop-within: the most a mode may take).")
+@click.option("--stop-within", type=click.FloatRange(min=0, min_open=True, max=1), metavar="FRACTION",
+              help="End a mode's runs once its median's 95%% interval lies within this fraction of it (e.g. 0.02); "
+                   "the report says how many runs each figure rests on.")
+@click.option("--teacher-frames", type=click.Choice(["shared-prefix", "whole"]), default="shared-prefix",
+              show_default=True,
+              help="shared-prefix: the teacher's prefix pass (InternViT) is timed once for its three modes and each "
+                   "mode's frame is its median plus the mode's own passes; whole: every teacher frame timed whole.")
 @click.option("--tokens", default=32, show_default=True, type=click.IntRange(1),
               help="Commentary tokens per vision+language run (stop ids disabled: exactly this many).")
 @click.option("--threads", type=click.IntRange(1), help="Intra-op threads [default: the target's, else physical cores].")
@@ -29,8 +37,8 @@ from rtvla_edge.cli.common import ckpt_option, emit, json_option, profile_option
 @click.option("--trace", "trace_dir", type=click.Path(file_okay=False),
               help="Also write onnxruntime profiler traces per graph here, with a top-ops table.")
 @json_option
-def profile_cmd(bundles, teacher, teacher_profile, checkpoint, provider, warmup, iters, tokens, threads,
-                teacher_budget, markdown, plot, trace_dir, as_json) -> None:
+def profile_cmd(bundles, teacher, teacher_profile, checkpoint, provider, warmup, iters, stop_within, teacher_frames,
+                tokens, threads, teacher_budget, markdown, plot, trace_dir, as_json) -> None:
     """Measure latency per mode against the teacher on the same runtime (the paper's Table 1).
 
     Student vision-only and vision+language, the teacher as shipped, KV-cached and vision-only,
@@ -62,16 +70,19 @@ def profile_cmd(bundles, teacher, teacher_profile, checkpoint, provider, warmup,
     bundle = bundles[0]
     options = ProfileOptions(bundle=bundle, teacher=teacher, checkpoint=checkpoint, provider=provider, warmup=warmup,
                              iters=iters, tokens=tokens, threads=threads, teacher_budget_s=teacher_budget,
-                             trace_dir=trace_dir)
+                             teacher_frames=teacher_frames, stop_within=stop_within, trace_dir=trace_dir)
     report = run_profile(options, progress=progress, bar=ProgressBar())
     if len(bundles) > 1:
         from rtvla_edge.profiling.students import student_rows, teacher_timings_of
+        from rtvla_edge.profiling.timing import StopRule
         from rtvla_edge.runtime.targets import load_target
 
         progress(f"time {len(bundles)} student bundles side by side")
         report["students"] = student_rows(list(bundles), load_target(provider), report["settings"]["threads"],
                                           warmup=warmup, iters=iters, tokens=tokens,
-                                          teacher_timings=teacher_timings_of(report), bar=ProgressBar())
+                                          teacher_timings=teacher_timings_of(report),
+                                          stop=None if stop_within is None else StopRule(stop_within),
+                                          bar=ProgressBar())
     if markdown:
         Path(markdown).write_text(render_markdown(report))
         progress(f"wrote {markdown}")

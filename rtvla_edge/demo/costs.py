@@ -6,8 +6,9 @@ Time comes from per-phase wall times measured on a reference machine of this CPU
 quick probe of this machine (~0.3 s): a single-threaded Python loop for the phases that are mostly
 tracing and graph rewriting (torch's exporter, onnxscript's optimizer), a single-threaded fp32
 GEMM for the phases that are mostly arithmetic (random init, parity runs, profiling; they use
-every core, and the machines this is for have two). Profiling is not estimated but budgeted: it gets what the
-other phases leave of the demo's budget, and at least its minimum (one timed run per teacher mode).
+every core, and the machines this is for have two). Profiling is a phase like the others: it takes
+what it needs (each mode's runs stop once its median is known), cold or warm, so it too is scaled
+from the reference run.
 
 Disk is the size of the artefacts not cached yet, from the parameter counts (fp32: 4 bytes per
 parameter in the checkpoint and again in the bundle). Memory is the peak measured on the reference
@@ -67,7 +68,7 @@ class Reference:
     stamp: str  # the run the figures come from
     probe: Probe
     phases: tuple[Phase, ...]
-    profile_min_s: float  # profiling at its minimum: one timed run per teacher mode
+    profile_s: float  # what profiling took in the reference run (the same work cold or warm)
     peak_rss_cold_bytes: float  # both lanes together at their peak, on a cold run
     peak_rss_warm_bytes: float  # profiling alone (everything cached)
     teacher_parameters: int  # the teacher's size when the peaks were measured
@@ -149,8 +150,7 @@ def estimate(reference: Reference, probe: Probe, missing: set[str], sizes: dict[
     lanes = {lane: sum(phases.get(p.name, 0.0) for p in reference.phases if p.lane == lane)
              for lane in ("student", "teacher")}
     build_s = max(lanes.values())
-    profile_min_s = reference.profile_min_s * speed["gemm"]
-    profile_s = max(profile_min_s, budget_s - build_s)
+    profile_s = reference.profile_s * speed["gemm"]
     disk = sum(bytes_per_parameter(artefact) * sizes[artefact.split()[0]] for artefact in missing)
     # Both peaks are the teacher's weights held in torch and then in onnxruntime: they scale with its size.
     peak = (reference.peak_rss_cold_bytes if missing else reference.peak_rss_warm_bytes) \
@@ -162,9 +162,9 @@ def estimate(reference: Reference, probe: Probe, missing: set[str], sizes: dict[
         factor = max(0.05, 1 - then) / max(0.05, 1 - now)
         notes.append(f"other processes use {now:.0%} of this machine's CPU now, {then:.0%} during the reference "
                      f"run: phases take about {factor:.1f}x as long while that lasts (not included above)")
-    if build_s + profile_min_s > budget_s:
-        notes.append(f"init/export alone are expected to take {build_s:.0f} s: over the {budget_s:.0f} s budget "
-                     f"once profiling's minimum ({profile_min_s:.0f} s) is added")
+    if build_s + profile_s > budget_s:
+        notes.append(f"init/export/validate ({build_s:.0f} s) and profiling ({profile_s:.0f} s) are expected to take "
+                     f"{build_s + profile_s:.0f} s: over the {budget_s:.0f} s budget on this machine")
     return Estimate(phases=phases, build_s=build_s, profile_s=profile_s, total_s=build_s + profile_s,
                     disk_bytes=disk, peak_rss_bytes=peak, probe=probe, reference=reference, budget_s=budget_s,
                     notes=notes)
@@ -221,7 +221,7 @@ def format_estimate(plan: Estimate) -> str:
         steps = [f"{p.name.split(' ', 1)[1]} ~{plan.phases[p.name]:.0f} s" for p in ref.phases
                  if p.lane == lane and p.name in plan.phases]
         lines.append(f"  {lane} lane{beside}: " + (", ".join(steps) if steps else "cached, nothing to build"))
-    lines.append(f"  profile: ~{plan.profile_s:.0f} s (what the lanes leave of the budget; at least its minimum)")
+    lines.append(f"  profile: ~{plan.profile_s:.0f} s (each mode's runs stop once its median is known)")
     lines.append(f"  scaled from a cold run on {ref.machine} ({ref.stamp}) by this machine's probe: "
                  f"Python {plan.probe.python_mops:.0f} vs {ref.probe.python_mops:.0f} M loops/s, "
                  f"GEMM {plan.probe.gemm_gflops:.0f} vs {ref.probe.gemm_gflops:.0f} GFLOP/s")

@@ -9,11 +9,12 @@ teacher's export. Profiling starts only when both lanes are done, so nothing of 
 times. Checkpoints and bundles are cached (`profiling.cache`), so only the first run pays for init
 and export.
 
-Profiling gets the budget the lanes leave: the student modes are cheap; the teacher's are not
-(SimLingo is ~1.9 TFLOP per vision-only frame, and as shipped it re-runs the whole sequence for
-every commentary token), so the demo chooses the commentary length and each teacher mode's time
-budget from the time left, and prints what it chose. The teacher is always `simlingo` at its real
-size: a tiny teacher would make the speedups meaningless.
+Profiling takes what it needs, not what the lanes leave of the budget: every mode's runs stop once
+its median is known (`profiling.timing.StopRule`), and the teacher's slow passes (SimLingo is ~1.9
+TFLOP per vision-only frame, and as shipped it re-runs the whole sequence for every commentary
+token) are timed once each, their shared prefix pass once for the three modes. So a warm run (all
+artefacts cached) is about as long as its profiling, and a cold one adds only the build. The
+teacher is always `simlingo` at its real size: a tiny teacher would make the speedups meaningless.
 
 Table 1's student rows are `STUDENTS`: the lane builds and validates each; the first is profiled
 in full. The first student's reduced-precision bundles (`REDUCED_PRECISIONS`) are derived in the
@@ -37,6 +38,7 @@ from rtvla_edge.core.paths import cache_root
 from rtvla_edge.exporters.cache import artefact_dir, cached_artefacts
 from rtvla_edge.profiling.harness import ProfileOptions, run_profile
 from rtvla_edge.profiling.stamp import CpuContention
+from rtvla_edge.profiling.timing import StopRule
 from rtvla_edge.profiling.students import student_rows, teacher_timings_of
 from rtvla_edge.runtime.targets import load_target
 from rtvla_edge.validate.gates import CANNOT_JUDGE
@@ -50,24 +52,27 @@ class DemoModel:
 
 STUDENTS = (DemoModel("rtvla-small"),)
 TEACHER = DemoModel("simlingo")
-STUDENT_ITERS, STUDENT_WARMUP = 20, 3
-# Student modes, eager baseline, machine limits twice, the teacher's shared warm-up and the
-# reduced-precision rows (~8 s at 5 runs per mode, measured at 10: 16 s) take about this long on a
-# 2-core machine; the rest of the budget is split over the three teacher modes.
-PROFILE_RESERVE_S = 83.0
-# Commentary length: SimLingo's commentaries are one short sentence (~10-20 tokens); fewer when the
-# time left could not fit one as-shipped frame, which re-runs the sequence once per token.
-LONG_TOKENS, SHORT_TOKENS, LONG_TOKENS_NEEDS_S = 16, 8, 150.0
-# The true-size teacher's parity re-runs its 0.5B decoder once per compared token (the
-# KV-vs-recompute check); the demo compares 8 and says so in the bundle's parity report.
-# `rtvla-edge export` keeps 32.
+# Student modes: 3 warm-up runs, then runs until the median's 95% interval is within +-2% (at least
+# 6, at most 20): a steady mode stops early, a noisy one runs on.
+STUDENT_ITERS, STUDENT_WARMUP, STOP_WITHIN = 20, 3, 0.02
+# Commentary tokens per vision+language run, cold or warm, so that their tables compare: SimLingo's
+# commentaries are one short sentence (~10-20 tokens), and as shipped the teacher re-runs its whole
+# sequence once per token (`rtvla-edge profile --tokens` times longer ones).
+TOKENS = 8
+# Seconds per teacher mode, a cap and not a target: the shared prefix pass (~10 s) and SimLingo as
+# shipped (one pass over ~560 positions per token) get one run each, the short decoder-only parts
+# of vision-only and KV-cached a few.
+TEACHER_BUDGET_S = 6.0
+# The true-size teacher's parity compares 8 greedy tokens (`rtvla-edge export` compares 32); the
+# bundle's parity report says how many.
 TEACHER_PARITY_TOKENS = 8
 # The first student's reduced-precision rows. Derived as `rtvla-edge quantize` does (gated, atomic,
 # its gates' samples and tokens), on a lighter diet that fits beside the teacher's export: 8
 # calibration frames instead of 32, and no SmolLM2 judge (its first run exports a 0.5 GB graph);
-# the manifest and the printed choices say so. Timed REDUCED_ITERS runs per mode beside fp32.
+# the manifest and the printed choices say so. Timed side by side with fp32, interleaved, until
+# every row's median is known (at most REDUCED_ITERS rounds).
 REDUCED_PRECISIONS = ("int8", "int4")
-REDUCED_CALIBRATION_SAMPLES, REDUCED_ITERS = 8, 5
+REDUCED_CALIBRATION_SAMPLES, REDUCED_ITERS = 8, 10
 
 
 def demo_root() -> Path:
@@ -113,33 +118,31 @@ def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None, p
     steps_cpu.update({f"teacher {name}": s for name, s in teacher.cpu_seconds.items()})
     lanes_s = time.perf_counter() - start
 
-    left = budget_s - lanes_s
-    tokens = LONG_TOKENS if left >= LONG_TOKENS_NEEDS_S else SHORT_TOKENS
-    teacher_budget = max(1.0, (left - PROFILE_RESERVE_S) / 3)
     choices = [
-        f"{left:.0f} s left for profiling after init/export/validate" if left > 0 else
-        f"init/export/validate took {lanes_s:.0f} s, over the {budget_s:.0f} s budget: profiling at its minimum "
-        f"(a warm run, with everything cached, starts here)",
-        f"student: {STUDENT_WARMUP} warm-up + {STUDENT_ITERS} timed runs per mode",
-        f"commentary: {tokens} tokens per vision+language run (stop ids disabled)",
+        f"init/export/validate took {lanes_s:.0f} s of the {budget_s:.0f} s budget; profiling takes what it needs "
+        f"(each mode's runs stop once its median is known), not what is left",
+        f"student: {STUDENT_WARMUP} warm-up runs per mode, then runs until the median's 95% interval is within "
+        f"+-{STOP_WITHIN:.0%} (6 to {STUDENT_ITERS})",
+        f"commentary: {TOKENS} tokens per vision+language run (stop ids disabled), cold or warm",
         f"teacher export: parity over {TEACHER_PARITY_TOKENS} greedy tokens (rtvla-edge export compares 32)",
-        f"teacher: {teacher_budget:.0f} s per mode (at least one timed run each; fewer runs than "
-        f"{STUDENT_ITERS} are reported as such)",
+        f"teacher: one shared prefix pass for its three modes, then at most {TEACHER_BUDGET_S:.0f} s per mode (at "
+        f"least one timed run each; the report says how many each figure rests on)",
         f"reduced precision: {', '.join(REDUCED_PRECISIONS)} bundles derived with {REDUCED_CALIBRATION_SAMPLES} "
-        f"calibration frames, gated without the SmolLM2 judge (`export --precision` runs it), timed "
-        f"{REDUCED_ITERS} runs per mode side by side with fp32; their decoders: {CANNOT_JUDGE} (figures reported, "
-        f"no pass)",
+        f"calibration frames, gated without the SmolLM2 judge (`export --precision` runs it), timed side by side "
+        f"with fp32 until every row's median is known (6 to {REDUCED_ITERS} rounds); their decoders: {CANNOT_JUDGE} "
+        f"(figures reported, no pass)",
     ]
     first = students[0]
     t0, cpu = time.perf_counter(), time.process_time()
     report = run_profile(ProfileOptions(
         bundle=first["bundle"], teacher=teacher.bundle, checkpoint=first["checkpoint"], warmup=STUDENT_WARMUP,
-        iters=STUDENT_ITERS, tokens=tokens, teacher_budget_s=teacher_budget,
+        iters=STUDENT_ITERS, tokens=TOKENS, teacher_budget_s=TEACHER_BUDGET_S, stop_within=STOP_WITHIN,
         notes=[f"demo: {choice}" for choice in choices]), progress=progress, bar=bar)
     progress(f"time fp32, {', '.join(REDUCED_PRECISIONS)} side by side")
     report["students"] = student_rows(
         [first["bundle"], *first["reduced"].values()], load_target("cpu"), report["settings"]["threads"],
-        warmup=1, iters=REDUCED_ITERS, tokens=tokens, teacher_timings=teacher_timings_of(report), bar=bar)
+        warmup=1, iters=REDUCED_ITERS, tokens=TOKENS, teacher_timings=teacher_timings_of(report),
+        stop=StopRule(STOP_WITHIN), bar=bar)
     steps["profile"], steps_cpu["profile"] = time.perf_counter() - t0, time.process_time() - cpu
     wall = time.perf_counter() - start
     report["demo"] = {

@@ -33,7 +33,7 @@ XEON_AMX = Reference(
     # What profiling took in that run: one timed teacher run per mode (9.0 s vision, 9.7 s
     # KV-cached, 22.9 s as shipped) after one shared warm-up, the student's 20 per mode, the limits,
     # and the fp32/int8/int4 rows side by side (5 per mode).
-    profile_min_s=102.4,
+    profile_s=102.4,
     # /usr/bin/time's maximum RSS of the run (the teacher lane; the student lane's child peaked at
     # ~4.1 GB beside it). No warm run measured yet: the cold peak stands for it.
     peak_rss_cold_bytes=9_542_456 * 1024,
@@ -56,7 +56,7 @@ EPYC_AVX2 = Reference(
         Phase("teacher init", 20.7, "gemm", "teacher checkpoint", "teacher"),
         Phase("teacher export", 274.6, "python", "teacher bundle", "teacher"),
     ),
-    profile_min_s=126.3,  # what profiling took in that run, as XEON_AMX's
+    profile_s=126.3,  # what profiling took in that run, as XEON_AMX's
     peak_rss_cold_bytes=9_458_512 * 1024,
     peak_rss_warm_bytes=9_458_512 * 1024,
     teacher_parameters=939_599_108,
@@ -81,7 +81,7 @@ EPYC_AVX512 = Reference(
         Phase("teacher init", 18.7, "gemm", "teacher checkpoint", "teacher"),
         Phase("teacher export", 160.5, "python", "teacher bundle", "teacher"),
     ),
-    profile_min_s=128.3,  # what profiling took in that run, as XEON_AMX's
+    profile_s=128.3,  # what profiling took in that run, as XEON_AMX's
     peak_rss_cold_bytes=9_376_532 * 1024,
     peak_rss_warm_bytes=9_376_532 * 1024,
     teacher_parameters=939_599_108,

@@ -85,7 +85,8 @@ def export_bundle(checkpoint: str | Path, out: str | Path, *, profile: str | Non
         bind_graphs(built, manifest)  # before hashing: the graphs' hashes cover the digest they hold
         write_manifest(built, manifest)
         progress(f"validate: parity against {Path(checkpoint).name} on {samples} samples")
-        report = bundle_parity(loaded, open_bundle(built), tolerance, samples, images, parity_tokens)
+        # The model is needed no more once torch's side is computed: a teacher's is then dropped.
+        report = bundle_parity(loaded, open_bundle(built), tolerance, samples, images, parity_tokens, release_model=True)
         report.tolerance_source = tolerance_source
         (built / PARITY_NAME).write_text(json.dumps(report.to_json(), indent=2) + "\n")
         if not report.passed:

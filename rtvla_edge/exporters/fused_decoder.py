@@ -24,6 +24,7 @@ other graph's, and packs q/k/v (already packed here, as GroupQueryAttention take
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -63,12 +64,20 @@ def fuse_spec(spec) -> None:
 
 
 def fused_decoder_graph(decoder, *, max_positions: int, kept_ids: tuple[int, ...] | None = None,
-                        opset: int = 18, with_hidden: bool = False) -> onnx.ModelProto:
+                        opset: int = 18, with_hidden: bool = False, external_data: Path | None = None) -> onnx.ModelProto:
     """The decoder (rtvla_edge.models.decoder.Decoder) as one fused ONNX graph; see the module docstring.
     with_hidden: also output `hidden_states`, the final-norm states of every new position (a teacher's
-    waypoint heads read its queries'), as the traced graph does."""
+    waypoint heads read its queries'), as the traced graph does.
+    external_data: write every weight into this file as it is built, and return a graph that refers to
+    it (saved beside it): SimLingo's 2 GB decoder then never sits in memory twice (the checkpoint's
+    weights and a protobuf copy), and is written once instead of built in memory and then moved out."""
     cfg = decoder.cfg.transformer
-    builder = _Builder()
+    with _Builder(external_data) as builder:
+        return _build(builder, decoder, cfg, max_positions, kept_ids, opset, with_hidden)
+
+
+def _build(builder: "_Builder", decoder, cfg, max_positions: int, kept_ids, opset: int,
+           with_hidden: bool) -> onnx.ModelProto:
     spec = decoder_spec(decoder.cfg, with_hidden=with_hidden, kept=None if kept_ids is None else len(kept_ids))
     table = decoder.embed_tokens.weight.detach().float().numpy()
     head = decoder.head_weight.detach().float().numpy()
@@ -179,16 +188,41 @@ def _b(bias) -> np.ndarray:
 _ONNX_TYPE = {"float32": TensorProto.FLOAT, "int64": TensorProto.INT64}
 
 
-class _Builder:
-    """Nodes and initializers under generated names, in topological order."""
+EXTERNAL_ALIGNMENT = 4096  # each weight starts on a page, so onnxruntime may map it in place
+EXTERNAL_MIN_BYTES = 1024  # smaller tensors (norm weights, constants) stay in the graph, as onnx.save does
 
-    def __init__(self):
+
+class _Builder:
+    """Nodes and initializers under generated names, in topological order; weights in the graph, or
+    streamed into an external data file (`fused_decoder_graph(external_data=)`)."""
+
+    def __init__(self, external_data: Path | None = None):
         self.nodes: list[onnx.NodeProto] = []
         self.initializers: list[onnx.TensorProto] = []
         self._count = 0
+        self._location = None if external_data is None else Path(external_data).name
+        self._data = None if external_data is None else open(external_data, "wb")
+
+    def __enter__(self) -> "_Builder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._data is not None:
+            self._data.close()
 
     def weight(self, name: str, array: np.ndarray) -> str:
-        self.initializers.append(numpy_helper.from_array(np.ascontiguousarray(array), name))
+        array = np.ascontiguousarray(array)
+        if self._data is None or array.nbytes < EXTERNAL_MIN_BYTES:
+            self.initializers.append(numpy_helper.from_array(array, name))
+            return name
+        offset = -self._data.tell() % EXTERNAL_ALIGNMENT + self._data.tell()
+        self._data.seek(offset)
+        self._data.write(array.data)
+        tensor = onnx.TensorProto(name=name, data_type=helper.np_dtype_to_tensor_dtype(array.dtype), dims=array.shape,
+                                  data_location=TensorProto.EXTERNAL)
+        for key, value in (("location", self._location), ("offset", str(offset)), ("length", str(array.nbytes))):
+            tensor.external_data.add(key=key, value=value)
+        self.initializers.append(tensor)
         return name
 
     def constant(self, name: str, array: np.ndarray) -> str:

@@ -132,7 +132,14 @@ def save_graph(model: onnx.ModelProto, spec: GraphSpec, directory: Path, metadat
     for key, value in metadata_props.items():
         model.metadata_props.add(key=key, value=value)
     size = sum(t.ByteSize() for t in model.graph.initializer)
-    if size > EXTERNAL_DATA_THRESHOLD:
+    written = sorted({entry.value for t in model.graph.initializer if t.data_location == onnx.TensorProto.EXTERNAL
+                      for entry in t.external_data if entry.key == "location"})
+    if written:  # weights streamed out as the graph was built (exporters.fused_decoder): already beside it
+        onnx.save_model(model, str(path))
+        for data_name in written:
+            (directory / data_name).chmod(path.stat().st_mode & 0o777)
+        spec.external_data = written
+    elif size > EXTERNAL_DATA_THRESHOLD:
         data_name = spec.file + ".data"
         onnx.save_model(model, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
                         location=data_name, size_threshold=1024)

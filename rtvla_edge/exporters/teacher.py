@@ -29,6 +29,7 @@ from rtvla_edge.core.config import TeacherConfig
 from rtvla_edge.exporters.decoder import DecoderGraph, decoder_example, decoder_spec
 from rtvla_edge.exporters.fused_decoder import fuse_spec, fused_decoder_graph, unfusable_reason
 from rtvla_edge.exporters.manifest import MAX_POSITIONS
+from rtvla_edge.exporters import onnx_graph
 from rtvla_edge.exporters.onnx_graph import GraphSpec, TensorSpec, save_graph
 from rtvla_edge.exporters.side_by_side import ForkedExport, export_jobs
 from rtvla_edge.exporters.student import EGO
@@ -178,7 +179,11 @@ def write_decoder(llm, spec: GraphSpec, directory: Path, opset: int, metadata_pr
     props = {**metadata_props, "rtvla_edge.graph": spec.name}
     why_not = unfusable_reason(llm.cfg.transformer)
     if why_not is None:
-        model = fused_decoder_graph(llm, max_positions=MAX_POSITIONS, opset=opset, with_hidden=True)
+        # Weights too big for one protobuf go straight to the data file as they are built.
+        weight_bytes = sum(p.numel() * p.element_size() for p in llm.parameters())
+        data = directory / f"{spec.file}.data" if weight_bytes > onnx_graph.EXTERNAL_DATA_THRESHOLD else None
+        model = fused_decoder_graph(llm, max_positions=MAX_POSITIONS, opset=opset, with_hidden=True,
+                                    external_data=data)
         fuse_spec(spec)
         save_graph(model, spec, directory, props, checked=False)  # onnx has no contrib ops: parity proves it
         return

@@ -7,8 +7,14 @@ Order, and why:
    different limits, and fractions use the higher (the stricter).
 3. Teacher modes share one warm-up (their graphs are the same sessions), and each has a time
    budget: SimLingo as shipped re-runs the whole sequence per token, tens of seconds a frame on a
-   CPU; a mode that would overrun measures fewer iterations and says so.
-4. Traces come last, from fresh sessions with the profiler on, so profiler overhead never enters
+   CPU; a mode that would overrun measures fewer iterations and says so. By default the modes also
+   share one timed prefix pass (InternViT, ~95% of a vision-only frame, the same graph on the same
+   frame in every mode): a mode's frame is that pass's median plus its own passes, timed after it
+   (`teacher_frames="whole"` times every frame whole; benchmarks/teacher_frames.py runs both
+   in one run and compares the ratios).
+4. With a `stop_within`, a mode stops once its median's 95% interval is that close (timing.StopRule):
+   the student's steady modes take a few runs, a noisy one takes more, up to `iters`.
+5. Traces come last, from fresh sessions with the profiler on, so profiler overhead never enters
    the timed numbers.
 """
 
@@ -25,7 +31,7 @@ from rtvla_edge.profiling.machine import measure_limits
 from rtvla_edge.profiling.modes import StudentModes, TeacherModes
 from rtvla_edge.profiling.report import build_report
 from rtvla_edge.profiling.stamp import CpuContention, bundle_identity, machine
-from rtvla_edge.profiling.timing import Timing, measure
+from rtvla_edge.profiling.timing import StopRule, Timing, measure
 from rtvla_edge.profiling.trace import summarize_trace
 from rtvla_edge.runtime.session import physical_cores
 from rtvla_edge.runtime.targets import load_target
@@ -54,6 +60,8 @@ class ProfileOptions:
     tokens: int = 32
     threads: int | None = None
     teacher_budget_s: float = 120.0  # per teacher mode, warm-up excluded
+    teacher_frames: str = "shared-prefix"  # or "whole": see the module docstring, step 3
+    stop_within: float | None = None  # a mode's runs end once its median's 95% interval is within this fraction
     trace_dir: str | Path | None = None
     notes: list[str] = field(default_factory=list)  # the caller's (e.g. the demo's choices)
 
@@ -66,6 +74,9 @@ def run_profile(options: ProfileOptions, progress=lambda message: None, bar=None
                             f"OpenVINO, which has no such trace here: profile without --trace")
     threads = options.threads or target.threads or physical_cores()
     bar = bar or (lambda label: (lambda done, total: None))
+    if options.teacher_frames not in TEACHER_FRAMES:
+        raise ValueError(f"teacher_frames: expected one of {list(TEACHER_FRAMES)}, found {options.teacher_frames!r}")
+    stop = None if options.stop_within is None else StopRule(options.stop_within)
     progress(f"open {options.bundle} on {target.name} ({threads} threads)")
     student = StudentModes(options.bundle, target, threads)
     teacher = None
@@ -77,20 +88,20 @@ def run_profile(options: ProfileOptions, progress=lambda message: None, bar=None
     progress("measure machine limits (GEMM, bandwidth)")
     limits = [measure_limits(threads)]
     timings = {
-        "student_vision": measure(student.vision(), warmup=options.warmup, iters=options.iters,
+        "student_vision": measure(student.vision(), warmup=options.warmup, iters=options.iters, stop=stop,
                                   on_call=bar("student vision-only")),
         "student_vision_language": measure(student.vision_language(options.tokens), warmup=options.warmup,
-                                           iters=options.iters, on_call=bar("student vision+language")),
+                                           iters=options.iters, stop=stop, on_call=bar("student vision+language")),
     }
     eager_reason, eager = unavailable_reason(options.checkpoint), None
     if eager_reason is None:
         progress(f"PyTorch eager baseline from {options.checkpoint}")
         eager = EagerDriving(options.checkpoint, student.bundle, student.scene, threads)
-        timings["student_eager"] = measure(eager.run(), warmup=options.warmup, iters=options.iters,
+        timings["student_eager"] = measure(eager.run(), warmup=options.warmup, iters=options.iters, stop=stop,
                                            on_call=bar("student PyTorch eager"))
         del eager.model  # the teacher's weights need the memory more
     if teacher is not None:
-        timings.update(measure_teacher(teacher, options, bar, progress))
+        timings.update(measure_teacher(teacher, options, stop, bar, progress))
     progress("measure machine limits again")
     limits.append(measure_limits(threads))
     load = contention.stop()
@@ -117,6 +128,7 @@ def run_profile(options: ProfileOptions, progress=lambda message: None, bar=None
         settings={"provider": target.name, "warmup": options.warmup, "iters": options.iters, "tokens": options.tokens,
                   "threads": threads, "teacher_budget_s": options.teacher_budget_s if teacher else None,
                   "statistic": "p50_ms", "stop_ids": "disabled: every V+L run decodes exactly `tokens` tokens",
+                  "stop_rule": stop.to_json() if stop else None, "teacher_frames": options.teacher_frames if teacher else None,
                   "teacher_warmup": "1 shared run (explain, KV-cached, 2 tokens) before the teacher modes" if teacher else None},
         stamp=stamp, limits=limits, timings=timings, descriptions=DESCRIPTIONS,
         efficiency=efficiency.of_modes(timings, graphs, stricter, spinning=target.spin), graphs=graphs,
@@ -128,20 +140,46 @@ def run_profile(options: ProfileOptions, progress=lambda message: None, bar=None
     )
 
 
-def measure_teacher(teacher: TeacherModes, options: ProfileOptions, bar, progress) -> dict[str, Timing]:
-    """The three teacher modes after one shared warm-up, each within the teacher's time budget."""
+TEACHER_FRAMES = ("shared-prefix", "whole")
+
+
+def measure_teacher(teacher: TeacherModes, options: ProfileOptions, stop: StopRule | None, bar,
+                    progress) -> dict[str, Timing]:
+    """The three teacher modes after one shared warm-up, each within the teacher's time budget;
+    their frames timed whole, or as one shared prefix pass plus each mode's own passes."""
     progress("teacher warm-up: one KV-cached explain of 2 tokens")
     teacher.warm_up()
+    whole = options.teacher_frames == "whole"
+    prefix = None
+    if not whole:
+        prefix = measure(teacher.prefix(), warmup=0, iters=options.iters, budget_s=options.teacher_budget_s,
+                         stop=stop, on_call=bar("teacher prefix (shared)"))
     timings = {}
     for name, label, fn in (
-        ("teacher_vision", "teacher vision-only", teacher.vision()),
-        ("teacher_kv", "teacher KV-cached V+L", teacher.vision_language(options.tokens, use_cache=True)),
-        ("teacher_shipped", "teacher as shipped V+L", teacher.vision_language(options.tokens, use_cache=False)),
+        ("teacher_vision", "teacher vision-only", teacher.vision() if whole else teacher.vision_after_prefix()),
+        ("teacher_kv", "teacher KV-cached V+L", teacher.vision_language(options.tokens, use_cache=True) if whole
+         else teacher.vision_language_after_prefix(options.tokens, use_cache=True)),
+        ("teacher_shipped", "teacher as shipped V+L", teacher.vision_language(options.tokens, use_cache=False) if whole
+         else teacher.vision_language_after_prefix(options.tokens, use_cache=False)),
     ):
-        timing = measure(fn, warmup=0, iters=options.iters, budget_s=options.teacher_budget_s, on_call=bar(label))
+        timing = measure(fn, warmup=0, iters=options.iters, budget_s=options.teacher_budget_s, stop=stop,
+                         on_call=bar(label))
+        if prefix is not None:
+            timing = with_shared_prefix(prefix, timing)
         timing.note = " ".join(filter(None, [SHARED_WARMUP, timing.note]))
         timings[name] = timing
     return timings
+
+
+def with_shared_prefix(prefix: Timing, own: Timing) -> Timing:
+    """A teacher mode's frame from its two parts timed apart in this run: the shared prefix pass's
+    median plus each timed run of the mode's own passes. The prefix's runs are kept as a part."""
+    median, cpu = prefix.stats.p50_ms, prefix.cpu.p50_ms if prefix.cpu else 0.0
+    note = (f"frame = the shared prefix pass (p50 {median:,.1f} ms of {len(prefix.samples_ms)} run(s), timed once for "
+            f"the three modes) + this mode's own passes (timed after it, {len(own.samples_ms)} run(s))")
+    return Timing([median + ms for ms in own.samples_ms], own.warmup, own.iterations_requested,
+                  [cpu + ms for ms in own.cpu_ms], {"prefix_ms": list(prefix.samples_ms), **own.parts},
+                  " ".join(filter(None, [note, own.note])), own.stop_rule, own.stopped_by_rule)
 
 
 def run_notes(options: ProfileOptions, target, eager_reason: str | None, eager: EagerDriving | None, load: dict) -> list[str]:

@@ -124,3 +124,27 @@ class TeacherModes:
                     "waypoints_ms": e.waypoints_ms}
 
         return run
+
+    # The frame in two parts, for a profile that times the prefix once for all three modes: the
+    # same graph on the same frame in each, and InternViT is most of a vision-only frame.
+    def prefix(self):
+        """Preprocessing and the prefix graph; keeps the outputs for the `after_prefix` callables."""
+        def run():
+            self.prefix_outputs = self.runner.prefix(self.preprocess(self.frame), self.speed, self.target_points)
+
+        return run
+
+    def vision_after_prefix(self):
+        def run():
+            driving = self.runner.driving_from_prefix(self.prefix_outputs)
+            return {"decoder_ms": driving.decoder_ms}
+
+        return run
+
+    def vision_language_after_prefix(self, tokens: int, use_cache: bool):
+        def run():
+            e = self.runner.explain_from_prefix(self.prefix_outputs, max_new_tokens=tokens, use_cache=use_cache,
+                                                stop_ids=())
+            return {"prefill_ms": e.prefill_ms, "token_ms": e.token_ms, "waypoints_ms": e.waypoints_ms}
+
+        return run

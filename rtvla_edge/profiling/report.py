@@ -75,7 +75,7 @@ def build_report(*, settings: dict, stamp: dict, limits: list[Limits], timings: 
                  "onnxruntime_step_cpu_p50_ms": timings["student_vision"].cpu.p50_ms,
                  "eager_cpu_p50_ms": timings["student_eager"].cpu.p50_ms}
         eager["speedup_onnxruntime_over_eager"] = eager["eager_p50_ms"] / eager["onnxruntime_graph_p50_ms"]
-    notes = list(notes) + [f"{mode}: {t.note}" for mode, t in timings.items() if t.truncated]
+    notes = list(notes) + [f"{mode}: {t.note}" for mode, t in timings.items() if t.note]
     notes += [f"{name}: {e['note']}" for name, e in efficiency.items() if e.get("note")]
     if teacher_profile is not None and teacher_profile != "simlingo":
         notes.append(f"teacher {teacher_profile} is a SimLingo-shaped model at another size: its rows say nothing "

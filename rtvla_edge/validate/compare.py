@@ -76,6 +76,12 @@ class TokenReport:
     candidate_head: list[int] = field(default_factory=list)
 
 
+def agreeing_steps(a: np.ndarray, b: np.ndarray) -> int:
+    """Steps before the first token mismatch: logits after it belong to different sequences."""
+    mismatch = np.nonzero((a != b).any(axis=0))[0]
+    return int(mismatch[0]) + 1 if mismatch.size else a.shape[1]
+
+
 def compare_tokens(reference: np.ndarray, candidate: np.ndarray) -> TokenReport:
     reference, candidate = np.asarray(reference), np.asarray(candidate)
     steps = min(reference.shape[1], candidate.shape[1])
@@ -104,9 +110,9 @@ class ParityReport:
     # A pruned vocabulary: its size and how often the full head's unrestricted argmax fell outside
     # it along the compared trajectory (reported, not a failure: the cost of pruning).
     vocab: dict | None = None
-    # Checks not run, each with why it would have proven nothing the others do not (e.g. a pass that
-    # equals another exactly on these inputs): named, so a reader sees what was left out.
-    skipped: dict[str, str] = field(default_factory=dict)
+    # Runs not made because another run is them exactly on these inputs (e.g. explain with stop ids
+    # when no stop id occurs), each with why: named, so a reader sees what stands for what.
+    reused: dict[str, str] = field(default_factory=dict)
 
     @property
     def passed(self) -> bool:
@@ -129,7 +135,7 @@ class ParityReport:
             "checks": {k: asdict(v) for k, v in self.checks.items()},
             "manifest_mismatches": list(self.manifest_mismatches),
             "vocab": self.vocab,
-            "skipped": dict(self.skipped),
+            "reused": dict(self.reused),
             "failures": self.failures(),
         }
 
@@ -159,7 +165,7 @@ def format_report(report: ParityReport) -> str:
     for name, check in report.checks.items():
         verdict = "ok" if check.equal else f"FAIL at sample {check.first_mismatch[0]}, step {check.first_mismatch[1]}"
         lines.append(f"{name}: {check.samples} x {check.compared} tokens {verdict}")
-    lines += [f"not run: {name}: {why}" for name, why in report.skipped.items()]
+    lines += [f"{name}: {why}" for name, why in report.reused.items()]
     if report.vocab:
         out = report.vocab["unrestricted_argmax"]
         lines.append(f"vocabulary ({report.vocab['size']} ids): the full head's unrestricted argmax fell outside it "

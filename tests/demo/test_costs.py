@@ -30,7 +30,7 @@ REFERENCE = Reference(
         Phase("teacher init", 20.0, "gemm", "teacher checkpoint", "teacher"),
         Phase("teacher export", 100.0, "python", "teacher bundle", "teacher"),
     ),
-    profile_min_s=60.0, peak_rss_cold_bytes=8 * GB, peak_rss_warm_bytes=5 * GB, teacher_parameters=1_000_000_000,
+    profile_s=60.0, peak_rss_cold_bytes=8 * GB, peak_rss_warm_bytes=5 * GB, teacher_parameters=1_000_000_000,
 )
 SIZES = {"student": 100_000_000, "teacher": 1_000_000_000}
 COLD = {"student checkpoint", "student bundle", "teacher checkpoint", "teacher bundle"}
@@ -41,8 +41,8 @@ def test_cold_run_on_the_reference_machine_is_the_reference():
     assert plan.phases == {"student init": 4.0, "student export": 30.0, "student validate": 10.0,
                            "teacher init": 20.0, "teacher export": 100.0}
     assert plan.build_s == 120.0  # the lanes overlap: the longer one (the teacher's) sets the wall
-    assert plan.profile_s == 180.0  # profiling fills the budget
-    assert plan.total_s == 300.0
+    assert plan.profile_s == 60.0  # what profiling took there: it takes what it needs, not what is left
+    assert plan.total_s == 180.0
     assert plan.disk_bytes == 4 * (2 * 100_000_000 + 2 * 1_000_000_000)  # checkpoint + bundle each, fp32
     assert plan.peak_rss_bytes == 8 * GB
     assert plan.notes == []
@@ -66,18 +66,19 @@ def test_each_phase_scales_with_the_work_it_does():
     assert plan.phases["teacher init"] == 40.0 and plan.phases["teacher export"] == 100.0
 
 
-def test_over_budget_says_so_and_profiling_keeps_its_minimum():
+def test_over_budget_says_so_and_profiling_scales_like_the_other_phases():
     plan = estimate(REFERENCE, Probe(python_mops=10.0, gemm_gflops=50.0), COLD, SIZES, budget_s=300.0)
     assert plan.build_s == 480.0  # teacher lane: 80 s init + 400 s export
-    assert plan.profile_s == 240.0  # its minimum, scaled: 60 s at a quarter of the GEMM speed
+    assert plan.profile_s == 240.0  # 60 s at a quarter of the GEMM speed
     assert plan.total_s == 720.0
-    assert any("over the 300 s budget" in note for note in plan.notes)
+    assert plan.notes == ["init/export/validate (480 s) and profiling (240 s) are expected to take 720 s: over the "
+                          "300 s budget on this machine"]
 
 
 def test_warm_run_builds_nothing_needs_no_disk_and_still_validates():
     plan = estimate(REFERENCE, REFERENCE.probe, set(), SIZES, budget_s=300.0)
     assert plan.phases == {"student validate": 10.0} and plan.build_s == 10.0 and plan.disk_bytes == 0
-    assert plan.profile_s == 290.0
+    assert plan.profile_s == 60.0 and plan.total_s == 70.0
     assert plan.peak_rss_bytes == 5 * GB
 
 
@@ -98,7 +99,7 @@ def test_a_busier_machine_than_the_reference_is_reported_beside_the_estimate():
     plan = estimate(REFERENCE, busy, COLD, SIZES, budget_s=300.0)
     assert plan.notes == ["other processes use 50% of this machine's CPU now, 0% during the reference run: phases "
                           "take about 2.0x as long while that lasts (not included above)"]
-    assert plan.total_s == 300.0  # the figures themselves stay the reference's, scaled by speed only
+    assert plan.total_s == 180.0  # the figures themselves stay the reference's, scaled by speed only
 
 
 def test_a_load_like_the_reference_runs_is_not_a_note():
@@ -139,10 +140,10 @@ def test_plan_text_names_time_disk_memory_and_its_source():
     plan = estimate(REFERENCE, REFERENCE.probe, COLD, SIZES, budget_s=300.0)
     lines = format_estimate(plan).splitlines()
     assert lines[:4] == [
-        "demo plan: about 300 s of a 300 s budget, 8.8 GB of disk, 8.0 GB of memory at the peak",
+        "demo plan: about 180 s of a 300 s budget, 8.8 GB of disk, 8.0 GB of memory at the peak",
         "  student lane (beside the teacher's, on the other core): init ~4 s, export ~30 s, validate ~10 s",
         "  teacher lane: init ~20 s, export ~100 s",
-        "  profile: ~180 s (what the lanes leave of the budget; at least its minimum)",
+        "  profile: ~60 s (each mode's runs stop once its median is known)",
     ]
     assert lines[4].startswith("  scaled from a cold run on Test CPU, 2 cores (2026-01-01T00:00:00Z)")
 
@@ -164,7 +165,7 @@ def test_cost_lines_compare_actual_with_the_plan():
         "wall_s": 290.4, "disk_bytes": 8.7 * GB, "peak_rss_teacher_lane_bytes": 7 * GB,
         "peak_rss_student_lane_bytes": 2 * GB, "machine_load": {"others_cpu_share": 0.125}}}
     assert render_costs(demo) == [
-        "  cost: wall 290 s (estimated 300.0 s); disk written 8.7 GB (estimated 8.8 GB); peak RSS 7.0 GB "
+        "  cost: wall 290 s (estimated 180.0 s); disk written 8.7 GB (estimated 8.8 GB); peak RSS 7.0 GB "
         "(teacher lane and profiling) + 2.0 GB (student lane) <= 9.0 GB (estimated 8.0 GB)",
         "  other processes' CPU share during the run: 12%",
     ]
