@@ -34,6 +34,7 @@ from multiprocessing import get_context
 from pathlib import Path
 
 from rtvla_edge.core.errors import ExportError, ParityError
+from rtvla_edge.core.memory import release_freed_memory
 from rtvla_edge.core.paths import cache_root
 from rtvla_edge.exporters.cache import artefact_dir, cached_artefacts
 from rtvla_edge.profiling.harness import ProfileOptions, run_profile
@@ -59,10 +60,10 @@ STUDENT_ITERS, STUDENT_WARMUP, STOP_WITHIN = 20, 3, 0.02
 # commentaries are one short sentence (~10-20 tokens), and as shipped the teacher re-runs its whole
 # sequence once per token (`rtvla-edge profile --tokens` times longer ones).
 TOKENS = 8
-# Seconds per teacher mode, a cap and not a target: the shared prefix pass (~10 s) and SimLingo as
+# Seconds per teacher mode, a cap and not a target: the shared prefix pass (~5-10 s) and SimLingo as
 # shipped (one pass over ~560 positions per token) get one run each, the short decoder-only parts
-# of vision-only and KV-cached a few.
-TEACHER_BUDGET_S = 6.0
+# of vision-only and KV-cached (~1.3 and ~1.8 s on the AVX-512 EPYC) two or three.
+TEACHER_BUDGET_S = 4.0
 # The true-size teacher's parity compares 8 greedy tokens (`rtvla-edge export` compares 32); the
 # bundle's parity report says how many.
 TEACHER_PARITY_TOKENS = 8
@@ -72,7 +73,7 @@ TEACHER_PARITY_TOKENS = 8
 # the manifest and the printed choices say so. Timed side by side with fp32, interleaved, until
 # every row's median is known (at most REDUCED_ITERS rounds).
 REDUCED_PRECISIONS = ("int8", "int4")
-REDUCED_CALIBRATION_SAMPLES, REDUCED_ITERS = 8, 10
+REDUCED_CALIBRATION_SAMPLES, REDUCED_ITERS = 8, 8
 
 
 def demo_root() -> Path:
@@ -133,6 +134,7 @@ def run_demo(budget_s: float = 300.0, progress=lambda message: None, bar=None, p
         f"(figures reported, no pass)",
     ]
     first = students[0]
+    release_freed_memory()  # the teacher's export freed ~3 GB that would otherwise stay resident through profiling
     t0, cpu = time.perf_counter(), time.process_time()
     report = run_profile(ProfileOptions(
         bundle=first["bundle"], teacher=teacher.bundle, checkpoint=first["checkpoint"], warmup=STUDENT_WARMUP,

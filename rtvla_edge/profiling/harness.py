@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rtvla_edge.core.errors import ProviderError
+from rtvla_edge.core.memory import release_freed_memory
 from rtvla_edge.profiling import efficiency
 from rtvla_edge.profiling.eager import EagerDriving, unavailable_reason
 from rtvla_edge.profiling.machine import measure_limits
@@ -102,6 +103,8 @@ def run_profile(options: ProfileOptions, progress=lambda message: None, bar=None
         del eager.model  # the teacher's weights need the memory more
     if teacher is not None:
         timings.update(measure_teacher(teacher, options, stop, bar, progress))
+        teacher.close()  # before the limits' buffers: the run's peak memory is then the teacher's modes
+        release_freed_memory()
     progress("measure machine limits again")
     limits.append(measure_limits(threads))
     load = contention.stop()
@@ -166,7 +169,7 @@ def measure_teacher(teacher: TeacherModes, options: ProfileOptions, stop: StopRu
                          on_call=bar(label))
         if prefix is not None:
             timing = with_shared_prefix(prefix, timing)
-        timing.note = " ".join(filter(None, [SHARED_WARMUP, timing.note]))
+        timing.note = " ".join(filter(None, [SHARED_WARMUP, timing.note]))  # SHARED_WARMUP ends its sentence
         timings[name] = timing
     return timings
 
@@ -179,7 +182,7 @@ def with_shared_prefix(prefix: Timing, own: Timing) -> Timing:
             f"the three modes) + this mode's own passes (timed after it, {len(own.samples_ms)} run(s))")
     return Timing([median + ms for ms in own.samples_ms], own.warmup, own.iterations_requested,
                   [cpu + ms for ms in own.cpu_ms], {"prefix_ms": list(prefix.samples_ms), **own.parts},
-                  " ".join(filter(None, [note, own.note])), own.stop_rule, own.stopped_by_rule)
+                  "; ".join(filter(None, [note, own.note])), own.stop_rule, own.stopped_by_rule)
 
 
 def run_notes(options: ProfileOptions, target, eager_reason: str | None, eager: EagerDriving | None, load: dict) -> list[str]:

@@ -96,9 +96,12 @@ class TeacherModes:
         self.speed = np.array([[scene.speed]], np.float32)
         self.target_points = scene.target_points[None].astype(np.float32)
 
-    @property
-    def status(self) -> tuple[SessionStatus, ...]:
-        return self.runner.status
+        self.status: tuple[SessionStatus, ...] = self.runner.status
+
+    def close(self) -> None:
+        """Release the sessions (the true-size teacher's ~4 GB) once its modes are measured; the
+        bundle and what ran each graph (`status`) stay for the report."""
+        self.runner = None
 
     def sessions(self) -> dict:
         return {"prefix": self.runner.prefix_session, "decoder": self.runner.kv.session, "waypoint_heads": self.runner.heads}

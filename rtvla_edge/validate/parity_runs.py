@@ -7,12 +7,11 @@ with stop tokens disabled, so every sample contributes exactly `tokens` greedy s
 
 from __future__ import annotations
 
-import gc
-
 import numpy as np
 import torch
 
 from rtvla_edge.core.config import StudentConfig, to_dict
+from rtvla_edge.core.memory import release_freed_memory
 from rtvla_edge.core.profiles import Tolerance
 from rtvla_edge.core.scenes import scene_feeds
 from rtvla_edge.runtime.language import LanguageRunner
@@ -68,7 +67,7 @@ def bundle_parity(loaded, bundle: Bundle, tol: Tolerance, samples: int, images=N
     references = teacher_references(loaded.model, driving_feed(bundle, samples, images), tokens)
     if release_model:
         loaded.model = None
-        gc.collect()
+        release_freed_memory()
     return teacher_parity(references, bundle, tol, images, session_config)
 
 
