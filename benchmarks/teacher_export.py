@@ -5,13 +5,15 @@ largest difference from torch on the same inputs (the parity each way would have
 
 Rows:
   decoder, traced          torch.onnx.export(dynamo=True, optimize=True): what export wrote before
-  decoder, built fused     exporters.fused_decoder from the weights (GroupQueryAttention): what it writes now
+  decoder, built fused     exporters.fused_decoder from the weights (GroupQueryAttention), in memory then
+                           saved, and streamed into its data file as it is built (what export does now)
   prefix, dynamo optimized the InternViT prefix as export writes it
   prefix, dynamo plain     optimize=False: no onnxscript rewrites (faster to write, slower to run)
   prefix, TorchScript      dynamo=False, where this torch still has it
 
 torch runs on one thread, as in export (the prefix is written in a child beside the decoder); the
-ONNX run uses 2 threads. Without --checkpoint, a seeded `simlingo` is initialised into a temporary
+ONNX runs use 2 threads: "run s" is the median of 2 runs after an untimed first, on the batch of 2
+the max-abs column compares (the decoder: a prefill of 8 embeddings and 4 ids). Without --checkpoint, a seeded `simlingo` is initialised into a temporary
 directory first (not timed). Results go to benchmarks/results/teacher_export-<int8 path>.txt.
 """
 
@@ -42,6 +44,7 @@ from rtvla_edge.exporters.teacher import PrefixGraph, prefix_spec
 from rtvla_edge.runtime.cpu import cpu_int8_support
 
 RESULTS = Path(__file__).parent / "results"
+RUNS = 2  # timed runs per graph after its first (the prefix's take ~8 s each at batch 2)
 
 
 def trace(module, args, spec, *, dynamo: bool, optimize: bool) -> onnx.ModelProto:
@@ -73,10 +76,15 @@ def write(label: str, make, spec, directory: Path, checked: bool, feed: dict, re
     options.intra_op_num_threads = 2
     session = ort.InferenceSession(str(directory / spec.file), options, providers=["CPUExecutionProvider"])
     t3 = time.perf_counter()
-    got = dict(zip([o.name for o in session.get_outputs()], session.run(None, feed)))
-    t4 = time.perf_counter()
+    got = dict(zip([o.name for o in session.get_outputs()], session.run(None, feed)))  # untimed: the first run
+    runs = []
+    for _ in range(RUNS):
+        start = time.perf_counter()
+        session.run(None, feed)
+        runs.append(time.perf_counter() - start)
     diff = max(float(np.abs(got[name] - value).max()) for name, value in reference.items())
-    row = {"graph": label, "build_s": t1 - t0, "save_and_check_s": t2 - t1, "session_s": t3 - t2, "run_s": t4 - t3,
+    row = {"graph": label, "build_s": t1 - t0, "save_and_check_s": t2 - t1, "session_s": t3 - t2,
+           "run_s": float(np.median(runs)),
            "max_abs_vs_torch": diff, "nodes": len(onnx.load(str(directory / spec.file), load_external_data=False).graph.node)}
     progress(f"{label}: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
                                       if k != "graph"))
@@ -104,7 +112,12 @@ def decoder_rows(teacher, directory: Path) -> list[dict]:
                                                                    decoder_example(teacher.cfg.llm), spec,
                                                                    dynamo=True, optimize=True),
               spec, directory, True, feed, reference),
-        write("decoder, built fused", lambda: fused_decoder_graph(llm, max_positions=MAX_POSITIONS, with_hidden=True),
+        write("decoder, built fused, in memory", lambda: fused_decoder_graph(llm, max_positions=MAX_POSITIONS,
+                                                                             with_hidden=True),
+              spec, directory, False, feed, reference),
+        # as export writes it: every weight streamed into the data file as it is built
+        write("decoder, built fused, streamed", lambda: fused_decoder_graph(
+            llm, max_positions=MAX_POSITIONS, with_hidden=True, external_data=directory / f"{spec.file}.data"),
               spec, directory, False, feed, reference),
     ]
 
@@ -159,7 +172,7 @@ def main() -> None:
             lines.append(f"{row['graph']:<36} failed: {row['failed']}")
             continue
         lines.append(f"{row['graph']:<36} {row['build_s']:>8.1f} {row['save_and_check_s']:>13.1f} {row['session_s']:>10.1f} "
-                     f"{row['run_s']:>6.1f} {row['nodes']:>6} {row['max_abs_vs_torch']:>17.2e}")
+                     f"{row['run_s']:>6.2f} {row['nodes']:>6} {row['max_abs_vs_torch']:>17.2e}")
     text = "\n".join(lines) + "\n"
     print(text, end="")
     RESULTS.mkdir(exist_ok=True)

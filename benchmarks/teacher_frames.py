@@ -52,7 +52,7 @@ def main() -> None:
     parser.add_argument("--student", type=Path)
     parser.add_argument("--teacher", type=Path)
     parser.add_argument("--tokens", type=int, default=8)
-    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     if (args.student is None) != (args.teacher is None):
         parser.error("give both --student and --teacher, or neither (the demo's cached bundles)")
@@ -94,6 +94,9 @@ def main() -> None:
         differ = ratio_shared / ratio_whole - 1
         lines.append(f"{mode:<14} {whole:>10,.1f} {shared:>10,.1f} {ratio_whole:>11.1f}x {ratio_shared:>12.1f}x "
                      f"{differ:>+7.1%}  {'agree' if abs(differ) <= TARGET_AGREEMENT else 'DIFFER'}")
+    lines += ["", "per round (ms): " + "; ".join(
+        f"{way} " + ", ".join(f"{mode} {r[mode]:,.0f}" for mode in MODES) for i in range(args.rounds)
+        for way, r in ((way, runs[way][i]) for way in runs))]
     text = "\n".join(lines) + "\n"
     print(text, end="")
     RESULTS.mkdir(exist_ok=True)

@@ -319,3 +319,16 @@ def test_a_teacher_frame_from_the_shared_prefix_adds_its_median():
     assert frame.parts == {"prefix_ms": [10_000.0, 10_400.0, 10_200.0], "decoder_ms": [590.0, 640.0]}
     assert frame.note.startswith("frame = the shared prefix pass (p50 10,200.0 ms of 3 run(s), timed once for the "
                                  "three modes) + this mode's own passes (timed after it, 2 run(s))")
+
+
+def test_teacher_frames_timed_whole_take_no_shared_prefix(tiny_bundle, tiny_teacher):
+    from rtvla_edge.profiling.harness import ProfileOptions, run_profile
+
+    report = run_profile(ProfileOptions(bundle=tiny_bundle, teacher=tiny_teacher.bundle, warmup=0, iters=2, tokens=2,
+                                        teacher_frames="whole"))
+    assert report["settings"]["teacher_frames"] == "whole"
+    for mode in ("teacher_vision", "teacher_kv", "teacher_shipped"):
+        assert "shared prefix" not in report["modes"][mode]["note"]
+        assert report["modes"][mode]["parts"]["prefix_ms"]["count"] == 2  # each frame ran its own prefix
+    with pytest.raises(ValueError, match="teacher_frames: expected one of"):
+        run_profile(ProfileOptions(bundle=tiny_bundle, teacher=tiny_teacher.bundle, teacher_frames="halves"))

@@ -19,8 +19,10 @@ from torch.export import Dim
 
 from rtvla_edge.core.errors import ExportError
 
-# protobuf cannot serialise a message over 2 GiB; stay clear of it with a margin.
-EXTERNAL_DATA_THRESHOLD = 1_800_000_000
+# Weights above this go to an external data file: protobuf cannot serialise a message over 2 GiB,
+# and below that a full onnx.checker pass over an in-protobuf graph parses every weight (InternViT's
+# 1.2 GB prefix: 15.4 s to save and check in-protobuf, ~4 s as external data; benchmarks/teacher_export.py).
+EXTERNAL_DATA_THRESHOLD = 1_000_000_000
 
 
 @dataclass(frozen=True)
