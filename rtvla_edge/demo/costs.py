@@ -106,10 +106,6 @@ def probe_machine(python_loops: int = 200_000, gemm_n: int = 384, seconds: float
     from rtvla_edge.profiling.stamp import CpuContention
 
     contention = CpuContention().start()
-    # An idle core starts slow (frequency scaling, a VM's vCPU waking): loop first, then time. Without
-    # this, the first probe of a fresh process read 18 M loops/s where the next, a minute later, read
-    # 34 on the same host, and the plan scaled every tracing phase by the difference.
-    _python_loop(python_loops * 20)
     python_s = _best(lambda: _python_loop(python_loops), seconds)
     # One thread: a multi-threaded GEMM on a busy machine waits for its slowest thread's next time
     # slice, and measures the scheduler (runs of 2.8 vs 240 GFLOP/s seen back to back), not the core.

@@ -65,29 +65,34 @@ EPYC_AVX2 = Reference(
 
 EPYC_AVX512 = Reference(
     machine="AMD EPYC, 2 cores (AVX-512, VNNI, BF16; no AMX)",
-    # Its own reference because the Xeon's scaled by the probe read 429 s for this 309 s run: the
-    # 0.3 s probe reads this host's GEMM at 105 GFLOP/s where profiling's longer one read 193, so
-    # the probe ratio to the Xeon (170) over-scales every GEMM phase. The int8 recipe is the Xeon's
-    # (8-bit weights, no search: 36.0 s here against its 39.1 s).
-    stamp="cold run 2026-12-22T03:37Z (benchmarks/results/demo-amd-epyc-avx512-s7.txt), from a fresh clone; "
-          "other processes used 6% of the machine's CPU meanwhile; probe measured at its start",
-    probe=Probe(python_mops=29.0, gemm_gflops=105.0),
+    # Its own reference because the Xeon's, scaled by the probe, over-read this host (429 s planned
+    # for a 309 s run in session 7). Re-measured in session 8 with the fused teacher decoder, the
+    # one-pass KV parity and profiling that stops when it knows. The probe is the one the run's plan
+    # printed at its start: on this host a fresh cold start reads ~21 M loops/s and ~76 GFLOP/s, a
+    # start right after another run ~40 and ~93, so a warm run's plan reads its profile ~15% short.
+    stamp="cold run 2026-12-25T10:42Z (benchmarks/results/demo-amd-epyc-avx512-s8-cold.txt), from a fresh clone; "
+          "other processes used 1% of the machine's CPU meanwhile; probe measured at its start",
+    probe=Probe(python_mops=21.0, gemm_gflops=76.0),
     phases=(
-        Phase("student init", 2.3, "gemm", "student checkpoint", "student"),
-        Phase("student export", 64.6, "python", "student bundle", "student"),
+        Phase("student init", 3.8, "gemm", "student checkpoint", "student"),
+        Phase("student export", 70.7, "python", "student bundle", "student"),
         Phase("student validate", 7.3, "gemm", None, "student"),
-        Phase("student int8", 36.0, "gemm", "student int8 bundle", "student"),
-        Phase("student int4", 17.3, "gemm", "student int4 bundle", "student"),
-        Phase("teacher init", 18.7, "gemm", "teacher checkpoint", "teacher"),
-        Phase("teacher export", 160.5, "python", "teacher bundle", "teacher"),
+        Phase("student int8", 50.8, "gemm", "student int8 bundle", "student"),
+        Phase("student int4", 23.0, "gemm", "student int4 bundle", "student"),
+        Phase("teacher init", 31.8, "gemm", "teacher checkpoint", "teacher"),
+        Phase("teacher export", 125.0, "python", "teacher bundle", "teacher"),
     ),
-    profile_s=128.3,  # what profiling took in that run, as XEON_AMX's
-    peak_rss_cold_bytes=9_376_532 * 1024,
-    peak_rss_warm_bytes=9_376_532 * 1024,
+    profile_s=76.9,  # what profiling took in that run (its warm run's: 73.9 s)
+    # Cold: the two lanes overlap, so the sum of their peaks (6.1 GB teacher lane and profiling, 3.5 GB
+    # student lane) bounds the machine's; warm: the student lane's validation ends before profiling
+    # starts, so the larger process alone (/usr/bin/time's maximum RSS of the warm run).
+    peak_rss_cold_bytes=9.6e9,
+    peak_rss_warm_bytes=5_629_236 * 1024,
     teacher_parameters=939_599_108,
-    others_cpu_share=0.06,
+    others_cpu_share=0.01,
 )
 
 # By runtime.cpu's int8 fast path. "none" (no AVX2) has no measured run: the AVX2 one is nearest, as
-# it too runs the search. Each of the other kinds has a cold run of its own.
+# it too runs the search. Each of the other kinds has a cold run of its own; the Xeon's and the AVX2
+# EPYC's predate session 8's faster teacher lane and profiling, so their plans read long until re-measured.
 REFERENCES = {"amx": XEON_AMX, "vnni": EPYC_AVX512, "avx2": EPYC_AVX2, "none": EPYC_AVX2}
