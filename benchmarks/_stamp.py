@@ -11,6 +11,7 @@ import os
 import platform
 import sys
 import time
+from pathlib import Path
 
 
 def cpu_model() -> str:
@@ -67,6 +68,15 @@ def format_stamp(record: dict) -> str:
             f"{s['threads']} threads, load {s['load_average_1m']:.2f}, {'+'.join(s['providers'])}, {s['precision']}\n"
             f"onnxruntime {s['onnxruntime']}, numpy {s['numpy']}, opencv {s['opencv']}, "
             f"python {s['python']}, {s['platform']}, {s['time']}")
+
+
+def keep(text: str, name: str) -> Path:
+    """Print a benchmark's record and keep it as benchmarks/results/<name>.txt (the README quotes these)."""
+    print(text, end="")
+    path = Path(__file__).parent / "results" / f"{name}.txt"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(text)
+    return path
 
 
 if __name__ == "__main__":

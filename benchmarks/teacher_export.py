@@ -35,7 +35,7 @@ import onnxruntime as ort
 import torch
 
 from _bundle import progress
-from _stamp import format_stamp, stamp
+from _stamp import format_stamp, keep, stamp
 from rtvla_edge.exporters.decoder import DecoderGraph, decoder_example, decoder_spec
 from rtvla_edge.exporters.fused_decoder import fused_decoder_graph
 from rtvla_edge.exporters.manifest import MAX_POSITIONS
@@ -43,7 +43,6 @@ from rtvla_edge.exporters.onnx_graph import _group_dynamic, dynamic_shapes_for, 
 from rtvla_edge.exporters.teacher import PrefixGraph, prefix_spec
 from rtvla_edge.runtime.cpu import cpu_int8_support
 
-RESULTS = Path(__file__).parent / "results"
 RUNS = 2  # timed runs per graph after its first (the prefix's take ~8 s each at batch 2)
 
 
@@ -174,9 +173,7 @@ def main() -> None:
         lines.append(f"{row['graph']:<36} {row['build_s']:>8.1f} {row['save_and_check_s']:>13.1f} {row['session_s']:>10.1f} "
                      f"{row['run_s']:>6.2f} {row['nodes']:>6} {row['max_abs_vs_torch']:>17.2e}")
     text = "\n".join(lines) + "\n"
-    print(text, end="")
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / f"teacher_export-{record['int8_path']}.txt").write_text(text)
+    keep(text, f"teacher_export-{record['int8_path']}")
 
 
 if __name__ == "__main__":

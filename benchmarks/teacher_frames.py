@@ -18,14 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from _bundle import progress
-from _stamp import format_stamp, stamp
+from _stamp import format_stamp, keep, stamp
 from rtvla_edge.profiling.modes import StudentModes, TeacherModes
 from rtvla_edge.profiling.timing import StopRule, measure
 from rtvla_edge.runtime.cpu import cpu_int8_support
 from rtvla_edge.runtime.session import physical_cores
 from rtvla_edge.runtime.targets import load_target
 
-RESULTS = Path(__file__).parent / "results"
 TARGET_AGREEMENT = 0.10  # |ratio (shared prefix) / ratio (whole) - 1|, per row
 MODES = ("vision", "kv", "shipped")
 
@@ -98,9 +97,7 @@ def main() -> None:
         f"{way} " + ", ".join(f"{mode} {r[mode]:,.0f}" for mode in MODES) for i in range(args.rounds)
         for way, r in ((way, runs[way][i]) for way in runs))]
     text = "\n".join(lines) + "\n"
-    print(text, end="")
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / f"teacher_frames-{record['int8_path']}.txt").write_text(text)
+    keep(text, f"teacher_frames-{record['int8_path']}")
 
 
 if __name__ == "__main__":
