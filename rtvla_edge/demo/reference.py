@@ -69,7 +69,7 @@ EPYC_AVX512 = Reference(
     # for a 309 s run in session 7). Re-measured in session 8 with the fused teacher decoder, the
     # one-pass KV parity and profiling that stops when it knows. The probe is the one the run's plan
     # printed at its start: on this host a fresh cold start reads ~21 M loops/s and ~76 GFLOP/s, a
-    # start right after another run ~40 and ~93, so a warm run's plan reads its profile ~15% short.
+    # start right after another run ~40 and ~93, so a warm run's plan reads it ~18% short.
     stamp="cold run 2026-12-25T10:42Z (benchmarks/results/demo-amd-epyc-avx512-s8-cold.txt), from a fresh clone; "
           "other processes used 1% of the machine's CPU meanwhile; probe measured at its start",
     probe=Probe(python_mops=21.0, gemm_gflops=76.0),
