@@ -152,9 +152,10 @@ def export_teacher(teacher, directory: Path, opset: int, metadata_props: dict[st
     The prefix and heads graphs are exported in a forked child while this process writes the
     decoder (`exporters.side_by_side`). The decoder is Qwen2, the student decoder's family, so it is
     built from its weights in onnxruntime's fused ops (`exporters.fused_decoder`), not traced:
-    SimLingo's 0.5B decoder took 96 s to trace on this project's AVX-512 EPYC, 30 s to build
-    (benchmarks/results/teacher_export-*.txt). A decoder GroupQueryAttention cannot run (a head size
-    not a multiple of 16) is traced, and the manifest says which it is.
+    SimLingo's 0.5B decoder took 98.9 s to trace (and 15.2 s to save and check) on this project's
+    AVX-512 EPYC, 1.9 s to build with its weights streamed to the data file
+    (benchmarks/results/teacher_export-vnni.txt). A decoder GroupQueryAttention cannot run (a head
+    size not a multiple of 16) is traced, and the manifest says which it is.
     """
     cfg: TeacherConfig = teacher.cfg
     example = teacher.example_inputs(batch=2)

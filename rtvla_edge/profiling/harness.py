@@ -152,19 +152,18 @@ def measure_teacher(teacher: TeacherModes, options: ProfileOptions, stop: StopRu
     their frames timed whole, or as one shared prefix pass plus each mode's own passes."""
     progress("teacher warm-up: one KV-cached explain of 2 tokens")
     teacher.warm_up()
-    whole = options.teacher_frames == "whole"
     prefix = None
-    if not whole:
+    if options.teacher_frames == "whole":
+        calls = (teacher.vision(), teacher.vision_language(options.tokens, use_cache=True),
+                 teacher.vision_language(options.tokens, use_cache=False))
+    else:
         prefix = measure(teacher.prefix(), warmup=0, iters=options.iters, budget_s=options.teacher_budget_s,
                          stop=stop, on_call=bar("teacher prefix (shared)"))
+        calls = (teacher.vision_after_prefix(), teacher.vision_language_after_prefix(options.tokens, use_cache=True),
+                 teacher.vision_language_after_prefix(options.tokens, use_cache=False))
     timings = {}
-    for name, label, fn in (
-        ("teacher_vision", "teacher vision-only", teacher.vision() if whole else teacher.vision_after_prefix()),
-        ("teacher_kv", "teacher KV-cached V+L", teacher.vision_language(options.tokens, use_cache=True) if whole
-         else teacher.vision_language_after_prefix(options.tokens, use_cache=True)),
-        ("teacher_shipped", "teacher as shipped V+L", teacher.vision_language(options.tokens, use_cache=False) if whole
-         else teacher.vision_language_after_prefix(options.tokens, use_cache=False)),
-    ):
+    for (name, label), fn in zip((("teacher_vision", "teacher vision-only"), ("teacher_kv", "teacher KV-cached V+L"),
+                                  ("teacher_shipped", "teacher as shipped V+L")), calls):
         timing = measure(fn, warmup=0, iters=options.iters, budget_s=options.teacher_budget_s, stop=stop,
                          on_call=bar(label))
         if prefix is not None:

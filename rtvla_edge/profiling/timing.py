@@ -71,6 +71,15 @@ def median_interval(samples_ms, confidence: float = 0.95) -> tuple[float, float]
     return (values[j - 1], values[n - j]) if j else None
 
 
+def median_half_width(samples_ms) -> float | None:
+    """`median_interval`'s larger side as a fraction of the median, or None (too few samples)."""
+    interval = median_interval(samples_ms)
+    if interval is None:
+        return None
+    median = float(np.median(samples_ms))
+    return max(median - interval[0], interval[1] - median) / median
+
+
 @dataclass(frozen=True)
 class StopRule:
     """Stop timing once the median's 95% interval lies within +-`within` of the median (after at
@@ -79,16 +88,8 @@ class StopRule:
     within: float = 0.02
     min_iters: int = 6
 
-    def half_width(self, samples_ms) -> float | None:
-        """The interval's larger side as a fraction of the median, or None (too few samples)."""
-        interval = median_interval(samples_ms)
-        if interval is None:
-            return None
-        median = float(np.median(samples_ms))
-        return max(median - interval[0], interval[1] - median) / median
-
     def met(self, samples_ms) -> bool:
-        width = self.half_width(samples_ms) if len(samples_ms) >= self.min_iters else None
+        width = median_half_width(samples_ms) if len(samples_ms) >= self.min_iters else None
         return width is not None and width <= self.within
 
     def to_json(self) -> dict:
@@ -124,7 +125,7 @@ class Timing:
     @property
     def median_half_width(self) -> float | None:
         """The median's 95% interval's larger side as a fraction of it (None below 6 calls)."""
-        return (self.stop_rule or StopRule()).half_width(self.samples_ms)
+        return median_half_width(self.samples_ms)
 
     def part(self, name: str) -> Stats | None:
         values = self.parts.get(name)
@@ -159,7 +160,7 @@ def measure(fn: Callable[[], dict | None], *, warmup: int, iters: int, budget_s:
     samples: list[float] = []
     cpu: list[float] = []
     parts: dict[str, list[float]] = {}
-    started = time.perf_counter()
+    started, stopped = time.perf_counter(), False
     while len(samples) < iters:
         t0, c0 = time.perf_counter(), time.process_time()
         reported = fn() or {}
@@ -169,12 +170,12 @@ def measure(fn: Callable[[], dict | None], *, warmup: int, iters: int, budget_s:
             parts.setdefault(name, []).extend(value if isinstance(value, (list, tuple)) else [value])
         on_call(len(samples), iters)
         if stop is not None and len(samples) < iters and stop.met(samples):
+            stopped = True
             break
         spent = time.perf_counter() - started
         if budget_s is not None and len(samples) < iters and spent + spent / len(samples) > budget_s:
             break
-    timing = Timing(samples, warmup, iters, cpu, parts, stop_rule=stop,
-                    stopped_by_rule=stop is not None and len(samples) < iters and stop.met(samples))
+    timing = Timing(samples, warmup, iters, cpu, parts, stop_rule=stop, stopped_by_rule=stopped)
     if timing.stopped_by_rule:
         timing.note = stopped_note(timing)
     elif timing.truncated:

@@ -155,12 +155,15 @@ class TeacherRunner:
         self.kv.reserve(batch, around + steps)
         step_hidden = []
 
+        def pass_cache() -> KVCache:
+            # As shipped, every pass starts from an empty cache (a fused decoder's is written in place).
+            return cache if use_cache else self.kv.empty_cache(batch)
+
         def next_logits(last_ids):
             nonlocal cache, embeds, ids
             if last_ids is not None:  # the token just chosen joins what the next pass feeds
                 ids = np.concatenate([ids, last_ids[:, None]], axis=1)
-            # As shipped, every pass starts from an empty cache (a fused decoder's is written in place).
-            outputs, extended = self.kv.step(ids, embeds, cache if use_cache else self.kv.empty_cache(batch))
+            outputs, extended = self.kv.step(ids, embeds, pass_cache())
             if return_states:
                 step_hidden.append(outputs["hidden_states"][:, -1])
             if use_cache:  # later passes feed only what this one has not
@@ -173,8 +176,7 @@ class TeacherRunner:
         after = np.broadcast_to(self.after_commentary_ids, (batch, len(self.after_commentary_ids)))
         # The last token chosen has not been fed yet (nothing, when no token was asked for).
         waypoint_ids = np.concatenate([ids, result.tokens[:, -1:], after], axis=1)
-        _, hidden, cache = self._query_pass(prefix, waypoint_ids, embeds,
-                                            cache if use_cache else self.kv.empty_cache(batch))
+        _, hidden, cache = self._query_pass(prefix, waypoint_ids, embeds, pass_cache())
         path, speed_waypoints = self.heads.run(None, {"query_hidden_states": hidden})
         states = None
         if return_states:
