@@ -9,9 +9,18 @@ from rtvla_edge.cli.common import (ARCHITECTURE_HELP, EXPORT_OPSETS, ckpt_option
                                    quantize_options, samples_option, text_option, tokenizer_option,
                                    trained_judge_option, trusted_key_option, vocab_option)
 from rtvla_edge.core.errors import ParityError
+from rtvla_edge.runtime.gated_targets import GATED_ON
 
 # Reduced-precision options with a default that an fp32 export ignores; any other one given is a usage error.
 _IGNORED_AT_FP32 = ("calibration_samples", "target", "trained_judge", "text")
+
+
+def gated_per_target(target: str) -> bool:
+    """--target names a backend the bundle must be gated on itself (OpenVINO): even an fp32 bundle then
+    goes through the precision passes, which run its gates there and record them."""
+    from rtvla_edge.runtime.targets import gates_per_target, load_target
+
+    return gates_per_target(load_target(target))
 
 
 @click.command("export")
@@ -26,7 +35,7 @@ _IGNORED_AT_FP32 = ("calibration_samples", "target", "trained_judge", "text")
 @samples_option("Parity samples.")
 @force_option("an existing, non-empty output directory")
 @click.option("--fuse-rope", is_flag=True,
-              help="Fuse the student's EVA-02 RoPE into onnxruntime's RotaryEmbedding (faster; onnxruntime-only graph).")
+              help="Fuse the student's EVA-02 RoPE into onnxruntime's RotaryEmbedding (faster; a graph for onnxruntime or OpenVINO).")
 @click.option("--sign", "sign_key", type=click.Path(dir_okay=False),
               help="Sign the bundle with this Ed25519 private key (rtvla-edge keygen); writes manifest.sig.")
 @vocab_option("A vocabulary (rtvla-edge vocab build) pruning the decoder's table to its ids; needs --tokenizer.")
@@ -50,7 +59,7 @@ def export_cmd(checkpoint, output, profile, opset, images, tokenizer, samples, f
     rtvla-edge export ckpt.pt -o bundle-auto --precision auto --max-path-error 0.1
     rtvla-edge export ckpt.pt -o bundle --tokenizer tokenizer.json --vocab vocab.json --precision int4
     """
-    if precision != "fp32":
+    if precision != "fp32" or gated_per_target(quantize["target"]):
         return _run_quantized(checkpoint=checkpoint, output=output, precision=precision, force=force, as_json=as_json,
                               profile=profile, images=images, samples=samples, opset=opset, tokenizer=tokenizer,
                               fuse_rope=fuse_rope, sign=sign_key, vocab=vocab, **quantize)
@@ -98,9 +107,12 @@ def quantize_cmd(bundle, output, checkpoint, precision, profile, samples, images
     rtvla-edge quantize bundle -o bundle-int8 --precision int8 --ckpt ckpt.pt
     rtvla-edge quantize bundle -o bundle-int4 --precision int4 --ckpt ckpt.pt --calibrate-images frames/
     rtvla-edge quantize bundle -o bundle-auto --precision auto --max-path-error 0.1 --ckpt ckpt.pt
+    rtvla-edge quantize bundle -o bundle-int8-ov --precision int8 --target openvino-bf16 --ckpt ckpt.pt
+    rtvla-edge quantize bundle -o bundle-ov --precision fp32 --target openvino-bf16 --ckpt ckpt.pt
     """
-    if precision == "fp32":
-        raise click.UsageError("BUNDLE is fp32 already: pick --precision fp16, int8, int4 or auto")
+    if precision == "fp32" and not gated_per_target(options["target"]):
+        raise click.UsageError("BUNDLE is fp32 already: pick --precision fp16, int8, int4 or auto, or gate it as it is "
+                               "on an OpenVINO target with --target openvino or openvino-bf16")
     _run_quantized(source=bundle, checkpoint=checkpoint, output=output, precision=precision, force=force,
                    as_json=as_json, profile=profile, samples=samples, images=images, **options)
 
@@ -145,10 +157,13 @@ def _run_quantized(*, source=None, checkpoint, output, precision, force, as_json
     data = {"bundle": str(result.bundle), "precision": result.manifest["precision"],
             "graph_precisions": result.manifest["graph_precisions"], "seconds": round(result.seconds, 2),
             "bytes": {name: (result.bundle / name).stat().st_size for name in files},
-            "gates": result.gates.to_json(), "auto": table}
+            "gates": result.gates.to_json(), "auto": table, "gated_on": result.manifest.get(GATED_ON, {}),
+            "target_gates": result.target_gates.to_json() if result.target_gates else None}
+    on_targets = [f"gated on {', '.join(data['gated_on'])}: {format_gates(result.target_gates)}"] if result.target_gates else []
     text = "\n".join([f"wrote {result.bundle} ({data['precision']}: "
                       + ", ".join(f"{g} {p}" for g, p in data["graph_precisions"].items())
-                      + f") in {result.seconds:.1f} s", *file_sizes(result.bundle, files), format_gates(result.gates)])
+                      + f") in {result.seconds:.1f} s", *file_sizes(result.bundle, files), format_gates(result.gates),
+                      *on_targets])
     emit(data, as_json, text)
 
 
@@ -164,7 +179,8 @@ def _run_quantized(*, source=None, checkpoint, output, precision, force, as_json
 @trained_judge_option("Reduced-precision bundles: skip the SmolLM2-135M trained-decoder judge (recorded as skipped).")
 @click.option("--provider", metavar="TARGET",
               help="Run the bundle's sessions on this target (cpu, cuda, openvino, openvino-bf16, ... or a target "
-                   ".toml) [default: onnxruntime CPU]. A target with a [gate] judges an fp32 bundle by it.")
+                   ".toml) [default: onnxruntime CPU]. On OpenVINO the bundle is judged there: fp32 graphs by the "
+                   "target's [gate], reduced ones by their precision's gates.")
 @json_option
 def validate_cmd(bundle, checkpoint, profile, samples, images, report_path, trusted_keys, text, trained_judge,
                  provider, as_json) -> None:

@@ -168,7 +168,9 @@ def quantize_options(command):
                           "8 bits: AVX2 without VNNI), 7bit (runs exactly on any x86 CPU, for a mixed fleet) or 8bit "
                           "(VNNI/AMX CPUs only; refused where it would saturate)."),
         click.option("--target", default="cpu", show_default=True, metavar="TARGET",
-                     help="Where the bundle will run (cpu, cuda, tensorrt or a target .toml): fp16 needs a GPU target."),
+                     help="Where the bundle will run (cpu, cuda, tensorrt, openvino, openvino-bf16 or a target .toml): "
+                          "fp16 needs a GPU target; on an OpenVINO target the gates run there too and the manifest "
+                          "records them (the runtime refuses OpenVINO at a precision hint the bundle was not gated at)."),
         click.option("--max-path-error", type=click.FloatRange(min=0, min_open=True), metavar="METRES",
                      help="auto: the largest path-waypoint error (max over samples) a graph may add, in metres."),
         click.option("--min-token-agreement", type=click.FloatRange(0, 1), metavar="F",

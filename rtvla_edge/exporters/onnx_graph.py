@@ -18,6 +18,7 @@ import torch
 from torch.export import Dim
 
 from rtvla_edge.core.errors import ExportError
+from rtvla_edge.exporters.passes import PASS_RECORDS
 
 # Weights above this go to an external data file: protobuf cannot serialise a message over 2 GiB,
 # and below that a full onnx.checker pass over an in-protobuf graph parses every weight (InternViT's
@@ -119,7 +120,8 @@ def export_graph(module: torch.nn.Module, example_args: tuple, arg_names: list[s
     name_symbolic_dims(model, spec)
     for graph_pass in passes:  # graph passes (exporters.passes): each rewrites `model` in place
         rewrites = graph_pass(model)
-        spec.metadata.setdefault("graph_passes", []).append({"pass": graph_pass.__name__, "rewrites": rewrites})
+        spec.metadata.setdefault("graph_passes", []).append({"pass": graph_pass.__name__, "rewrites": rewrites,
+                                                             **PASS_RECORDS.get(graph_pass.__name__, {})})
     return save_graph(model, spec, directory, metadata_props)
 
 

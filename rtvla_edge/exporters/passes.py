@@ -8,13 +8,19 @@ of every block (`models.eva02.apply_patch_rope`):
     rot     = Reshape(Concat(Unsqueeze(-patches[..., 1::2]), Unsqueeze(patches[..., 0::2]), axis -1))
     out     = Concat(cls, patches * rope_cos + rot * rope_sin, axis 2)      13 nodes, 13 passes over x
 
-becomes one onnxruntime `com.microsoft.RotaryEmbedding(x, position_ids=[0], cos_cache, sin_cache,
+becomes one onnxruntime `com.microsoft.RotaryEmbedding(x, position_ids, cos_cache, sin_cache,
 interleaved=1)`: its interleaved rotation is exactly `rotate_interleaved`, and since EVA's tables
 repeat every angle twice (`eva_rope_table`), its half-width caches are the tables' even columns.
 The cls token is position 0 of the caches, a row of cos 1 and sin 0, so it passes unchanged; patch
 i is position i + 1. A match is rewritten only after every piece of the pattern checked out (the
 slice bounds, the rotation's steps and signs, the repeated columns); anything else is left alone.
-The pass needs onnxruntime's contrib ops: the graph then runs on onnxruntime only.
+
+position_ids are spelled out per token, (B, 1 + N) = Expand(arange(1 + N), [B, 1]), not as
+onnxruntime's shorthand, a (1,) start offset: OpenVINO's ONNX frontend (2026.4) reads that
+offset differently and rotates q and k wrongly with no error (attention logits 51% off on
+rtvla-small; benchmarks/results/openvino_int8_probe-*.txt), while explicit ids agree with
+onnxruntime to 1e-7. onnxruntime wants the ids' first dim to equal the batch, hence the Expand.
+The graph needs a runtime with onnxruntime's contrib ops (onnxruntime, OpenVINO).
 """
 
 from __future__ import annotations
@@ -23,7 +29,12 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
+from rtvla_edge.runtime.gated_targets import ROTARY_POSITION_IDS
+
 CONTRIB = "com.microsoft"
+# What the manifest records of a pass beside its rewrites: the runtime refuses, on OpenVINO, a fused
+# RoPE without this record (runtime/gated_targets.py: made before the per-token position ids).
+PASS_RECORDS = {"fuse_patch_rope": {"rotary_position_ids": ROTARY_POSITION_IDS}}
 INT64_MAX = np.iinfo(np.int64).max
 
 
@@ -136,8 +147,13 @@ def fuse_patch_rope(model: onnx.ModelProto) -> int:
         rewrites[node.output[0]] = (x, *caches[(cos_name, sin_name)])
     if not rewrites:
         return 0
-    start = "rtvla.rotary_position_0"
-    model.graph.initializer.append(numpy_helper.from_array(np.zeros(1, np.int64), start))
+    one = "rtvla.rotary_one"
+    model.graph.initializer.append(numpy_helper.from_array(np.ones(1, np.int64), one))
+    positions = {}  # per cache: arange over its rows, (1, 1 + N)
+    for cos_cache, _ in caches.values():
+        rows = numpy_helper.to_array(next(t for t in model.graph.initializer if t.name == cos_cache)).shape[0]
+        positions[cos_cache] = f"{cos_cache}.positions"
+        model.graph.initializer.append(numpy_helper.from_array(np.arange(rows, dtype=np.int64)[None], positions[cos_cache]))
     nodes = []
     for node in model.graph.node:
         target = rewrites.get(node.output[0]) if node.op_type == "Concat" else None
@@ -145,8 +161,14 @@ def fuse_patch_rope(model: onnx.ModelProto) -> int:
             nodes.append(node)
             continue
         x, cos_cache, sin_cache = target
-        nodes.append(helper.make_node("RotaryEmbedding", [x, start, cos_cache, sin_cache], [node.output[0]],
-                                      name=f"{node.name}/rotary", domain=CONTRIB, interleaved=1))
+        name = f"{node.name}/rotary"
+        nodes += [helper.make_node("Shape", [x], [f"{name}.batch"], name=f"{name}.batch", start=0, end=1),
+                  helper.make_node("Concat", [f"{name}.batch", one], [f"{name}.batch_by_one"],
+                                   name=f"{name}.batch_by_one", axis=0),
+                  helper.make_node("Expand", [positions[cos_cache], f"{name}.batch_by_one"], [f"{name}.position_ids"],
+                                   name=f"{name}.position_ids"),
+                  helper.make_node("RotaryEmbedding", [x, f"{name}.position_ids", cos_cache, sin_cache],
+                                   [node.output[0]], name=name, domain=CONTRIB, interleaved=1)]
     del model.graph.node[:]
     model.graph.node.extend(nodes)
     if not any(op.domain == CONTRIB for op in model.opset_import):

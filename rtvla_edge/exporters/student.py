@@ -79,8 +79,8 @@ def export_student(student, directory: Path, opset: int, metadata_props: dict[st
     """Write the three student graphs into `directory`; returns their specs (for the manifest).
 
     fuse_rope: rewrite the driving graph's EVA-02 RoPE into onnxruntime's contrib RotaryEmbedding
-    (measured -7% per frame on rtvla-small on this CPU); off by default because the graph then runs
-    on onnxruntime only. kept_ids: a pruned vocabulary's ids (`rtvla_edge.vocab`): the decoder
+    (measured -7% per frame on rtvla-small on this CPU); off by default because the graph then needs
+    a runtime with onnxruntime's contrib ops (onnxruntime, OpenVINO). kept_ids: a pruned vocabulary's ids (`rtvla_edge.vocab`): the decoder
     keeps only those rows of its tables and its logits cover only them.
     """
     cfg: StudentConfig = student.cfg

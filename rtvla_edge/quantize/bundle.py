@@ -32,11 +32,13 @@ from rtvla_edge.quantize.derive import derived_from, write_derived
 from rtvla_edge.quantize.judge import trained_decoder_figures
 from rtvla_edge.quantize.precision import GRAPH_PRECISION, GRAPHS, check_precision, check_target, int8_reduce_range
 from rtvla_edge.runtime.manifest import Bundle, as_bundle, open_bundle
-from rtvla_edge.runtime.targets import load_target
-from rtvla_edge.validate.gate_runs import language_trained, run_gates
+from rtvla_edge.runtime.openvino_backend import import_openvino
+from rtvla_edge.runtime.gated_targets import GATED_ON
+from rtvla_edge.runtime.targets import gated_on_entry, gates_per_target, load_target
+from rtvla_edge.validate.gate_runs import language_trained, run_gates, target_gates
 from rtvla_edge.validate.gates import GateReport
 from rtvla_edge.validate.held_out import HeldOutText, held_out_text
-from rtvla_edge.validate.tolerances import limits_for, reference_profile
+from rtvla_edge.validate.tolerances import limits_for, reduced_limits, reference_profile
 
 GATES_NAME = "gates.json"
 DEFAULT_CALIBRATION_SAMPLES = 32
@@ -48,6 +50,7 @@ class QuantizeResult:
     manifest: dict
     gates: GateReport
     seconds: float
+    target_gates: GateReport | None = None  # on a target that needs its own gates (OpenVINO): its verdict
 
 
 def quantize_bundle(source: str | Path | Bundle, out: str | Path, *, precision: str, checkpoint: str | Path,
@@ -103,8 +106,8 @@ def quantize_bundle(source: str | Path | Bundle, out: str | Path, *, precision: 
                              target, Path(checkpoint), samples, images, tokens, held_out, trained_judge,
                              limit_overrides, reduce_range, reusable)
     with publication.staged() as built:
-        manifest, report = derivation.into(built, progress)
-    return QuantizeResult(publication.out, manifest, report, time.perf_counter() - start)
+        manifest, report, target_report = derivation.into(built, progress)
+    return QuantizeResult(publication.out, manifest, report, time.perf_counter() - start, target_report)
 
 
 def _reusable_graphs(others, fp32: Bundle, per_graph: dict[str, str]) -> dict:
@@ -167,13 +170,18 @@ class _Derivation:
         progress(f"{graph}: reused from {found[0].parent}")
         return found
 
-    def into(self, staging: Path, progress) -> tuple[dict, GateReport]:
-        """Convert every graph into `staging`, bind and hash them, run the gates; the manifest and report.
+    def into(self, staging: Path, progress) -> tuple[dict, GateReport, GateReport | None]:
+        """Convert every graph into `staging`, bind and hash them, run the gates; the manifest, the
+        report and, on a target that needs its own (OpenVINO), the target's report.
 
         The gates' results go under `parity` (as fp32 parity's summary does): they are measured on the
-        bound, hashed graphs, so they cannot be part of the digest those graphs carry."""
+        bound, hashed graphs, so they cannot be part of the digest those graphs carry. The target's
+        entry in `gated_on` is bound (the runtime acts on it): it is written before the gates run,
+        and stands because a failed gate leaves no bundle; its figures go to the report it names."""
         limits = {graph: limits_for(self.gate_profile, p) for graph, p in self.per_graph.items()}
         decoder = DecoderSource.of(self.loaded.model.decoder, self.fp32)
+        target = load_target(self.target)
+        on_target = gated_on_entry(target) if gates_per_target(target) else None
 
         def make_graph(graph: str, precision: str, destination: Path) -> dict:
             progress(f"{graph}: {precision}")
@@ -186,7 +194,8 @@ class _Derivation:
 
         manifest = write_derived(self.fp32, staging, self.per_graph, make_graph, self.calibration,
                                  precision=self.precision, target=self.target,
-                                 created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+                                 created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                                 **({GATED_ON: on_target} if on_target else {}))
         progress(f"gates: against {self.checkpoint.name} on {self.samples} samples, {self.tokens} tokens")
         report = run_gates(self.loaded.model, open_bundle(staging), self.per_graph, limits, samples=self.samples,
                            images=self.images, tokens=self.tokens, text=self.text,
@@ -201,8 +210,26 @@ class _Derivation:
                               "samples": self.samples, "report": GATES_NAME, "text": self.text.describe(),
                               "checks": [check.to_json() for check in report.checks], "notes": report.notes,
                               "gates": {graph: report.graph_gate(graph) for graph in GRAPHS}}
+        target_report = None
+        if on_target:
+            target_report = self._gate_on_target(target, open_bundle(staging), progress)
+            (key, entry), = on_target.items()
+            (staging / entry["report"]).write_text(json.dumps({**target_report.to_json(), **entry, "key": key,
+                                                               "openvino": import_openvino().__version__}, indent=2) + "\n")
         write_manifest(staging, manifest)
-        return manifest, report
+        return manifest, report, target_report
+
+    def _gate_on_target(self, target, staged: Bundle, progress) -> GateReport:
+        """The staged bundle's gates run on `target` (gate_runs.target_gates). A failure leaves no
+        bundle, as the bundle's own gates' does."""
+        progress(f"gates on target {target.name}: against {self.checkpoint.name} on {self.samples} samples")
+        report = target_gates(self.loaded.model, staged, target, self.per_graph,
+                              reduced_limits(self.gate_profile, self.per_graph), samples=self.samples,
+                              images=self.images, tokens=self.tokens, source=self.gate_profile.name)
+        if report.failed:
+            raise ParityError(f"{self.precision} on target {target.name}: gate failed, no bundle written: "
+                              + "; ".join(report.failures()), report)
+        return report
 
 
 def export_quantized(checkpoint: str | Path, out: str | Path, *, precision: str, force: bool = False,

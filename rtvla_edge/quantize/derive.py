@@ -23,6 +23,7 @@ from rtvla_edge.quantize.calibration import Calibration
 from rtvla_edge.quantize.convert import describe_graph, set_precision_metadata
 from rtvla_edge.quantize.precision import GRAPHS
 from rtvla_edge.runtime.binding import bind_graphs
+from rtvla_edge.runtime.gated_targets import GATED_ON
 from rtvla_edge.runtime.manifest import MANIFEST_NAME, Bundle
 
 
@@ -32,6 +33,7 @@ def write_derived(fp32: Bundle, directory: Path, per_graph: dict[str, str],
     (written, bound, hashed; `parity` None). make_graph(graph, precision, destination) -> recipe;
     `fields` are further top-level manifest fields (precision, target, created; parity to preset it)."""
     manifest = copy.deepcopy(fp32.manifest)
+    manifest.pop(GATED_ON, None)  # a source's target verdicts judged its graphs, not these
     copy_extras(fp32, directory)
     for graph in GRAPHS:
         entry = manifest["graphs"][graph]

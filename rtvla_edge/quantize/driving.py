@@ -262,7 +262,7 @@ def prepare_fp32(src: Path, dst: Path) -> dict:
     """
     import onnxruntime as ort
 
-    from rtvla_edge.exporters.passes import fuse_patch_rope
+    from rtvla_edge.exporters.passes import PASS_RECORDS, fuse_patch_rope
 
     model = onnx.load(src)
     rope = fuse_patch_rope(model)
@@ -275,7 +275,7 @@ def prepare_fp32(src: Path, dst: Path) -> dict:
     norms = reciprocal_sqrt_as_div(model)
     unpacked = unpack_split_matmuls(model)
     onnx.save(model, dst)
-    return {"patch_rope_fused": rope, "rms_norms_respelled": norms, "split_matmuls_unpacked": unpacked,
+    return {"patch_rope_fused": rope, **PASS_RECORDS["fuse_patch_rope"], "rms_norms_respelled": norms, "split_matmuls_unpacked": unpacked,
             "onnxruntime_level": "basic (constant folding, redundant-node elimination)"}
 
 

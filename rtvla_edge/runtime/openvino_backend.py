@@ -38,6 +38,21 @@ ONNX_TYPES = {"f32": "tensor(float)", "f16": "tensor(float16)", "i64": "tensor(i
               "u8": "tensor(uint8)", "boolean": "tensor(bool)"}
 
 
+def asked_options(openvino_options: dict) -> dict:
+    """A target's [provider_options.openvino] over DEFAULT_OPTIONS, keys as OpenVINO spells them; a
+    precision hint no gate covers is a ProviderError."""
+    options = {**DEFAULT_OPTIONS, **{key.upper(): str(value) for key, value in openvino_options.items()}}
+    if options["INFERENCE_PRECISION_HINT"] not in PRECISIONS:
+        raise ProviderError(f"OpenVINO INFERENCE_PRECISION_HINT {options['INFERENCE_PRECISION_HINT']!r}: expected one "
+                            f"of {list(PRECISIONS)}")
+    return options
+
+
+def precision_hint(provider_options: dict) -> str:
+    """The INFERENCE_PRECISION_HINT that provider options ({"openvino": {...}}) ask for."""
+    return asked_options(provider_options.get("openvino", {}))["INFERENCE_PRECISION_HINT"]
+
+
 def import_openvino():
     """The `openvino` module, or a BackendUnavailableError naming what was asked and what was found."""
     try:
@@ -135,10 +150,7 @@ def compile_options(provider_options: dict, threads: int, flush_denormals: bool,
     """OpenVINO CPU properties for one graph: the target's, over DEFAULT_OPTIONS, with threads,
     denormals and the compiled-model cache set by the runtime (the cache is one folder per graph
     sha256, under the target's CACHE_DIR or the project cache: a graph's blobs go with it)."""
-    options = {**DEFAULT_OPTIONS, **{key.upper(): str(value) for key, value in provider_options.items()}}
-    precision = options["INFERENCE_PRECISION_HINT"]
-    if precision not in PRECISIONS:
-        raise ProviderError(f"OpenVINO INFERENCE_PRECISION_HINT {precision!r}: expected one of {list(PRECISIONS)}")
+    options = asked_options(provider_options)
     options["INFERENCE_NUM_THREADS"] = str(threads)
     # OpenVINO's own worker threads; the runners still flush the threads that call them (runtime/denormals.py).
     options["CPU_DENORMALS_OPTIMIZATION"] = "YES" if flush_denormals else "NO"

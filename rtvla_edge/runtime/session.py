@@ -26,8 +26,9 @@ from rtvla_edge.core.errors import BackendUnavailableError, BackendUnsupportedEr
 from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.runtime import denormals
 from rtvla_edge.runtime.cpu import check_int8_weights_fit
+from rtvla_edge.runtime.gated_targets import openvino_refusal
+from rtvla_edge.runtime.openvino_backend import open_openvino, precision_hint
 from rtvla_edge.runtime.openvino_backend import NAME as OPENVINO
-from rtvla_edge.runtime.openvino_backend import open_openvino
 
 log = logging.getLogger("rtvla_edge.runtime")
 
@@ -87,6 +88,9 @@ class SessionConfig:
     # Providers for one graph by name, over `providers` (a target's [graph_providers]): how a target
     # puts the KV decoder on onnxruntime while the other graphs run on OpenVINO, by plan, not as a downgrade.
     graph_providers: dict = field(default_factory=dict)  # {"decoder": ("cpu",)}
+    # The gates open a bundle's graphs on a target to judge them there: the manifest's gated_on record
+    # (runtime/gated_targets.py) is what they write, so it is not required of them.
+    gating: bool = False
     enable_profiling: bool = False
     profile_prefix: str = ""
 
@@ -152,12 +156,16 @@ def session_options(config: SessionConfig) -> ort.SessionOptions:
 def open_graph(bundle, name: str, config: SessionConfig) -> tuple[ort.InferenceSession, SessionStatus]:
     """A session on graph `name` of an opened bundle, on the providers `config` names for it, once its
     recipe is known to run right on this CPU (an int8 graph whose weights this CPU's kernels would
-    saturate is refused, runtime/cpu.py)."""
+    saturate is refused, runtime/cpu.py) and, on OpenVINO, once the bundle was gated there
+    (runtime/gated_targets.py)."""
     if name in config.graph_providers:
         config = dataclasses.replace(config, providers=tuple(config.graph_providers[name]))
     requested = resolve_providers(config.providers)
     graph, entry = bundle.graphs[name], bundle.manifest["graphs"][name]
-    reason = openvino_refusal(name, graph, entry) if requested[0] == OPENVINO else None
+    reason = None
+    if requested[0] == OPENVINO:
+        reason = openvino_refusal(name, graph, entry, bundle.manifest, precision_hint(config.provider_options),
+                                  gating=config.gating)
     if reason and not config.allow_downgrade:
         raise BackendUnsupportedError(f"bundle {bundle.root}: {reason}; run it on onnxruntime (a target's "
                                       f"[graph_providers] {name} = [\"cpu\"]) or allow a downgrade")
@@ -169,21 +177,6 @@ def open_graph(bundle, name: str, config: SessionConfig) -> tuple[ort.InferenceS
         session, status = open_session(bundle.path(name), config, sha256=bundle.manifest["files"][graph.file])
     check_graph_io(session, graph, bundle.root)
     return session, dataclasses.replace(status, graph=name)
-
-
-def openvino_refusal(name: str, graph, entry: dict) -> str | None:
-    """Why graph `name` (its GraphInfo and manifest entry) may not run on OpenVINO, or None."""
-    if any(t.name.startswith("past_key_values.") for t in graph.inputs):
-        return (f"graph {name!r} takes a KV cache, and the KV decoder steps it through onnxruntime's IO binding "
-                f"and OrtValues (runtime/kv_decoder.py), which the OpenVINO backend does not offer")
-    precision = entry.get("precision", "fp32")
-    if precision != "fp32":
-        # A reduced graph's gate was measured on onnxruntime's kernels. OpenVINO executes QDQ its own
-        # way: rtvla-small's int8 driving graph moved the path 0.097 m there against onnxruntime's
-        # 0.026 m (benchmarks/results/openvino_backend-amd-avx512.txt), so that verdict does not carry over.
-        return (f"graph {name!r} is {precision}, gated on onnxruntime only; OpenVINO runs reduced graphs with its own "
-                f"kernels and no OpenVINO gate covers them (the fp32 graph at the openvino or openvino-bf16 target is gated)")
-    return None
 
 
 def check_graph_io(session: ort.InferenceSession, graph, root) -> None:

@@ -27,6 +27,8 @@ from pathlib import Path
 from rtvla_edge.core.errors import ProfileError, ProviderError, UnknownProfileError
 from rtvla_edge.core.paths import CACHE_ENV, cache_root
 from rtvla_edge.core.profiles import METRICS, read_profile_file
+from rtvla_edge.runtime.gated_targets import execution_key
+from rtvla_edge.runtime.openvino_backend import precision_hint
 from rtvla_edge.runtime.session import PROVIDERS, SessionConfig, resolve_providers
 
 @dataclass(frozen=True)
@@ -52,6 +54,24 @@ class Target:
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def gates_per_target(target: Target) -> bool:
+    """Whether a bundle must be gated on `target` itself: it runs graphs on a backend other than
+    onnxruntime (OpenVINO), where the bundle's own proof, measured on onnxruntime, does not carry over."""
+    return target.providers[0] == "openvino"
+
+
+def target_hint(target: Target) -> str:
+    """The OpenVINO inference precision hint `target` asks for (the backend's default where it names none)."""
+    return precision_hint(target.provider_options)
+
+
+def gated_on_entry(target: Target) -> dict:
+    """The manifest's gated_on entry of a bundle gated on `target`: {execution key: the target and the
+    report file that holds its gates' figures}."""
+    key = execution_key(target_hint(target))
+    return {key: {"target": target.name, "target_source": target.source, "report": f"gates-{key.replace('/', '-')}.json"}}
 
 
 def _builtin_dir():

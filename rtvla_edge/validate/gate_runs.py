@@ -7,9 +7,12 @@ model's own visual tokens, so a driving-graph error is not counted twice.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 
+from rtvla_edge.core.errors import PrecisionError
 from rtvla_edge.core.profiles import METRICS
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import Bundle
@@ -127,15 +130,33 @@ def student_figures(model, bundle: Bundle, samples: int, images=None, tokens: in
     return figures, notes
 
 
-def target_gates(model, bundle: Bundle, target, *, samples: int, images, tokens: int) -> GateReport:
-    """An fp32 bundle run on `target` (runtime.targets.Target with a [gate]: a backend at its own
-    execution precision, as OpenVINO at f32 or at its bf16 hint), judged by the target's gate against
-    `model` at fp32. The verdict goes under the target's name, not the bundle's precision; decoder
-    figures are reported, as run where the target puts the decoder."""
-    figures, notes = student_figures(model, bundle, samples, images, tokens, session_config=target.session_config())
-    notes.append(f"target {target.name} [gate]: {target.gate_reason}")
-    return judge(target.name, samples, figures, target.gate, source=f"target {target.name} ({target.source})",
-                 notes=notes)
+def target_gates(model, bundle: Bundle, target, per_graph: dict[str, str], precision_limits: dict, *, samples: int,
+                 images, tokens: int, source: str) -> GateReport:
+    """The bundle run on `target` (runtime.targets.Target: a backend of its own, as OpenVINO at f32
+    or at its bf16 hint), judged against `model` at fp32, its verdict under the target's name.
+
+    An fp32 graph is held to the target's [gate] (its execution precision against fp32); a reduced
+    graph to its precision's gates (`precision_limits[graph]`, as on onnxruntime: the deployed form
+    must meet the quality target wherever it runs). The driving and resampler graphs are judged;
+    the decoder runs where the target puts it (on onnxruntime, by plan, for the OpenVINO targets,
+    where the bundle's own gates judged it) and its figures are reported."""
+    limits = {}
+    for graph in ("driving", "resampler"):
+        wanted = target.gate if per_graph[graph] == "fp32" else precision_limits[graph]
+        if not any(METRICS[m][0] == graph for m in wanted):
+            raise PrecisionError(f"target {target.name} ({target.source}) cannot judge the {per_graph[graph]} {graph} "
+                                 f"graph: expected a [gate] with its metrics, found {sorted(target.gate) or 'none'}")
+        limits.update({metric: value for metric, value in wanted.items() if METRICS[metric][0] == graph})
+    config = dataclasses.replace(target.session_config(), spin=False, gating=True)
+    figures, notes = student_figures(model, bundle, samples, images, tokens, session_config=config)
+    fp32 = [graph for graph in ("driving", "resampler") if per_graph[graph] == "fp32"]
+    if fp32:
+        notes.append(f"target {target.name} [gate] ({', '.join(fp32)}): {target.gate_reason}")
+    reduced = [graph for graph in ("driving", "resampler") if per_graph[graph] != "fp32"]
+    if reduced:
+        notes.append(f"{', '.join(reduced)}: the gates of {' and '.join(sorted({per_graph[g] for g in reduced}))} "
+                     f"({source}), run on target {target.name}")
+    return judge(target.name, samples, figures, limits, source=f"target {target.name} ({target.source})", notes=notes)
 
 
 def run_gates(model, bundle: Bundle, per_graph: dict[str, str], limits: dict[str, dict], *, samples: int,

@@ -29,3 +29,8 @@ def tolerance_for(loaded, profile: str | None, precision: str) -> tuple[Toleranc
 def limits_for(profile: ModelProfile, precision: str) -> dict[str, float]:
     """Gate limits of one graph precision; an fp32 graph inside a mixed bundle meets fp16's (tightest)."""
     return profile.gate_limits("fp16" if precision == "fp32" else precision)
+
+
+def reduced_limits(profile: ModelProfile, per_graph: dict[str, str]) -> dict[str, dict[str, float]]:
+    """graph -> its precision's gate limits, for the graphs below fp32 (what a target's gates hold them to)."""
+    return {graph: limits_for(profile, precision) for graph, precision in per_graph.items() if precision != "fp32"}

@@ -5,9 +5,11 @@
     fp32:              element parity (validate.parity_runs), and the manifest's preprocessing
                        and camera against the checkpoint's config
     fp16, int8, int4:  the task-level gates of each graph's precision (validate.gate_runs)
-    --provider T:      the sessions open on target T; a target with a [gate] (a backend at its own
-                       execution precision: OpenVINO f32, or at its bf16 hint) judges an fp32 student
-                       bundle by that gate instead, under the target's name (gate_runs.target_gates)
+    --provider T:      the sessions open on target T; on a backend of its own (OpenVINO at f32 or at its
+                       bf16 hint) the bundle is judged there instead, under the target's name: fp32
+                       graphs by the target's [gate], reduced ones by their precision's gates
+                       (gate_runs.target_gates); the report says whether the manifest records that
+                       target (runtime/gated_targets.py), without which the runtime refuses it there
 
 It reads the bundle only: a deployed, read-only bundle validates; the JSON report goes to
 `report_path` when given (atomically), never into the bundle.
@@ -27,13 +29,14 @@ from rtvla_edge.core.paths import sha256_file
 from rtvla_edge.core.scenes import read_image_folder
 from rtvla_edge.models.checkpoint import load_checkpoint
 from rtvla_edge.runtime.manifest import open_bundle
-from rtvla_edge.runtime.targets import load_target
+from rtvla_edge.runtime.gated_targets import GATED_ON, execution_key, gated_keys
+from rtvla_edge.runtime.targets import gates_per_target, load_target, target_hint
 from rtvla_edge.validate.compare import ParityReport, format_report
 from rtvla_edge.validate.gate_runs import language_trained, run_gates, target_gates
 from rtvla_edge.validate.gates import GateReport, format_gates
 from rtvla_edge.validate.held_out import held_out_text
 from rtvla_edge.validate.parity_runs import PARITY_SESSIONS, PARITY_TOKENS, bundle_parity, manifest_mismatches
-from rtvla_edge.validate.tolerances import limits_for, reference_profile, tolerance_for
+from rtvla_edge.validate.tolerances import limits_for, reduced_limits, reference_profile, tolerance_for
 
 
 @dataclass
@@ -80,13 +83,18 @@ def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: 
     if not matches:
         progress(f"warning: {checkpoint} is not the checkpoint this bundle was exported from")
     precision = bundle.manifest["precision"]
-    if resolved is not None and resolved.gate:
-        if precision != "fp32" or not isinstance(loaded.config, StudentConfig):
-            raise PrecisionError(f"validate --provider {resolved.name}: its [gate] judges the fp32 graphs of a student "
-                                 f"bundle; this is a {precision} {type(loaded.config).__name__} bundle, which was never "
-                                 f"gated on {resolved.name}")
-        progress(f"gates of target {resolved.name} on {samples} samples")
-        report = target_gates(loaded.model, bundle, resolved, samples=samples, images=images, tokens=tokens)
+    per_graph = {graph: entry.get("precision", "fp32") for graph, entry in bundle.manifest["graphs"].items()}
+    if resolved is not None and gates_per_target(resolved):
+        if not isinstance(loaded.config, StudentConfig):
+            raise PrecisionError(f"validate --provider {resolved.name}: its gates judge a student bundle's graphs; "
+                                 f"this is a {type(loaded.config).__name__} bundle, which cannot be gated there")
+        gate_profile = reference_profile(loaded, profile)
+        progress(f"gates on target {resolved.name} on {samples} samples")
+        report = target_gates(loaded.model, bundle, resolved, per_graph, reduced_limits(gate_profile, per_graph),
+                              samples=samples, images=images, tokens=tokens, source=gate_profile.name)
+        key = execution_key(target_hint(resolved))
+        report.notes.append(f"the manifest's {GATED_ON} {'records' if key in gated_keys(bundle.manifest) else 'does not record'} "
+                            f"{key}: the runtime {'runs' if key in gated_keys(bundle.manifest) else 'refuses'} it there")
     elif precision == "fp32":
         tolerance, source = tolerance_for(loaded, profile, precision)
         progress(f"parity on {samples} samples")
@@ -94,7 +102,6 @@ def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: 
         report.tolerance_source = source
         report.manifest_mismatches = manifest_mismatches(loaded.config, bundle)
     else:
-        per_graph = {graph: entry.get("precision", "fp32") for graph, entry in bundle.manifest["graphs"].items()}
         gate_profile = reference_profile(loaded, profile)
         limits = {graph: limits_for(gate_profile, p) for graph, p in per_graph.items()}
         progress(f"gates ({precision}) on {samples} samples")
