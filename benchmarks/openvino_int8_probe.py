@@ -1,14 +1,18 @@
-"""Where OpenVINO's extra int8 error on the QDQ driving graph comes from: variants of the every-node
+"""Where OpenVINO's extra int8 error on the QDQ driving graph came from: variants of the every-node
 int8 graph (no node kept fp32), each run on onnxruntime's CPU provider and on OpenVINO at the f32
 hint, path error against onnxruntime fp32 on the same feeds (frame 0, and the max over the frames).
 
     python benchmarks/openvino_int8_probe.py [--bundle DIR] [--frames 4]
 
 Rows, each testing one explanation:
+  the prepared fp32 graph       what the recipe quantizes, before any int8 (patch RoPE fused)
   8-bit / 7-bit weights         saturation of u8 x s8 pairs (AVX2's int16 sums): 7-bit cannot saturate
   s8 activations                u8-specific handling
   per-tensor weights            per-channel scales collapsed (the row shows the cost of that)
   every MatMul's output exposed a requantization fused into a MatMul (an exposed output cannot fuse)
+and, below them, one com.microsoft.RotaryEmbedding node alone, with onnxruntime's (1,) position
+offset and with per-token ids, on both runtimes: the cause found (exporters/passes.py). Before the
+pass fed per-token ids, the prepared fp32 row already carried OpenVINO's whole excess.
 The figures go to benchmarks/results/openvino_int8_probe-<int8 path>.txt.
 """
 
@@ -75,6 +79,34 @@ def openvino_paths(path: Path, feeds, threads: int) -> list[np.ndarray]:
     return [request.infer(feed)[compiled.output("path")] for feed in feeds]
 
 
+def rotary_node_check() -> list[str]:
+    """One RotaryEmbedding (interleaved, as the pass writes it) on random q, both runtimes: max |difference|."""
+    import openvino
+    from onnx import TensorProto, helper, numpy_helper
+
+    batch, heads, seq, dim = 2, 2, 5, 8
+    rng = np.random.default_rng(0)
+    cos, sin = (rng.uniform(-1, 1, (seq, dim // 2)).astype(np.float32) for _ in range(2))
+    x = rng.standard_normal((batch, heads, seq, dim)).astype(np.float32)
+    lines = []
+    for label, positions in (("(1,) start offset (the pass before)", np.zeros(1, np.int64)),
+                             ("(B, S) per-token ids (the pass now)", np.tile(np.arange(seq, dtype=np.int64), (batch, 1)))):
+        graph = helper.make_graph(
+            [helper.make_node("RotaryEmbedding", ["x", "p", "c", "s"], ["y"], domain="com.microsoft", interleaved=1)],
+            "rotary", [helper.make_tensor_value_info("x", TensorProto.FLOAT, list(x.shape))],
+            [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+            [numpy_helper.from_array(positions, "p"), numpy_helper.from_array(cos, "c"), numpy_helper.from_array(sin, "s")])
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18), helper.make_opsetid("com.microsoft", 1)])
+        ours = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+        core = openvino.Core()
+        compiled = core.compile_model(core.read_model(model.SerializeToString(), b""), "CPU",
+                                      {"INFERENCE_PRECISION_HINT": "f32"})
+        theirs = compiled.create_infer_request().infer({"x": x})[compiled.output(0)]
+        lines.append(f"RotaryEmbedding, position_ids {label:<38} | max |OpenVINO - onnxruntime| = "
+                     f"{float(np.abs(theirs - ours).max()):.2e} (|y| max {float(np.abs(ours).max()):.2f})")
+    return lines
+
+
 def errors(found: list[np.ndarray], reference: list[np.ndarray]) -> dict:
     per_frame = [float(np.abs(a - b).max()) for a, b in zip(found, reference)]
     return {"frame_0_m": per_frame[0], "max_m": max(per_frame), "per_frame_m": per_frame}
@@ -98,6 +130,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         prepared = Path(tmp) / "prepared.onnx"
         prepare_fp32(bundle / "driving.onnx", prepared)
+        rows["the prepared fp32 graph (patch RoPE fused)"] = {
+            "onnxruntime": errors(onnxruntime_paths(prepared, feeds, args.threads), reference),
+            "openvino": errors(openvino_paths(prepared, feeds, args.threads), reference)}
         for i, (label, options) in enumerate(VARIANTS.items()):
             progress(label)
             graph = quantize(prepared, Path(tmp) / f"variant{i}.onnx", calibration, *options)
@@ -114,6 +149,8 @@ def main() -> None:
         ours, theirs = row["onnxruntime"], row["openvino"]
         lines.append(f"{label:<52} | {ours['frame_0_m']:.4f} {ours['max_m']:.4f} | {theirs['frame_0_m']:.4f} "
                      f"{theirs['max_m']:.4f} | {' '.join(f'{e:.4f}' for e in theirs['per_frame_m'])}")
+    record["rotary_node"] = rotary_node_check()
+    lines += ["", *record["rotary_node"]]
     text = "\n".join(lines)
     print(text)
     (Path(__file__).parent / "results" / f"openvino_int8_probe-{int8_path}.txt").write_text(text + "\n")

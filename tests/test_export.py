@@ -278,7 +278,8 @@ def test_fused_rope_export_passes_parity_and_is_recorded(tmp_path, tiny_ckpt):
     result = export_bundle(tiny_ckpt, tmp_path / "bundle", samples=1, fuse_rope=True)
     assert result.report.passed
     passes = result.manifest["graphs"]["driving"]["graph_passes"]
-    assert passes == [{"pass": "fuse_patch_rope", "rewrites": 4}]  # q and k of 2 blocks
+    # q and k of 2 blocks; per-token position ids, which OpenVINO reads as onnxruntime does
+    assert passes == [{"pass": "fuse_patch_rope", "rewrites": 4, "rotary_position_ids": "per token"}]
     ops = {(n.domain, n.op_type) for n in onnx.load(str(result.bundle / "driving.onnx")).graph.node}
     assert ("com.microsoft", "RotaryEmbedding") in ops
     assert "graph_passes" not in result.manifest["graphs"]["decoder"]

@@ -154,21 +154,21 @@ def fuse_patch_rope(model: onnx.ModelProto) -> int:
         rows = numpy_helper.to_array(next(t for t in model.graph.initializer if t.name == cos_cache)).shape[0]
         positions[cos_cache] = f"{cos_cache}.positions"
         model.graph.initializer.append(numpy_helper.from_array(np.arange(rows, dtype=np.int64)[None], positions[cos_cache]))
-    nodes = []
+    nodes, position_ids = [], {}  # per cache: the (B, 1 + N) ids, made from the batch of its first q
     for node in model.graph.node:
         target = rewrites.get(node.output[0]) if node.op_type == "Concat" else None
         if target is None:
             nodes.append(node)
             continue
         x, cos_cache, sin_cache = target
-        name = f"{node.name}/rotary"
-        nodes += [helper.make_node("Shape", [x], [f"{name}.batch"], name=f"{name}.batch", start=0, end=1),
-                  helper.make_node("Concat", [f"{name}.batch", one], [f"{name}.batch_by_one"],
-                                   name=f"{name}.batch_by_one", axis=0),
-                  helper.make_node("Expand", [positions[cos_cache], f"{name}.batch_by_one"], [f"{name}.position_ids"],
-                                   name=f"{name}.position_ids"),
-                  helper.make_node("RotaryEmbedding", [x, f"{name}.position_ids", cos_cache, sin_cache],
-                                   [node.output[0]], name=name, domain=CONTRIB, interleaved=1)]
+        if cos_cache not in position_ids:  # every q and k of the graph has the input's batch
+            ids = position_ids[cos_cache] = f"{cos_cache}.position_ids"
+            nodes += [helper.make_node("Shape", [x], [f"{ids}.batch"], name=f"{ids}.batch", start=0, end=1),
+                      helper.make_node("Concat", [f"{ids}.batch", one], [f"{ids}.batch_by_one"],
+                                       name=f"{ids}.batch_by_one", axis=0),
+                      helper.make_node("Expand", [positions[cos_cache], f"{ids}.batch_by_one"], [ids], name=ids)]
+        nodes.append(helper.make_node("RotaryEmbedding", [x, position_ids[cos_cache], cos_cache, sin_cache],
+                                      [node.output[0]], name=f"{node.name}/rotary", domain=CONTRIB, interleaved=1))
     del model.graph.node[:]
     model.graph.node.extend(nodes)
     if not any(op.domain == CONTRIB for op in model.opset_import):
