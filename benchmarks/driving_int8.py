@@ -35,7 +35,8 @@ from _bundle import bench_dir, default_bundle, progress
 from _stamp import format_stamp, stamp
 from rtvla_edge.profiling.stamp import CpuContention
 from rtvla_edge.quantize.calibration import calibration_feeds
-from rtvla_edge.quantize.driving import prepare_fp32, quantize_driving_int8, cpu_session
+from rtvla_edge.quantize.candidates import cpu_session
+from rtvla_edge.quantize.driving import prepare_fp32, quantize_driving_int8
 from rtvla_edge.runtime.cpu import cpu_int8_support, saturates_8bit_weights
 from rtvla_edge.runtime.manifest import open_bundle
 

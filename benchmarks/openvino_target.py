@@ -7,8 +7,8 @@ torch.compile + bf16 autocast as the peer, one interleaved run, and issue 22's g
 Bundles (rtvla-small at seed 0, made once under the bench dir and reused): the fp32 bundle, and from
 it `rtvla-edge quantize --target ...` bundles, each gated on its own target (runtime/gated_targets.py;
 the runtime refuses a bundle on OpenVINO at a hint it was not gated at): fp32 on openvino and on
-openvino-bf16, int8 on openvino-bf16 (its gates ran on onnxruntime too, so it is also the onnxruntime
-int8 row) and on openvino (its int8 graphs copied from the first, gated again there).
+openvino-bf16, int8 on openvino-bf16 and on openvino (each searched on its target,
+quantize/candidates.py; its gates ran on onnxruntime too), and int8 for onnxruntime (searched there).
 
 Rows, one DrivingRunner each (what a car runs: checks, preprocessing, inference), stepped in
 interleaved rounds (one untimed step per row per round, then --repeats timed ones); onnxruntime on
@@ -57,7 +57,7 @@ GOALS_MS = {"amx": 50.0, "vnni": 100.0}
 # row -> (bundle suffix, precision, target it is gated on); "" is the fp32 bundle as exported.
 ROW_BUNDLES = {
     "onnxruntime fp32": ("", "fp32", "cpu-shared"),
-    "onnxruntime int8": ("-int8-ov-bf16", "int8", "cpu-shared"),
+    "onnxruntime int8": ("-int8", "int8", "cpu-shared"),
     "OpenVINO f32": ("-ov-f32", "fp32", "openvino"),
     "OpenVINO bf16": ("-ov-bf16", "fp32", "openvino-bf16"),
     "OpenVINO int8 graph, f32": ("-int8-ov-f32", "int8", "openvino"),
@@ -109,8 +109,8 @@ def node_precisions(runner) -> str:
     return ", ".join(f"{kind} {n} {precision}" for (kind, precision), n in sorted(counts.items()))
 
 
-def gated_bundle(fp32, checkpoint: Path, suffix: str, precision: str, target: str, reuse=None):
-    """<bench dir>/<fp32 name><suffix>: `fp32` at `precision`, gated on `target` (quantize --target),
+def gated_bundle(fp32, checkpoint: Path, suffix: str, precision: str, target: str):
+    """<bench dir>/<fp32 name><suffix>: `fp32` at `precision` for `target` (quantize --target),
     made once; remade when it was derived from another fp32 bundle or no longer opens."""
     from rtvla_edge.quantize.bundle import quantize_bundle
     from rtvla_edge.quantize.derive import derived_from
@@ -124,7 +124,7 @@ def gated_bundle(fp32, checkpoint: Path, suffix: str, precision: str, target: st
         pass
     progress(f"derive {out.name}: {precision}, gated on {target}")
     quantize_bundle(fp32, out, precision=precision, checkpoint=checkpoint, target=target, trained_judge=False,
-                    force=True, reuse_graphs=reuse, progress=progress)
+                    force=True, progress=progress)
     return open_bundle(out)
 
 
@@ -160,9 +160,9 @@ def torch_peer(checkpoint: Path, feed: dict, threads: int):
 
 def build_rows(fp32, checkpoint: Path, threads: int) -> tuple[dict, dict]:
     """-> (runners by row name, bundles by row name)."""
-    int8_bf16 = gated_bundle(fp32, checkpoint, "-int8-ov-bf16", "int8", "openvino-bf16")
-    bundles = {"": fp32, "-int8-ov-bf16": int8_bf16,
-               "-int8-ov-f32": gated_bundle(fp32, checkpoint, "-int8-ov-f32", "int8", "openvino", reuse=int8_bf16),
+    bundles = {"": fp32, "-int8": gated_bundle(fp32, checkpoint, "-int8", "int8", "cpu"),
+               "-int8-ov-bf16": gated_bundle(fp32, checkpoint, "-int8-ov-bf16", "int8", "openvino-bf16"),
+               "-int8-ov-f32": gated_bundle(fp32, checkpoint, "-int8-ov-f32", "int8", "openvino"),
                "-ov-f32": gated_bundle(fp32, checkpoint, "-ov-f32", "fp32", "openvino"),
                "-ov-bf16": gated_bundle(fp32, checkpoint, "-ov-bf16", "fp32", "openvino-bf16")}
     rows = {name: runner_on(bundles[suffix], target, threads) for name, (suffix, _, target) in ROW_BUNDLES.items()}

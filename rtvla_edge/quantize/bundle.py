@@ -27,6 +27,7 @@ from rtvla_edge.exporters.manifest import write_manifest
 from rtvla_edge.exporters.publishing import Publication, check_output_dir
 from rtvla_edge.models.checkpoint import load_checkpoint
 from rtvla_edge.quantize.calibration import Calibration
+from rtvla_edge.quantize.candidates import ONNXRUNTIME_CPU, openvino_candidates
 from rtvla_edge.quantize.convert import DecoderSource, convert_graph
 from rtvla_edge.quantize.derive import derived_from, write_derived
 from rtvla_edge.quantize.judge import trained_decoder_figures
@@ -153,9 +154,10 @@ class _Derivation:
     reduce_range: bool  # the int8 driving graph's 7-bit weights (precision.int8_reduce_range)
     reusable: dict  # graph -> (file, manifest entry) of another derivation's (_reusable_graphs)
 
-    def _reuse(self, graph: str, progress):
+    def _reuse(self, graph: str, measured_on: str, progress):
         """(file, entry) to copy for `graph`, or None: the int8 driving graph only where it was made
-        from this calibration with this weight range (other graphs need no calibration)."""
+        from this calibration with this weight range, searched on the backend this bundle is for
+        (`measured_on`: quantize/candidates.py); other graphs need no calibration."""
         found = self.reusable.get(graph)
         if found is None:
             return None
@@ -166,6 +168,10 @@ class _Derivation:
                 return None
             if entry["recipe"].get("reduce_range") != self.reduce_range:
                 progress(f"{graph}: not reused from {found[0].parent}: its int8 weights have another range")
+                return None
+            if entry["recipe"].get("measured_on", ONNXRUNTIME_CPU.label) != measured_on:
+                progress(f"{graph}: not reused from {found[0].parent}: its search ran on "
+                         f"{entry['recipe'].get('measured_on', ONNXRUNTIME_CPU.label)}, this bundle is for {measured_on}")
                 return None
         progress(f"{graph}: reused from {found[0].parent}")
         return found
@@ -182,15 +188,16 @@ class _Derivation:
         decoder = DecoderSource.of(self.loaded.model.decoder, self.fp32)
         target = load_target(self.target)
         on_target = gated_on_entry(target) if gates_per_target(target) else None
+        candidates = openvino_candidates(target.provider_options) if on_target else ONNXRUNTIME_CPU
 
         def make_graph(graph: str, precision: str, destination: Path) -> dict:
             progress(f"{graph}: {precision}")
-            reused = self._reuse(graph, progress)
+            reused = self._reuse(graph, candidates.label, progress)
             if reused is not None:
                 shutil.copyfile(reused[0], destination)
                 return reused[1]["recipe"]
             return convert_graph(graph, precision, self.fp32.path(graph), destination, self.calibration,
-                                 limits[graph], decoder=decoder, reduce_range=self.reduce_range)
+                                 limits[graph], decoder=decoder, reduce_range=self.reduce_range, candidates=candidates)
 
         manifest = write_derived(self.fp32, staging, self.per_graph, make_graph, self.calibration,
                                  precision=self.precision, target=self.target,

@@ -18,6 +18,7 @@ import onnx
 from rtvla_edge.core.errors import PrecisionError
 from rtvla_edge.exporters.fused_decoder import describe_fused
 from rtvla_edge.quantize.calibration import Calibration
+from rtvla_edge.quantize.candidates import ONNXRUNTIME_CPU, CandidateBackend
 from rtvla_edge.quantize.language import DECODER_LAYOUT, quantize_decoder, quantize_weights
 
 SWEEP_REFERENCE_SAMPLES = 8  # calibration frames the driving search measures on (the gates use others)
@@ -52,10 +53,12 @@ def describe_graph(entry: dict, precision: str, recipe: dict) -> None:
 
 
 def convert_graph(graph: str, precision: str, src: Path | None, dst: Path, calibration: Calibration | None,
-                  limits: dict, *, decoder: DecoderSource | None = None, reduce_range: bool | None = None) -> dict:
+                  limits: dict, *, decoder: DecoderSource | None = None, reduce_range: bool | None = None,
+                  candidates: CandidateBackend = ONNXRUNTIME_CPU) -> dict:
     """Write `dst` as `src` at `precision`; returns the recipe the manifest records. An int8/int4
     decoder is rebuilt from `decoder` in the fused layout (quantize/language.quantize_decoder);
-    reduce_range: the int8 driving graph's 7-bit weights (None: chosen for this CPU).
+    reduce_range: the int8 driving graph's 7-bit weights (None: chosen for this CPU); candidates:
+    the backend its sensitivity search measures on (quantize/candidates.py).
     src may be None for a fused decoder, which is built from `decoder`'s weights alone."""
     if precision == "fp32":
         shutil.copyfile(src, dst)
@@ -71,7 +74,8 @@ def convert_graph(graph: str, precision: str, src: Path | None, dst: Path, calib
 
         feeds = calibration.feeds()
         return quantize_driving_int8(src, dst, feeds, reference_feeds=feeds[:SWEEP_REFERENCE_SAMPLES],
-                                     limits=limits, reduce_range=reduce_range)  # the gate's driving bounds
+                                     limits=limits, reduce_range=reduce_range,  # the gate's driving bounds
+                                     candidates=candidates)
     bits = {"int8": 8, "int4": 4}[precision]
     why_not = None
     if graph == "decoder":

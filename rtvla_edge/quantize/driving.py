@@ -50,6 +50,7 @@ import onnx
 
 from rtvla_edge.core.errors import ExportError, InputError
 from rtvla_edge.core.profiles import METRICS
+from rtvla_edge.quantize.candidates import ONNXRUNTIME_CPU, CandidateBackend
 from rtvla_edge.quantize.qdq_units import QUANTIZED_OP_TYPES, fuse_bias_into_integer_matmul, quantized_nodes, quantized_only
 from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div, unpack_split_matmuls
 from rtvla_edge.quantize.sensitivity import GROUP_SIZE, search_fp32_keep
@@ -68,7 +69,8 @@ SWEEP_SAMPLES = 2
 def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterable[dict[str, np.ndarray]], *,
                           reference_feeds: list[dict], max_path_error_m: float | None = None,
                           limits: dict | None = None, threads: int = 2, sweep_samples: int = SWEEP_SAMPLES,
-                          reduce_range: bool | None = None, group_size: int = GROUP_SIZE) -> dict:
+                          reduce_range: bool | None = None, group_size: int = GROUP_SIZE,
+                          candidates: CandidateBackend = ONNXRUNTIME_CPU) -> dict:
     """Quantize `fp32_model` to `out_model` (written atomically) and return the recipe.
 
     The budget the graph must meet on the reference feeds: `limits`, the driving gate's bounds
@@ -79,6 +81,8 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     8-bit-weight graph on such a CPU (`runtime.cpu.check_int8_weights_fit`); 7-bit graphs run
     exactly everywhere.
     group_size: the sensitivity search's first groups (quantize/sensitivity.py; 1 = every node alone).
+    candidates: the backend the search runs its candidates on, the one the graph is meant for
+    (quantize/candidates.py); the reference stays the fp32 graph on onnxruntime.
     """
     import onnxruntime as ort
 
@@ -100,7 +104,8 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         quantize_every_node(tmp / "prepared.onnx", tmp / "all_int8.onnx", calibration, reduce_range)
         prepared = _weights_apart(tmp / "prepared.onnx", "prepared.weights")
         all_int8 = _weights_apart(tmp / "all_int8.onnx", "all_int8.weights")
-        evaluate = _Evaluator(fp32_model, reference_feeds, threads, tmp / "candidate.onnx")  # against the graph as exported
+        evaluate = _Evaluator(fp32_model, reference_feeds, threads, tmp / "candidate.onnx",  # against the graph as exported
+                              candidates)
         choice = _choose_int8_nodes(prepared, all_int8, evaluate, budget, min(sweep_samples, len(reference_feeds)),
                                     group_size)
         final = quantized_only(prepared, all_int8, set(choice.int8_names))
@@ -130,6 +135,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "errors": errors,
         "all_int8_errors": choice.all_int8_errors,  # every node int8, before any is kept: what the search started from
         "reference_samples": len(reference_feeds),
+        "measured_on": candidates.label,
         "cpu": cpu,
         "onnxruntime": ort.__version__,
         "seconds": round(seconds, 1),
@@ -344,17 +350,18 @@ class _Evaluator:
     graph of references 0.01 s; the outputs are bit-identical (an ad-hoc probe, session 6).
     """
 
-    def __init__(self, fp32_path: Path, feeds: list[dict], threads: int, candidate_path: Path):
-        self.feeds, self.threads, self.candidate_path = feeds, threads, candidate_path
-        self.expected = self._run(fp32_path, len(feeds))
+    def __init__(self, fp32_path: Path, feeds: list[dict], threads: int, candidate_path: Path,
+                 candidates: CandidateBackend):
+        self.feeds, self.threads, self.candidate_path, self.candidates = feeds, threads, candidate_path, candidates
+        self.expected = self._run(ONNXRUNTIME_CPU, fp32_path, len(feeds))
 
     def __call__(self, model: onnx.ModelProto, samples: int | None = None) -> dict:
         samples = len(self.feeds) if samples is None else samples
         onnx.save(model, self.candidate_path)
-        return driving_errors(self.expected[:samples], self._run(self.candidate_path, samples))
+        return driving_errors(self.expected[:samples], self._run(self.candidates, self.candidate_path, samples))
 
-    def _run(self, path: Path, samples: int) -> list[dict[str, np.ndarray]]:
-        session = cpu_session(path, self.threads)
+    def _run(self, backend: CandidateBackend, path: Path, samples: int) -> list[dict[str, np.ndarray]]:
+        session = backend.open(path, self.threads)
         names = [o.name for o in session.get_outputs()]
         return [dict(zip(names, session.run(names, feed))) for feed in self.feeds[:samples]]
 
@@ -393,24 +400,3 @@ def driving_errors(expected: list[dict[str, np.ndarray]], found: list[dict[str, 
         return {name: np.concatenate([o[name] for o in outputs]) for name in ("path", "speed_waypoints", "visual_tokens")}
 
     return driving_figures(batch(expected), batch(found))
-
-
-def cpu_session(graph: onnx.ModelProto | Path, threads: int, *, flush_denormals: bool = False):
-    """A CPU session on an in-memory graph or a graph file; idle threads do not spin (sessions here
-    run in turns).
-
-    flush_denormals: onnxruntime's session.set_denormal_as_zero (FTZ/DAZ on its threads). The
-    driving LM's causal mask makes half of each softmax row exp(-3.4e38 - max), which MLAS's exp
-    returns as a denormal; summing and multiplying denormals is slow on x86 (measured on one
-    (1, 8, 553, 553) masked Softmax here: 7.9 ms, 3.1 ms with this flag, identical output).
-    """
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    if flush_denormals:
-        options.add_session_config_entry("session.set_denormal_as_zero", "1")
-    source = str(graph) if isinstance(graph, Path) else graph.SerializeToString()
-    return ort.InferenceSession(source, options, providers=["CPUExecutionProvider"])

@@ -146,21 +146,26 @@ class OpenVINOSession:
         binding.request.infer()
 
 
-def compile_options(provider_options: dict, threads: int, flush_denormals: bool, sha256: str) -> dict:
+def compile_options(provider_options: dict, threads: int, flush_denormals: bool, sha256: str | None) -> dict:
     """OpenVINO CPU properties for one graph: the target's, over DEFAULT_OPTIONS, with threads,
     denormals and the compiled-model cache set by the runtime (the cache is one folder per graph
-    sha256, under the target's CACHE_DIR or the project cache: a graph's blobs go with it)."""
+    sha256, under the target's CACHE_DIR or the project cache: a graph's blobs go with it; sha256
+    None: not cached, for a graph compiled once, as the int8 search's candidates)."""
     options = asked_options(provider_options)
     options["INFERENCE_NUM_THREADS"] = str(threads)
     # OpenVINO's own worker threads; the runners still flush the threads that call them (runtime/denormals.py).
     options["CPU_DENORMALS_OPTIMIZATION"] = "YES" if flush_denormals else "NO"
-    options["CACHE_DIR"] = str(Path(options.get("CACHE_DIR") or cache_root() / "openvino") / sha256)
+    cache_dir = options.pop("CACHE_DIR", None)
+    if sha256 is not None:
+        options["CACHE_DIR"] = str(Path(cache_dir or cache_root() / "openvino") / sha256)
     return options
 
 
-def open_openvino(path: Path, sha256: str, provider_options: dict, threads: int, flush_denormals: bool) -> OpenVINOSession:
-    """The graph compiled for OpenVINO's CPU plugin. An op it cannot compile, or an option it refuses,
-    is a BackendUnsupportedError naming the graph and OpenVINO's reason."""
+def open_openvino(path: Path, sha256: str | None, provider_options: dict, threads: int,
+                  flush_denormals: bool) -> OpenVINOSession:
+    """The graph compiled for OpenVINO's CPU plugin (cached under `sha256`, see compile_options). An op
+    it cannot compile, or an option it refuses, is a BackendUnsupportedError naming the graph and
+    OpenVINO's reason."""
     openvino = import_openvino()
     options = compile_options(provider_options, threads, flush_denormals, sha256)
     core = openvino.Core()
