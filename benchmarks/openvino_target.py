@@ -129,8 +129,8 @@ def gated_bundle(fp32, checkpoint: Path, suffix: str, precision: str, target: st
 
 
 def torch_peer(checkpoint: Path, feed: dict, threads: int):
-    """A step of torch.compile + bf16 autocast on the preprocessed frame (SimpleNamespace with
-    inference_ms), or the reason it cannot be a peer here."""
+    """A row stepping torch.compile + bf16 autocast on the preprocessed frame (its `step` returns
+    latency_ms and inference_ms, as a runner's plan does), or the reason it cannot be a peer here."""
     flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
     if "avx512_bf16" not in flags and "amx_bf16" not in flags:
         return "this CPU has no bf16 units (AVX512-BF16, AMX): bf16 autocast would be emulated"
@@ -155,7 +155,7 @@ def torch_peer(checkpoint: Path, feed: dict, threads: int):
         step()  # compiles
     except Exception as exc:  # inductor needs a C++ toolchain; a peer that cannot run is reported, not fatal
         return f"torch.compile failed: {type(exc).__name__}: {str(exc)[:300]}"
-    return step
+    return SimpleNamespace(step=step)
 
 
 def build_rows(fp32, checkpoint: Path, threads: int) -> tuple[dict, dict]:
@@ -211,7 +211,7 @@ def measure(args) -> dict:
     feed = {"image": Preprocessor(fp32.config["preprocess"])(frames[0][0]),
             "speed": np.array([[frames[0][1]]], np.float32), "target_points": np.asarray(frames[0][2], np.float32)[None]}
     peer = "--no-torch" if args.no_torch else torch_peer(checkpoint, feed, args.threads)
-    timed_rows = {**rows, **({TORCH_ROW: peer} if callable(peer) else {})}
+    timed_rows = {**rows, **({TORCH_ROW: peer} if not isinstance(peer, str) else {})}
     contention = CpuContention().start()
     samples = timed(timed_rows, frames[0], args.rounds, args.repeats)
     load = contention.stop()
@@ -228,7 +228,7 @@ def measure(args) -> dict:
         "status": {n: r.status.to_json() for n, r in rows.items()},
         "node_precisions": {n: node_precisions(r) for n, r in rows.items() if r.status.backend == "openvino"},
         "bundles": {n: str(b.root) for n, b in bundles.items()},
-        "torch_peer": None if callable(peer) else peer,
+        "torch_peer": peer if isinstance(peer, str) else None,
     }
 
 

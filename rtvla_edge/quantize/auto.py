@@ -11,11 +11,16 @@ fastest one that passes, then build that bundle through the normal gated path.
                     reuse_graphs=the candidates: the chosen graphs are copied, not converted again)
 
 Speed is each graph alone (driving: ms/frame; resampler: ms/call; decoder: prefill + ms/token
-over 16 tokens, combined as prompt + 64 tokens), medians after warm-up, in one process.
+over 16 tokens, combined as prompt + 64 tokens), medians after warm-up, in one process, on the
+target's sessions. On a target that needs its own gates (OpenVINO, runtime/gated_targets.py) every
+candidate is made, timed and judged there: the int8 search runs its candidates on the target and on
+onnxruntime (quantize/candidates.py), and a graph's verdict needs both the gates on onnxruntime and the target's
+(fp32 graphs by its [gate], so the fp32 graph at the bf16 hint is a candidate of its own).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import statistics
 import time
@@ -30,6 +35,7 @@ from rtvla_edge.exporters.publishing import check_output_dir
 from rtvla_edge.models.checkpoint import load_checkpoint
 from rtvla_edge.quantize.bundle import quantize_bundle
 from rtvla_edge.quantize.calibration import Calibration
+from rtvla_edge.quantize.candidates import for_target
 from rtvla_edge.quantize.convert import DecoderSource, convert_graph
 from rtvla_edge.quantize.derive import write_derived
 from rtvla_edge.quantize.judge import trained_decoder_figures
@@ -37,8 +43,8 @@ from rtvla_edge.quantize.precision import GPU_PROVIDERS, GRAPH_PRECISION, GRAPHS
 from rtvla_edge.runtime.language import LanguageRunner
 from rtvla_edge.runtime.manifest import Bundle, as_bundle, open_bundle
 from rtvla_edge.runtime.session import open_graph
-from rtvla_edge.runtime.targets import load_target
-from rtvla_edge.validate.gate_runs import language_trained, run_gates
+from rtvla_edge.runtime.targets import gates_per_target, load_target
+from rtvla_edge.validate.gate_runs import TARGET_GRAPHS, language_trained, run_gates, target_gates
 from rtvla_edge.validate.held_out import HeldOutText, held_out_text
 from rtvla_edge.validate.parity_runs import driving_feed
 from rtvla_edge.validate.tolerances import limits_for, reference_profile
@@ -114,13 +120,15 @@ def measure_candidate(fp32: Bundle, directory: Path, precision: str, loaded, pro
     limits = {graph: {**limits_for(profile, own), **tightened(limits_for(profile, own), bounds.get(graph, {}))}
               for graph, own in per_graph.items()}
     decoder = DecoderSource.of(model.decoder, fp32)
+    on_target = gates_per_target(target)
+    searched_on = for_target(target)
 
     def make_graph(graph: str, own: str, destination: Path) -> dict:
         if (graph, own) in converted:
             shutil.copyfile(converted[graph, own][0], destination)
         else:
             recipe = convert_graph(graph, own, fp32.path(graph), destination, calibration, limits[graph],
-                                   decoder=decoder, reduce_range=reduce_range)
+                                   decoder=decoder, reduce_range=reduce_range, candidates=searched_on)
             converted[graph, own] = (destination, recipe)
         return converted[graph, own][1]
 
@@ -131,15 +139,21 @@ def measure_candidate(fp32: Bundle, directory: Path, precision: str, loaded, pro
         model, bundle, per_graph, limits, samples=samples, images=images, tokens=32, text=text,
         language_judgeable=language_trained(loaded.metadata),
         decoder_judge=trained_decoder_figures if trained_judge else None, source=profile.name, progress=progress)
+    there = None if not on_target else target_gates(
+        model, bundle, target, per_graph, {g: limits[g] for g, own in per_graph.items() if own != "fp32"},
+        samples=samples, images=images, tokens=4, source=profile.name)
     speed = graph_speeds(bundle, target)
     rows = []
     for graph in GRAPHS:
         if precision != "fp32" and per_graph[graph] != precision:
             continue
-        checks = [] if report is None else [c for c in report.checks if c.graph == graph]
+        judged = [r for r in (report, there if graph in TARGET_GRAPHS else None) if r is not None]
+        checks = [c for r in judged for c in r.checks if c.graph == graph]
+        verdicts = [r.graph_passed(graph) for r in judged]
         rows.append({"graph": graph, "precision": precision, "ms": speed[graph],
                      "figures": {} if report is None else _graph_figures(report, graph),
-                     "verdict": True if report is None else report.graph_passed(graph),
+                     "target_figures": {} if there is None else there.figures.get(graph, {}),
+                     "verdict": False if False in verdicts else None if None in verdicts else True,
                      "failures": [c.describe() for c in checks if c.passed is False],
                      "not_judged": [c.describe() for c in checks if c.passed is None]})
     return rows, bundle
@@ -172,8 +186,9 @@ def decide(table: list[dict]) -> dict[str, str]:
 
 
 def graph_speeds(bundle, target, warmup: int = 3, iters: int = 10) -> dict[str, float]:
-    """ms per call of each graph alone; the decoder as prefill + DECODE_TOKENS x ms/token."""
-    config = target.session_config()
+    """ms per call of each graph alone; the decoder as prefill + DECODE_TOKENS x ms/token. The
+    sessions open to be measured (`gating`): a candidate is gated on the target after, if chosen."""
+    config = dataclasses.replace(target.session_config(), gating=True)
     feed = driving_feed(bundle, 1, None)
     driving, _ = open_graph(bundle, "driving", config)
     driving_ms = _median_ms(lambda: driving.run(None, feed), warmup, iters)

@@ -27,7 +27,7 @@ from rtvla_edge.exporters.manifest import write_manifest
 from rtvla_edge.exporters.publishing import Publication, check_output_dir
 from rtvla_edge.models.checkpoint import load_checkpoint
 from rtvla_edge.quantize.calibration import Calibration
-from rtvla_edge.quantize.candidates import ONNXRUNTIME_CPU, openvino_candidates
+from rtvla_edge.quantize.candidates import ONNXRUNTIME_CPU, for_target, label
 from rtvla_edge.quantize.convert import DecoderSource, convert_graph
 from rtvla_edge.quantize.derive import derived_from, write_derived
 from rtvla_edge.quantize.judge import trained_decoder_figures
@@ -188,11 +188,11 @@ class _Derivation:
         decoder = DecoderSource.of(self.loaded.model.decoder, self.fp32)
         target = load_target(self.target)
         on_target = gated_on_entry(target) if gates_per_target(target) else None
-        candidates = openvino_candidates(target.provider_options) if on_target else ONNXRUNTIME_CPU
+        candidates = for_target(target)
 
         def make_graph(graph: str, precision: str, destination: Path) -> dict:
             progress(f"{graph}: {precision}")
-            reused = self._reuse(graph, candidates.label, progress)
+            reused = self._reuse(graph, label(candidates), progress)
             if reused is not None:
                 shutil.copyfile(reused[0], destination)
                 return reused[1]["recipe"]

@@ -1,14 +1,18 @@
-"""Where the int8 driving search runs its candidate graphs: on the kernels the bundle will run on.
+"""Where the int8 driving search runs its candidate graphs: on every backend the bundle is gated on.
 
 The search keeps nodes fp32 until the whole graph meets the gate's budget (quantize/driving.py).
 That budget is only met where it was measured: OpenVINO executes the same QDQ graph with its own
 kernels and, at its bf16 hint, runs what the graph leaves in float in bf16, so a node set chosen on
 onnxruntime can miss the gate there (rtvla-small's, searched on onnxruntime, passed its int8 gates
-on onnxruntime and failed path_p99_rel on openvino-bf16 by 0.0005 on this project's AVX-512 EPYC).
-A bundle derived for an OpenVINO target is therefore searched on that target.
+on onnxruntime and failed path_p99_rel on openvino-bf16 by 0.0005 on this project's AVX-512 EPYC),
+and one chosen on OpenVINO alone can miss it on onnxruntime (speed_p99_rel 0.0311 of 0.03 there).
+A bundle for an OpenVINO target is gated on both, so its search measures each candidate on both
+and holds the worse figure of each metric to the budget.
 
-    ONNXRUNTIME_CPU                       onnxruntime's CPU provider (every bundle's own gates run there)
-    openvino_candidates(provider_options) OpenVINO's CPU plugin at the target's options, uncached
+    for_target(target) -> backends     onnxruntime's CPU provider (every bundle's own gates run
+                                       there), and OpenVINO at the target's options where the
+                                       target needs its own gates; candidates compile uncached
+    worst(errors)                      the worse of each metric over the backends' figures
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import onnx
 
 from rtvla_edge.runtime.gated_targets import execution_key
 from rtvla_edge.runtime.openvino_backend import open_openvino, precision_hint
+from rtvla_edge.runtime.targets import gates_per_target
 
 
 @dataclass(frozen=True)
@@ -63,3 +68,20 @@ def openvino_candidates(provider_options: dict) -> CandidateBackend:
         return open_openvino(path, None, options, threads, flush_denormals=True)
 
     return CandidateBackend(execution_key(precision_hint(provider_options)), open_candidate)
+
+
+def for_target(target) -> tuple[CandidateBackend, ...]:
+    """The backends a bundle for `target` (runtime.targets.Target) is gated on, so searched on."""
+    if not gates_per_target(target):
+        return (ONNXRUNTIME_CPU,)
+    return openvino_candidates(target.provider_options), ONNXRUNTIME_CPU
+
+
+def label(backends: tuple[CandidateBackend, ...]) -> str:
+    """What the recipe records as `measured_on`: "onnxruntime CPU", "openvino/bf16 + onnxruntime CPU"."""
+    return " + ".join(backend.label for backend in backends)
+
+
+def worst(errors: list[dict]) -> dict:
+    """Per metric, the worst of several backends' driving figures: the lowest cosine, else the largest."""
+    return {name: (min if "cosine" in name else max)(e[name] for e in errors) for name in errors[0]}

@@ -54,11 +54,11 @@ def describe_graph(entry: dict, precision: str, recipe: dict) -> None:
 
 def convert_graph(graph: str, precision: str, src: Path | None, dst: Path, calibration: Calibration | None,
                   limits: dict, *, decoder: DecoderSource | None = None, reduce_range: bool | None = None,
-                  candidates: CandidateBackend = ONNXRUNTIME_CPU) -> dict:
+                  candidates: tuple[CandidateBackend, ...] = (ONNXRUNTIME_CPU,)) -> dict:
     """Write `dst` as `src` at `precision`; returns the recipe the manifest records. An int8/int4
     decoder is rebuilt from `decoder` in the fused layout (quantize/language.quantize_decoder);
     reduce_range: the int8 driving graph's 7-bit weights (None: chosen for this CPU); candidates:
-    the backend its sensitivity search measures on (quantize/candidates.py).
+    the backends its sensitivity search measures on (quantize/candidates.for_target).
     src may be None for a fused decoder, which is built from `decoder`'s weights alone."""
     if precision == "fp32":
         shutil.copyfile(src, dst)

@@ -5,10 +5,13 @@
       --quantize_static: MinMax ranges on the calibration feeds, QDQ, activations uint8, weights
         int8 per output channel, MatMul/Gemm outputs left fp32 (see below)--> every node int8
       --all int8 within the budget? then done; otherwise
-      --sensitivity: the prepared graph with ONLY some nodes int8, run on the first reference feeds:
-        the largest share of its bound any budget metric reaches (path and speed waypoints in
-        metres, visual-token cosine; the driving gate's metrics) is their sensitivity; measured for
-        groups of nodes, split best-first down to the nodes that rank first (quantize/sensitivity.py)
+      --sensitivity: the prepared graph with ONLY some nodes int8, run on the first reference feeds
+        on the backends the bundle is gated on (quantize/candidates.py; the worse figure of each
+        metric): the largest share of its bound any budget metric gains over the same graph with
+        no node int8 there (path and speed
+        waypoints in metres, visual-token cosine; the driving gate's metrics) is their sensitivity;
+        measured for groups of nodes, split best-first down to the nodes that rank first
+        (quantize/sensitivity.py)
       --keep: nodes back to fp32, most sensitive first, until the whole graph stays within
         BUDGET_SHARE of every bound on the reference feeds (the gate measures others)--> out_model
 
@@ -50,7 +53,7 @@ import onnx
 
 from rtvla_edge.core.errors import ExportError, InputError
 from rtvla_edge.core.profiles import METRICS
-from rtvla_edge.quantize.candidates import ONNXRUNTIME_CPU, CandidateBackend
+from rtvla_edge.quantize.candidates import ONNXRUNTIME_CPU, CandidateBackend, label, worst
 from rtvla_edge.quantize.qdq_units import QUANTIZED_OP_TYPES, fuse_bias_into_integer_matmul, quantized_nodes, quantized_only
 from rtvla_edge.quantize.rewrites import reciprocal_sqrt_as_div, unpack_split_matmuls
 from rtvla_edge.quantize.sensitivity import GROUP_SIZE, search_fp32_keep
@@ -70,7 +73,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
                           reference_feeds: list[dict], max_path_error_m: float | None = None,
                           limits: dict | None = None, threads: int = 2, sweep_samples: int = SWEEP_SAMPLES,
                           reduce_range: bool | None = None, group_size: int = GROUP_SIZE,
-                          candidates: CandidateBackend = ONNXRUNTIME_CPU) -> dict:
+                          candidates: tuple[CandidateBackend, ...] = (ONNXRUNTIME_CPU,)) -> dict:
     """Quantize `fp32_model` to `out_model` (written atomically) and return the recipe.
 
     The budget the graph must meet on the reference feeds: `limits`, the driving gate's bounds
@@ -81,8 +84,9 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
     8-bit-weight graph on such a CPU (`runtime.cpu.check_int8_weights_fit`); 7-bit graphs run
     exactly everywhere.
     group_size: the sensitivity search's first groups (quantize/sensitivity.py; 1 = every node alone).
-    candidates: the backend the search runs its candidates on, the one the graph is meant for
-    (quantize/candidates.py); the reference stays the fp32 graph on onnxruntime.
+    candidates: the backends the search runs its candidates on, those the bundle is gated on
+    (quantize/candidates.for_target), the worse figure of each held to the budget; the reference
+    stays the fp32 graph on onnxruntime.
     """
     import onnxruntime as ort
 
@@ -135,7 +139,7 @@ def quantize_driving_int8(fp32_model: Path, out_model: Path, calibration: Iterab
         "errors": errors,
         "all_int8_errors": choice.all_int8_errors,  # every node int8, before any is kept: what the search started from
         "reference_samples": len(reference_feeds),
-        "measured_on": candidates.label,
+        "measured_on": label(candidates),
         "cpu": cpu,
         "onnxruntime": ort.__version__,
         "seconds": round(seconds, 1),
@@ -190,6 +194,7 @@ class _Int8Choice:
     search: object | None  # sensitivity.KeepSearch, or None when every node int8 met the budget
     errors_alone: dict  # a ranked node's errors with only it int8
     sweep_feeds: int
+    floor_share: float  # the largest budget share with no node int8 (the backend's own rounding)
 
     def recipe(self, prepared: onnx.ModelProto, budget: dict, group_size: int, reference_samples: int) -> dict:
         """The recipe's `kept_fp32` (each node and why) and `sensitivity` (the search, or why none ran)."""
@@ -205,16 +210,18 @@ class _Int8Choice:
         weight_shape = {node.name: shapes.get(node.input[1]) for node in prepared.graph.node if len(node.input) > 1}
         kept = [{
             "node": name, "op_type": op_types[name], "weight_shape": weight_shape[name],
-            "why": (f"alone at int8 it uses {search.node_shares[name]:.0%} of the budget "
-                    f"({worst_metric(alone[name], budget)}; max over {self.sweep_feeds} reference frames); "
+            "why": (f"alone at int8 it adds {search.node_shares[name]:.0%} of the budget to the backend's own "
+                    f"{self.floor_share:.0%} ({worst_metric(alone[name], budget)}; max over {self.sweep_feeds} "
+                    f"reference frames); "
                     f"keeping the {search.kept} nodes ranked most sensitive fp32 is the shortest prefix of the "
                     f"ranking that keeps the graph within {BUDGET_SHARE:.0%} of it"),
             "budget_share": search.node_shares[name],
             "path_error_m": alone[name]["path_max_m"],
         } for name in self.kept_nodes]
         return {"kept_fp32": kept, "sensitivity": {
-            "measure": "the largest share of its bound any budget metric reaches with only these nodes int8, "
-                       "others fp32 (1 = at the bound)",
+            "measure": "the largest share of its bound any budget metric gains with only these nodes int8, "
+                       "others fp32, over the same graph with none int8 on the backend searched on (1 = the bound)",
+            "floor_share": round(self.floor_share, 6),
             "search": f"groups of {group_size} consecutive nodes, the most sensitive split in halves until a "
                       f"single node is ranked (quantize/sensitivity.py)",
             "reference_samples": self.sweep_feeds,
@@ -232,12 +239,18 @@ def _choose_int8_nodes(prepared, all_int8, evaluate, budget: dict, sweep_feeds: 
 
     all_int8_errors = evaluate(int8_nodes(candidates))
     errors_alone: dict[str, dict] = {}
+    floor: dict[str, float] = {}  # each metric's share with no node int8: the backend's own rounding
 
     def share_alone(names: list[str]) -> float:
+        """What these nodes at int8 add to the backend's floor. On onnxruntime the floor is fp32
+        rounding (~1e-7 of the budget); at OpenVINO's bf16 hint it was 23% of it on rtvla-small, so
+        absolute shares ranked every node alike (23-59%) and the search kept 77 of 97 fp32."""
+        if not floor:
+            floor.update(_shares(evaluate(int8_nodes([]), sweep_feeds), budget))
         errors = evaluate(int8_nodes(names), sweep_feeds)
         if len(names) == 1:
             errors_alone[names[0]] = errors
-        return over_budget(errors, budget)
+        return max(share - floor[name] for name, share in _shares(errors, budget).items())
 
     def meets_budget(kept_fp32: list[str]) -> bool:
         return within_budget(evaluate(int8_nodes(set(candidates) - set(kept_fp32))), budget)
@@ -248,7 +261,7 @@ def _choose_int8_nodes(prepared, all_int8, evaluate, budget: dict, sweep_feeds: 
         search_fp32_keep(candidates, share_alone, meets_budget, group_size)
     kept_nodes = search.ranking[:search.kept] if search else []
     return _Int8Choice([name for name in candidates if name not in kept_nodes], kept_nodes, all_int8_errors, search,
-                       errors_alone, sweep_feeds)
+                       errors_alone, sweep_feeds, max(floor.values(), default=0.0))
 
 
 def prepare_fp32(src: Path, dst: Path) -> dict:
@@ -351,14 +364,15 @@ class _Evaluator:
     """
 
     def __init__(self, fp32_path: Path, feeds: list[dict], threads: int, candidate_path: Path,
-                 candidates: CandidateBackend):
+                 candidates: tuple[CandidateBackend, ...]):
         self.feeds, self.threads, self.candidate_path, self.candidates = feeds, threads, candidate_path, candidates
         self.expected = self._run(ONNXRUNTIME_CPU, fp32_path, len(feeds))
 
     def __call__(self, model: onnx.ModelProto, samples: int | None = None) -> dict:
         samples = len(self.feeds) if samples is None else samples
         onnx.save(model, self.candidate_path)
-        return driving_errors(self.expected[:samples], self._run(self.candidates, self.candidate_path, samples))
+        return worst([driving_errors(self.expected[:samples], self._run(backend, self.candidate_path, samples))
+                      for backend in self.candidates])
 
     def _run(self, backend: CandidateBackend, path: Path, samples: int) -> list[dict[str, np.ndarray]]:
         session = backend.open(path, self.threads)

@@ -23,6 +23,7 @@ from rtvla_edge.validate.held_out import HeldOutText
 from rtvla_edge.validate.parity_runs import PARITY_TOKENS, driving_feed
 
 LANGUAGE_METRICS = ("ppl_ratio", "kl_mean", "kl_p99", "same_top1", "greedy_agreement")
+TARGET_GRAPHS = ("driving", "resampler")  # what a target's gates judge (target_gates); the decoder stays on onnxruntime
 FP32_PROVEN = "fp32: the exported graph, proven by fp32 parity at export"
 _CHUNK = 64  # reference rows made at once: 64 x 151,655 fp32 logits are 39 MB
 
@@ -141,7 +142,7 @@ def target_gates(model, bundle: Bundle, target, per_graph: dict[str, str], preci
     the decoder runs where the target puts it (on onnxruntime, by plan, for the OpenVINO targets,
     where the bundle's own gates judged it) and its figures are reported."""
     limits = {}
-    for graph in ("driving", "resampler"):
+    for graph in TARGET_GRAPHS:
         wanted = target.gate if per_graph[graph] == "fp32" else precision_limits[graph]
         if not any(METRICS[m][0] == graph for m in wanted):
             raise PrecisionError(f"target {target.name} ({target.source}) cannot judge the {per_graph[graph]} {graph} "
@@ -149,10 +150,10 @@ def target_gates(model, bundle: Bundle, target, per_graph: dict[str, str], preci
         limits.update({metric: value for metric, value in wanted.items() if METRICS[metric][0] == graph})
     config = dataclasses.replace(target.session_config(), spin=False, gating=True)
     figures, notes = student_figures(model, bundle, samples, images, tokens, session_config=config)
-    fp32 = [graph for graph in ("driving", "resampler") if per_graph[graph] == "fp32"]
+    fp32 = [graph for graph in TARGET_GRAPHS if per_graph[graph] == "fp32"]
     if fp32:
         notes.append(f"target {target.name} [gate] ({', '.join(fp32)}): {target.gate_reason}")
-    reduced = [graph for graph in ("driving", "resampler") if per_graph[graph] != "fp32"]
+    reduced = [graph for graph in TARGET_GRAPHS if per_graph[graph] != "fp32"]
     if reduced:
         notes.append(f"{', '.join(reduced)}: the gates of {' and '.join(sorted({per_graph[g] for g in reduced}))} "
                      f"({source}), run on target {target.name}")

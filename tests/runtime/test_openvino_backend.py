@@ -285,6 +285,7 @@ def test_an_int8_bundle_gated_on_openvino_runs_there_and_its_record_is_bound(tin
     assert {c.limit for c in result.target_gates.checks if c.metric == "path_max_m"} == {0.25}  # int8's, not bf16's
     report = json.loads((result.bundle / "gates-openvino-bf16.json").read_text())
     assert report["passed"] and report["key"] == "openvino/bf16" and report["openvino"]
+    assert result.manifest["graphs"]["driving"]["recipe"]["measured_on"] == "openvino/bf16 + onnxruntime CPU"  # searched there
     runner = openvino_runner(result.bundle, "openvino-bf16")
     assert runner.status.backend == "openvino" and not runner.status.downgraded
     with pytest.raises(BackendUnsupportedError, match="\\(int8\\) was never gated on OpenVINO at f32 \\(the manifest's "
@@ -345,3 +346,52 @@ def test_profile_json_names_the_backend_of_every_graph(gated, own_cache):
         "driving": "openvino", "resampler": "openvino", "decoder": "onnxruntime"}
     assert graphs["driving"]["precision"] == "f32" and graphs["driving"]["device"].startswith("CPU (")
     assert report["stamp"]["versions"]["openvino"]
+
+
+@needs_openvino
+def test_an_int8_graph_searched_on_one_backend_is_not_reused_for_another(tiny_bundle, tiny_ckpt, tmp_path, own_cache):
+    """The search's node set met the budget where it was measured, so a derivation for another
+    target searches again instead of copying it (--reuse-graphs)."""
+    from click.testing import CliRunner
+
+    from rtvla_edge.cli import main
+
+    common = ["--ckpt", str(tiny_ckpt), "--samples", "2", "--no-trained-judge", "--calibration-samples", "4"]
+    runner = CliRunner()
+    onnxruntime = tmp_path / "int8"
+    assert runner.invoke(main, ["quantize", str(tiny_bundle), "-o", str(onnxruntime), "--precision", "int8", *common]
+                         ).exit_code == 0
+    result = runner.invoke(main, ["quantize", str(tiny_bundle), "-o", str(tmp_path / "ov"), "--precision", "int8",
+                                  "--target", "openvino", "--reuse-graphs", str(onnxruntime), *common])
+    assert result.exit_code == 0, result.output
+    assert (f"driving: not reused from {onnxruntime}: its search ran on onnxruntime CPU, this bundle is for "
+            f"openvino/f32 + onnxruntime CPU") in result.stderr
+    assert f"resampler: reused from {onnxruntime}" in result.stderr  # no search: its bytes are the same anywhere
+
+
+@needs_openvino
+def test_auto_on_an_openvino_target_measures_and_gates_each_candidate_there(tiny_bundle, tiny_ckpt, tmp_path, own_cache):
+    from rtvla_edge.quantize.auto import choose_auto
+
+    result, table = choose_auto(tiny_bundle, tiny_ckpt, tmp_path / "auto", max_path_error=0.25,
+                                min_token_agreement=None, target="openvino-bf16", samples=2, trained_judge=False,
+                                calibration_samples=4)
+    rows = {(r["graph"], r["precision"]): r for r in table["rows"]}
+    assert rows["driving", "fp32"]["target_figures"]["path_max_m"] <= load_target("openvino-bf16").gate["path_max_m"]
+    assert rows["driving", "int8"]["target_figures"] and rows["resampler", "int8"]["target_figures"]
+    assert result.manifest["gated_on"]["openvino/bf16"]["target"] == "openvino-bf16"
+    if table["choice"]["driving"] == "int8":
+        assert result.manifest["graphs"]["driving"]["recipe"]["measured_on"] == "openvino/bf16 + onnxruntime CPU"
+    assert openvino_runner(result.bundle, "openvino-bf16").status.backend == "openvino"
+
+
+def test_quantize_at_fp32_needs_a_target_of_its_own(tiny_bundle, tiny_ckpt, tmp_path):
+    from click.testing import CliRunner
+
+    from rtvla_edge.cli import main
+
+    result = CliRunner().invoke(main, ["quantize", str(tiny_bundle), "-o", str(tmp_path / "x"), "--precision", "fp32",
+                                       "--ckpt", str(tiny_ckpt)])
+    assert result.exit_code == 2 and ("BUNDLE is fp32 already: pick --precision fp16, int8, int4 or auto, or gate it "
+                                      "as it is on an OpenVINO target with --target openvino or openvino-bf16") in result.output
+    assert not (tmp_path / "x").exists()
