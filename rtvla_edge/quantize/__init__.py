@@ -6,6 +6,7 @@ the gates themselves are `rtvla_edge.validate.gates`).
     language       decoder/resampler weights as MatMulNBits (8/4-bit), LM head, shared embedding table
     driving        the driving graph as static QDQ int8 (calibrated), some nodes kept fp32 by
     sensitivity    a best-first search over groups of nodes for the shortest list to keep fp32
+    candidates     the backends that search measures on: every one the bundle is gated on
     qdq_units      the driving graph's QDQ building blocks
     fp16           fp16 graphs for GPU targets (norms, softmax, residual sums kept fp32)
     rewrites       exact respellings applied before a pass (RMSNorm as onnxruntime fuses it)

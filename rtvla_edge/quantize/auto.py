@@ -141,7 +141,7 @@ def measure_candidate(fp32: Bundle, directory: Path, precision: str, loaded, pro
         decoder_judge=trained_decoder_figures if trained_judge else None, source=profile.name, progress=progress)
     there = None if not on_target else target_gates(
         model, bundle, target, per_graph, {g: limits[g] for g, own in per_graph.items() if own != "fp32"},
-        samples=samples, images=images, tokens=4, source=profile.name)
+        samples=samples, images=images, tokens=4, source=profile.name, overrides=bounds)
     speed = graph_speeds(bundle, target)
     rows = []
     for graph in GRAPHS:

@@ -32,9 +32,9 @@ from rtvla_edge.quantize.convert import DecoderSource, convert_graph
 from rtvla_edge.quantize.derive import derived_from, write_derived
 from rtvla_edge.quantize.judge import trained_decoder_figures
 from rtvla_edge.quantize.precision import GRAPH_PRECISION, GRAPHS, check_precision, check_target, int8_reduce_range
+from rtvla_edge.runtime.gated_targets import GATED_ON
 from rtvla_edge.runtime.manifest import Bundle, as_bundle, open_bundle
 from rtvla_edge.runtime.openvino_backend import import_openvino
-from rtvla_edge.runtime.gated_targets import GATED_ON
 from rtvla_edge.runtime.targets import gated_on_entry, gates_per_target, load_target
 from rtvla_edge.validate.gate_runs import language_trained, run_gates, target_gates
 from rtvla_edge.validate.gates import GateReport
@@ -232,7 +232,8 @@ class _Derivation:
         progress(f"gates on target {target.name}: against {self.checkpoint.name} on {self.samples} samples")
         report = target_gates(self.loaded.model, staged, target, self.per_graph,
                               reduced_limits(self.gate_profile, self.per_graph), samples=self.samples,
-                              images=self.images, tokens=self.tokens, source=self.gate_profile.name)
+                              images=self.images, tokens=self.tokens, source=self.gate_profile.name,
+                              overrides=self.limit_overrides)
         if report.failed:
             raise ParityError(f"{self.precision} on target {target.name}: gate failed, no bundle written: "
                               + "; ".join(report.failures()), report)

@@ -7,6 +7,7 @@ this package (pyproject.toml's import contracts; tests/runtime/test_torch_free.p
     manifest, schema, binding, onnx_wire, signature   open and verify a bundle
     session, cpu, denormals, targets                   onnxruntime sessions, providers, CPU facts
     openvino_backend                                   OpenVINO sessions behind the same interface
+    gated_targets                                      which targets a bundle was gated on; why OpenVINO may not run it
     preprocess, checks, driving                        the driving runner
     kv_decoder, language, teacher                      KV-cached greedy decoding (student, teacher)
     vocabulary, tokenizer                              a bundle's pruned vocabulary, tokenizer identity

@@ -51,9 +51,9 @@ def openvino_refusal(name: str, graph, entry: dict, manifest: dict, hint: str, *
     if gating or key in gated_keys(manifest):
         return None
     return (f"graph {name!r} ({entry.get('precision', 'fp32')}) was never gated on OpenVINO at {hint} (the manifest's "
-            f"{GATED_ON} has {gated_keys(manifest)}; its own proof was measured on onnxruntime's kernels); gate it there "
-            f"with rtvla-edge quantize BUNDLE -o OUT --ckpt CKPT --precision {manifest.get('precision', 'fp32')} "
-            f"--target {'openvino' if hint == 'f32' else 'openvino-' + hint}")
+            f"{GATED_ON} has {gated_keys(manifest)}; its own proof was measured on onnxruntime's kernels); derive it "
+            f"for that target from its fp32 bundle: rtvla-edge quantize FP32_BUNDLE -o OUT --ckpt CKPT --precision "
+            f"{manifest.get('precision', 'fp32')} --target {'openvino' if hint == 'f32' else 'openvino-' + hint}")
 
 
 def fused_rope_with_offset(entry: dict) -> bool:

@@ -132,7 +132,7 @@ def student_figures(model, bundle: Bundle, samples: int, images=None, tokens: in
 
 
 def target_gates(model, bundle: Bundle, target, per_graph: dict[str, str], precision_limits: dict, *, samples: int,
-                 images, tokens: int, source: str) -> GateReport:
+                 images, tokens: int, source: str, overrides: dict | None = None) -> GateReport:
     """The bundle run on `target` (runtime.targets.Target: a backend of its own, as OpenVINO at f32
     or at its bf16 hint), judged against `model` at fp32, its verdict under the target's name.
 
@@ -140,14 +140,15 @@ def target_gates(model, bundle: Bundle, target, per_graph: dict[str, str], preci
     graph to its precision's gates (`precision_limits[graph]`, as on onnxruntime: the deployed form
     must meet the quality target wherever it runs). The driving and resampler graphs are judged;
     the decoder runs where the target puts it (on onnxruntime, by plan, for the OpenVINO targets,
-    where the bundle's own gates judged it) and its figures are reported."""
+    where the bundle's own gates judged it) and its figures are reported. overrides: graph -> the
+    user's bounds (auto's --max-path-error), the stricter of the two winning, as in run_gates."""
     limits = {}
     for graph in TARGET_GRAPHS:
         wanted = target.gate if per_graph[graph] == "fp32" else precision_limits[graph]
         if not any(METRICS[m][0] == graph for m in wanted):
             raise PrecisionError(f"target {target.name} ({target.source}) cannot judge the {per_graph[graph]} {graph} "
                                  f"graph: expected a [gate] with its metrics, found {sorted(target.gate) or 'none'}")
-        limits.update({metric: value for metric, value in wanted.items() if METRICS[metric][0] == graph})
+        limits.update(_limits(wanted, graph, (overrides or {}).get(graph, {})))
     config = dataclasses.replace(target.session_config(), spin=False, gating=True)
     figures, notes = student_figures(model, bundle, samples, images, tokens, session_config=config)
     fp32 = [graph for graph in TARGET_GRAPHS if per_graph[graph] == "fp32"]

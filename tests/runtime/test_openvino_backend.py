@@ -227,9 +227,9 @@ def test_a_bundle_gated_on_onnxruntime_only_is_refused_on_openvino(tiny_bundle, 
             DrivingRunner(tiny_bundle, providers=("openvino", "cpu"), session_config=SessionConfig(provider_options=options))
         assert str(info.value) == (
             f"bundle {tiny_bundle}: graph 'driving' (fp32) was never gated on OpenVINO at {hint} (the manifest's gated_on "
-            f"has []; its own proof was measured on onnxruntime's kernels); gate it there with rtvla-edge quantize BUNDLE "
-            f"-o OUT --ckpt CKPT --precision fp32 --target {target}; run it on onnxruntime (a target's [graph_providers] "
-            f"driving = [\"cpu\"]) or allow a downgrade")
+            f"has []; its own proof was measured on onnxruntime's kernels); derive it for that target from its fp32 "
+            f"bundle: rtvla-edge quantize FP32_BUNDLE -o OUT --ckpt CKPT --precision fp32 --target {target}; run it on "
+            f"onnxruntime (a target's [graph_providers] driving = [\"cpu\"]) or allow a downgrade")
     status = DrivingRunner(tiny_bundle, providers=("openvino", "cpu"), allow_downgrade=True, threads=1, warmup=0).status
     assert status.downgraded and status.backend == "onnxruntime" and "was never gated on OpenVINO at f32" in status.reason
     assert "backend downgrade" in caplog.text
@@ -291,6 +291,16 @@ def test_an_int8_bundle_gated_on_openvino_runs_there_and_its_record_is_bound(tin
     with pytest.raises(BackendUnsupportedError, match="\\(int8\\) was never gated on OpenVINO at f32 \\(the manifest's "
                                                       "gated_on has \\['openvino/bf16'\\]"):
         openvino_runner(result.bundle, "openvino")
+    from click.testing import CliRunner
+
+    from rtvla_edge.cli import main
+
+    validated = CliRunner().invoke(main, ["validate", str(result.bundle), "--ckpt", str(tiny_ckpt), "--provider",
+                                          "openvino", "--samples", "2", "--json", "--no-trained-judge"])
+    assert validated.exit_code == 0, validated.output  # read-only: it judges there, the runtime still refuses
+    checks = {c["metric"]: c["limit"] for c in json.loads(validated.stdout)["checks"]}
+    assert checks["path_max_m"] == 0.25 and checks["latents_cosine_min"] == 0.99  # the int8 gates, on OpenVINO f32
+    assert "the manifest's gated_on does not record openvino/f32" in validated.stdout
     manifest = json.loads((result.bundle / "manifest.json").read_text())
     manifest["gated_on"]["openvino/f32"] = manifest["gated_on"]["openvino/bf16"]  # a verdict written by hand
     (result.bundle / "manifest.json").write_text(json.dumps(manifest))
