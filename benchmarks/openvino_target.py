@@ -44,7 +44,7 @@ from _stamp import format_stamp, stamp
 from rtvla_edge.core.errors import BundleError
 from rtvla_edge.core.scenes import ego_state, synthetic_frame
 from rtvla_edge.profiling.stamp import CpuContention
-from rtvla_edge.runtime.cpu import cpu_int8_support
+from rtvla_edge.runtime.cpu import cpu_flags, cpu_int8_support
 from rtvla_edge.runtime.driving import DrivingRunner
 from rtvla_edge.runtime.manifest import open_bundle
 from rtvla_edge.runtime.preprocess import Preprocessor
@@ -131,8 +131,7 @@ def gated_bundle(fp32, checkpoint: Path, suffix: str, precision: str, target: st
 def torch_peer(checkpoint: Path, feed: dict, threads: int):
     """A row stepping torch.compile + bf16 autocast on the preprocessed frame (its `step` returns
     latency_ms and inference_ms, as a runner's plan does), or the reason it cannot be a peer here."""
-    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    if "avx512_bf16" not in flags and "amx_bf16" not in flags:
+    if not {"avx512_bf16", "amx_bf16"} & cpu_flags():
         return "this CPU has no bf16 units (AVX512-BF16, AMX): bf16 autocast would be emulated"
     try:
         import torch

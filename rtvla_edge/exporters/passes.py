@@ -130,6 +130,7 @@ def fuse_patch_rope(model: onnx.ModelProto) -> int:
     """Rewrite every patch RoPE in `model` (in place) into RotaryEmbedding; returns how many."""
     g = _Graph(model.graph)
     caches: dict[tuple[str, str], tuple[str, str]] = {}  # one pair of caches per pair of tables
+    positions = {}  # per cos cache: arange over its rows, (1, 1 + N)
     rewrites = {}
     for node in model.graph.node:
         match = _match_rope(g, node)
@@ -144,16 +145,14 @@ def fuse_patch_rope(model: onnx.ModelProto) -> int:
                 numpy_helper.from_array(np.vstack([np.zeros_like(sin[:1]), sin]).astype(np.float32), sin_cache),
             ])
             caches[(cos_name, sin_name)] = (cos_cache, sin_cache)
+            positions[cos_cache] = f"{cos_cache}.positions"
+            model.graph.initializer.append(numpy_helper.from_array(np.arange(len(cos) + 1, dtype=np.int64)[None],
+                                                                   positions[cos_cache]))
         rewrites[node.output[0]] = (x, *caches[(cos_name, sin_name)])
     if not rewrites:
         return 0
     one = "rtvla.rotary_one"
     model.graph.initializer.append(numpy_helper.from_array(np.ones(1, np.int64), one))
-    positions = {}  # per cache: arange over its rows, (1, 1 + N)
-    for cos_cache, _ in caches.values():
-        rows = numpy_helper.to_array(next(t for t in model.graph.initializer if t.name == cos_cache)).shape[0]
-        positions[cos_cache] = f"{cos_cache}.positions"
-        model.graph.initializer.append(numpy_helper.from_array(np.arange(rows, dtype=np.int64)[None], positions[cos_cache]))
     nodes, position_ids = [], {}  # per cache: the (B, 1 + N) ids, made from the batch of its first q
     for node in model.graph.node:
         target = rewrites.get(node.output[0]) if node.op_type == "Concat" else None

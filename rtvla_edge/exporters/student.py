@@ -80,8 +80,9 @@ def export_student(student, directory: Path, opset: int, metadata_props: dict[st
 
     fuse_rope: rewrite the driving graph's EVA-02 RoPE into onnxruntime's contrib RotaryEmbedding
     (measured -7% per frame on rtvla-small on this CPU); off by default because the graph then needs
-    a runtime with onnxruntime's contrib ops (onnxruntime, OpenVINO). kept_ids: a pruned vocabulary's ids (`rtvla_edge.vocab`): the decoder
-    keeps only those rows of its tables and its logits cover only them.
+    a runtime with onnxruntime's contrib ops (onnxruntime, OpenVINO). kept_ids: a pruned vocabulary's
+    ids (`rtvla_edge.vocab`): the decoder keeps only those rows of its tables and its logits cover
+    only them.
     """
     cfg: StudentConfig = student.cfg
     example = student.example_inputs(batch=2)

@@ -169,9 +169,10 @@ class _Derivation:
             if entry["recipe"].get("reduce_range") != self.reduce_range:
                 progress(f"{graph}: not reused from {found[0].parent}: its int8 weights have another range")
                 return None
-            if entry["recipe"].get("measured_on", ONNXRUNTIME_CPU.label) != measured_on:
-                progress(f"{graph}: not reused from {found[0].parent}: its search ran on "
-                         f"{entry['recipe'].get('measured_on', ONNXRUNTIME_CPU.label)}, this bundle is for {measured_on}")
+            searched_on = entry["recipe"].get("measured_on", ONNXRUNTIME_CPU.label)
+            if searched_on != measured_on:
+                progress(f"{graph}: not reused from {found[0].parent}: its search ran on {searched_on}, this bundle "
+                         f"is for {measured_on}")
                 return None
         progress(f"{graph}: reused from {found[0].parent}")
         return found

@@ -8,10 +8,9 @@
       --sensitivity: the prepared graph with ONLY some nodes int8, run on the first reference feeds
         on the backends the bundle is gated on (quantize/candidates.py; the worse figure of each
         metric): the largest share of its bound any budget metric gains over the same graph with
-        no node int8 there (path and speed
-        waypoints in metres, visual-token cosine; the driving gate's metrics) is their sensitivity;
-        measured for groups of nodes, split best-first down to the nodes that rank first
-        (quantize/sensitivity.py)
+        no node int8 there (path and speed waypoints in metres, visual-token cosine; the driving
+        gate's metrics) is their sensitivity; measured for groups of nodes, split best-first down
+        to the nodes that rank first (quantize/sensitivity.py)
       --keep: nodes back to fp32, most sensitive first, until the whole graph stays within
         BUDGET_SHARE of every bound on the reference feeds (the gate measures others)--> out_model
 
@@ -243,8 +242,8 @@ def _choose_int8_nodes(prepared, all_int8, evaluate, budget: dict, sweep_feeds: 
 
     def share_alone(names: list[str]) -> float:
         """What these nodes at int8 add to the backend's floor. On onnxruntime the floor is fp32
-        rounding (~1e-7 of the budget); at OpenVINO's bf16 hint it was 23% of it on rtvla-small, so
-        absolute shares ranked every node alike (23-59%) and the search kept 77 of 97 fp32."""
+        rounding (~1e-5 of the budget); at OpenVINO's bf16 hint it was 29.5% of it on rtvla-small,
+        so absolute shares ranked every node alike (23-59%) and the search kept 77 of 97 fp32."""
         if not floor:
             floor.update(_shares(evaluate(int8_nodes([]), sweep_feeds), budget))
         errors = evaluate(int8_nodes(names), sweep_feeds)
@@ -294,8 +293,8 @@ def prepare_fp32(src: Path, dst: Path) -> dict:
     norms = reciprocal_sqrt_as_div(model)
     unpacked = unpack_split_matmuls(model)
     onnx.save(model, dst)
-    return {"patch_rope_fused": rope, **PASS_RECORDS["fuse_patch_rope"], "rms_norms_respelled": norms, "split_matmuls_unpacked": unpacked,
-            "onnxruntime_level": "basic (constant folding, redundant-node elimination)"}
+    return {"patch_rope_fused": rope, **PASS_RECORDS["fuse_patch_rope"], "rms_norms_respelled": norms,
+            "split_matmuls_unpacked": unpacked, "onnxruntime_level": "basic (constant folding, redundant-node elimination)"}
 
 
 def activation_products(model: onnx.ModelProto) -> list[str]:

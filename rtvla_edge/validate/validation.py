@@ -93,8 +93,9 @@ def validate_bundle(bundle_dir: str | Path, checkpoint: str | Path, *, profile: 
         report = target_gates(loaded.model, bundle, resolved, per_graph, reduced_limits(gate_profile, per_graph),
                               samples=samples, images=images, tokens=tokens, source=gate_profile.name)
         key = execution_key(target_hint(resolved))
-        report.notes.append(f"the manifest's {GATED_ON} {'records' if key in gated_keys(bundle.manifest) else 'does not record'} "
-                            f"{key}: the runtime {'runs' if key in gated_keys(bundle.manifest) else 'refuses'} it there")
+        recorded = key in gated_keys(bundle.manifest)
+        report.notes.append(f"the manifest's {GATED_ON} {'records' if recorded else 'does not record'} {key}: the "
+                            f"runtime {'runs' if recorded else 'refuses'} it there")
     elif precision == "fp32":
         tolerance, source = tolerance_for(loaded, profile, precision)
         progress(f"parity on {samples} samples")
